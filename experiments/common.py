@@ -1,0 +1,132 @@
+"""Shared plumbing for the runnable experiments: CLI flags, atomic result files, plotting backend.
+
+Every experiment module ``experiments/NAME.py`` exposes ``main(argv=None) -> dict`` and is run as
+``python -m experiments.NAME [--quick] [--out DIR] [--seed N] [--gui]``. It writes
+``DIR/NAME.json`` (metrics) and ``DIR/NAME.png`` (the thesis-style plot) through
+:func:`save_results`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "experiment_parser",
+    "save_results",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "to_jsonable",
+    "use_agg",
+    "seeds",
+]
+
+
+def experiment_parser(name: str, description: str) -> argparse.ArgumentParser:
+    """An ``argparse`` parser with the flags every experiment shares.
+
+    ``--quick`` (a reduced run, under a minute on 2 cores), ``--out`` (results folder, default
+    ``results/``), ``--seed`` (base seed of every random generator), ``--gui`` (PyBullet GUI instead
+    of DIRECT, for scenes that have one).
+    """
+    parser = argparse.ArgumentParser(prog=f"python -m experiments.{name}", description=description)
+    parser.add_argument("--quick", action="store_true", help="reduced run (< 1 min on 2 cores)")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    parser.add_argument("--seed", type=int, default=0, help="base random seed")
+    parser.add_argument("--gui", action="store_true", help="PyBullet GUI instead of DIRECT mode")
+    return parser
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert tensors, numpy arrays and scalars (recursively) to plain JSON types.
+
+    Non-finite floats become ``None`` so that the JSON stays standard.
+    """
+    try:
+        import torch
+
+        if isinstance(obj, torch.Tensor):
+            obj = obj.detach().cpu().numpy()
+    except ImportError:  # pragma: no cover - torch is a hard dependency
+        pass
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: a temporary file in the same folder, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Atomically write ``obj`` (converted by :func:`to_jsonable`) as indented JSON."""
+    atomic_write_bytes(path, json.dumps(to_jsonable(obj), indent=2, sort_keys=True).encode())
+
+
+def save_results(out: str | os.PathLike, name: str, metrics: dict, fig: Any | None = None) -> dict[str, Path]:
+    """Write ``out/name.json`` and, when ``fig`` (a matplotlib Figure) is given, ``out/name.png``.
+
+    Returns the written paths, ``{"json": ..., "png": ...}``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / f"{name}.json"}
+    atomic_write_json(paths["json"], metrics)
+    if fig is not None:
+        import io
+
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+        atomic_write_bytes(out / f"{name}.png", buf.getvalue())
+        paths["png"] = out / f"{name}.png"
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    return paths
+
+
+def use_agg() -> None:
+    """Select the non-interactive matplotlib backend unless the user chose one."""
+    if "MPLBACKEND" not in os.environ:
+        import matplotlib
+
+        matplotlib.use("Agg")
+
+
+def seeds(base: int, n: int) -> Sequence[int]:
+    """``n`` distinct, reproducible seeds derived from ``base``."""
+    return [int(s) for s in np.random.SeedSequence(base).generate_state(n)]
