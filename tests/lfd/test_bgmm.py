@@ -20,9 +20,9 @@ def _data(n: int = 120, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     centers = np.array([[-2.0, 0.0], [1.5, 1.0], [0.5, -2.0]])
     x = np.concatenate([c + 0.3 * rng.standard_normal((n // 3, 2)) for c in centers])
-    u = np.concatenate(
-        [(-(x[i * (n // 3) : (i + 1) * (n // 3)] - c) @ np.array([1.0, 0.5]))[:, None] for i, c in enumerate(centers)]
-    )
+    m = n // 3
+    gain = np.array([1.0, 0.5])
+    u = np.concatenate([(-(x[i * m : (i + 1) * m] - c) @ gain)[:, None] for i, c in enumerate(centers)])
     u = u + 0.05 * rng.standard_normal(u.shape)
     return np.concatenate([x, u], 1)
 
@@ -46,7 +46,8 @@ def _reference_components(skm: BayesianGaussianMixture):
 def _ref_logpdf(x: np.ndarray, w, loc, shape, df, idx=None) -> np.ndarray:
     idx = list(range(loc.shape[1])) if idx is None else idx
     terms = [
-        np.log(w[k]) + np.atleast_1d(multivariate_t(loc[k, idx], shape[k][np.ix_(idx, idx)], df=df[k]).logpdf(x))
+        np.log(w[k])
+        + np.atleast_1d(multivariate_t(loc[k, idx], shape[k][np.ix_(idx, idx)], df=df[k]).logpdf(x))
         for k in range(len(w))
     ]
     return logsumexp(np.stack(terms), axis=0)
