@@ -81,9 +81,7 @@ class Projection(Protocol):
 def _as_param(value: Tensor | float, name: str) -> Tensor:
     """Convert a set parameter to a float64 tensor (cast to z's dtype/device at projection time)."""
     if isinstance(value, Tensor):
-        t = value.detach().clone()
-        if not t.is_floating_point():
-            t = t.to(torch.float64)
+        t = value.detach().clone().to(torch.float64)
     elif isinstance(value, (int, float)):
         t = torch.tensor(float(value), dtype=torch.float64)
     else:

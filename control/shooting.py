@@ -1,0 +1,267 @@
+"""Direct-shooting optimal control with SPG/ALSPG (Section 3.3.4, Eqs. 3.9–3.12).
+
+Problem (3.9) is reduced to the controls only (3.10):
+
+    min_{u ∈ C_u} c(F(x₀, u), u)  s.t.  hᵢ(F(x₀, u), u) ∈ Cᵢ,
+
+with F(x₀, u) = [x₁, …, x_T] the rollout of x_{t+1} = f(x_t, u_t). The gradient of every term needs
+only products ∇_u F(x₀, u)ᵀ y, computed by the backward recursion of (3.11–3.12)
+(:func:`adjoint_vjp`) from the per-step Jacobians A_t = ∂f/∂x_t, B_t = ∂f/∂u_t — the big
+``(T·dx) × (T·du)`` matrix is never formed.
+
+API
+---
+- ``rollout(dynamics, x0, u) -> x``: ``x0 (*B, dx)``, ``u (*B, T, du)`` → states ``(*B, T, dx)``
+  (x₁ … x_T).
+- ``linearize(dynamics, x_prev, u, jacobians=None) -> (A, B)``: ``(*B, T, dx, dx)``,
+  ``(*B, T, dx, du)`` at (x_t, u_t), t = 0 … T−1, by ``torch.func.vmap(jacrev(f))`` unless a
+  ``jacobians(x, u) -> (A, B)`` callable is given.
+- ``adjoint_vjp(A, B, y) -> z``: ∇_u F(x₀, u)ᵀ y for ``y (*B, T, dx)`` (cotangent of x₁ … x_T),
+  ``z (*B, T, du)``.
+- ``TrajectoryConstraint(fun, set)``: hᵢ(x, u) with ``x (*B, T, dx)``, ``u (*B, T, du)`` →
+  ``(*B, *S)`` constrained to the projection set Cᵢ (acting on the last dimension).
+- ``solve_shooting(dynamics, x0, u0, cost, constraints=(), control_set=None, ...)`` →
+  :class:`ShootingResult` (``u``, ``x``, the solver result, ``converged``, ``n_f``, ``n_j``). Uses
+  SPG (Algorithm 2) when there are no constraints, ALSPG (Algorithm 3) otherwise.
+
+``dynamics(x, u)`` must accept any leading batch dimensions, ``(*, dx), (*, du) -> (*, dx)``
+(write it with ``[..., i]`` indexing so that ``torch.func.vmap`` can map it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+from torch.func import jacrev, vmap
+
+from control.projections import Projection
+from control.spg import ALSPGResult, Constraint, SPGResult, alspg, spg
+
+__all__ = [
+    "rollout",
+    "linearize",
+    "adjoint_vjp",
+    "TrajectoryConstraint",
+    "ShootingResult",
+    "solve_shooting",
+    "linear_dynamics",
+]
+
+Dynamics = Callable[[Tensor, Tensor], Tensor]
+Jacobians = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+
+
+def _check_traj(x0: Tensor, u: Tensor) -> None:
+    for name, t in (("x0", x0), ("u", u)):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if not t.is_floating_point():
+            raise TypeError(f"{name} must be floating point, got {t.dtype}")
+    if x0.ndim < 1:
+        raise ValueError(f"x0 must have shape (*B, dx), got {tuple(x0.shape)}")
+    if u.ndim < 2 or u.shape[:-2] != x0.shape[:-1]:
+        raise ValueError(
+            f"u must have shape (*B, T, du) with *B = {tuple(x0.shape[:-1])}, got {tuple(u.shape)}"
+        )
+    if not (torch.isfinite(x0).all() and torch.isfinite(u).all()):
+        raise ValueError("x0 and u must be finite")
+
+
+def linear_dynamics(A: Tensor, B: Tensor) -> tuple[Dynamics, Jacobians]:
+    """x_{t+1} = A x_t + B u_t as a dynamics callable and its constant Jacobians.
+
+    Args:
+        A: ``(dx, dx)``; B: ``(dx, du)``.
+    """
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise ValueError(f"A must be (dx, dx) and B (dx, du), got {tuple(A.shape)}, {tuple(B.shape)}")
+
+    def f(x: Tensor, u: Tensor) -> Tensor:
+        return x @ A.to(x).T + u @ B.to(x).T
+
+    def jac(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        return A.to(x).expand(*x.shape[:-1], *A.shape), B.to(x).expand(*x.shape[:-1], *B.shape)
+
+    return f, jac
+
+
+def rollout(dynamics: Dynamics, x0: Tensor, u: Tensor) -> Tensor:
+    """F(x₀, u) of (3.9): states x₁ … x_T, shape ``(*B, T, dx)`` for ``x0 (*B, dx)``, ``u (*B, T, du)``."""
+    xs = []
+    x = x0
+    for t in range(u.shape[-2]):
+        x = dynamics(x, u[..., t, :])
+        xs.append(x)
+    return torch.stack(xs, -2)
+
+
+def linearize(
+    dynamics: Dynamics, x_prev: Tensor, u: Tensor, jacobians: Jacobians | None = None
+) -> tuple[Tensor, Tensor]:
+    """A_t = ∂f/∂x, B_t = ∂f/∂u at (x_t, u_t): ``(*B, T, dx, dx)``, ``(*B, T, dx, du)``.
+
+    Args:
+        x_prev: states x₀ … x_{T−1}, ``(*B, T, dx)``; u: ``(*B, T, du)``.
+        jacobians: optional ``(x (*, dx), u (*, du)) -> (A (*, dx, dx), B (*, dx, du))``.
+    """
+    if jacobians is not None:
+        return jacobians(x_prev, u)
+    dx, du = x_prev.shape[-1], u.shape[-1]
+    lead = x_prev.shape[:-1]
+    jac = vmap(jacrev(dynamics, argnums=(0, 1)))
+    A, B = jac(x_prev.reshape(-1, dx), u.reshape(-1, du))  # (N, dx, dx), (N, dx, du)
+    return A.reshape(*lead, dx, dx), B.reshape(*lead, dx, du)
+
+
+def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor) -> Tensor:
+    """z = ∇_u F(x₀, u)ᵀ y by the backward recursion of (3.11–3.12), never forming the matrix.
+
+    With λ_{T−1} = y_{T−1}, λ_t = y_t + A_{t+1}ᵀ λ_{t+1} and z_t = B_tᵀ λ_t (y_t is the cotangent of
+    x_{t+1}, and A_t, B_t are taken at (x_t, u_t)). The text after (3.12) writes the recursion with
+    shifted indices (z̄_{t+1} = y_{t+1} + A_tᵀ z̄_t); the matrix (3.11) fixes the reading used here.
+
+    Args:
+        A: ``(*B, T, dx, dx)``; B: ``(*B, T, dx, du)``; y: ``(*B, T, dx)``.
+
+    Returns:
+        z: ``(*B, T, du)``.
+    """
+    T = y.shape[-2]
+    if A.shape[-3] != T or B.shape[-3] != T:
+        raise ValueError(f"A, B and y must share the horizon T = {T}: {tuple(A.shape)}, {tuple(B.shape)}")
+    zs = [None] * T
+    lam = y[..., T - 1, :]
+    zs[T - 1] = (B[..., T - 1, :, :].transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
+    for t in range(T - 2, -1, -1):
+        lam = y[..., t, :] + (A[..., t + 1, :, :].transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
+        zs[t] = (B[..., t, :, :].transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
+    return torch.stack(zs, -2)
+
+
+@dataclass(frozen=True)
+class TrajectoryConstraint:
+    """hᵢ(x, u) ∈ Cᵢ of (3.10), with ``x (*B, T, dx)`` (x₁ … x_T) and ``u (*B, T, du)``.
+
+    ``fun`` returns ``(*B, *S)``; the set's projection acts on the last dimension (e.g. positions
+    ``(*B, T, 2)`` constrained outside a rectangle at every time step).
+    """
+
+    fun: Callable[[Tensor, Tensor], Tensor]
+    set: Projection
+    name: str = ""
+
+
+@dataclass
+class ShootingResult:
+    """Result of :func:`solve_shooting`.
+
+    Attributes:
+        u: ``(*B, T, du)``; x: ``(*B, T, dx)`` (x₁ … x_T); cost: ``(*B,)``; converged, n_f, n_j:
+        ``(*B,)``; solver: the underlying :class:`~control.spg.SPGResult` or
+        :class:`~control.spg.ALSPGResult` (decision variable flattened to ``(*B, T·du)``).
+    """
+
+    u: Tensor
+    x: Tensor
+    cost: Tensor
+    converged: Tensor
+    n_f: Tensor
+    n_j: Tensor
+    solver: SPGResult | ALSPGResult
+
+
+def solve_shooting(
+    dynamics: Dynamics,
+    x0: Tensor,
+    u0: Tensor,
+    cost: Callable[[Tensor, Tensor], Tensor],
+    constraints: Sequence[TrajectoryConstraint] = (),
+    control_set: Projection | None = None,
+    jacobians: Jacobians | None = None,
+    **solver_options: float,
+) -> ShootingResult:
+    """Direct-shooting optimal control (3.10) with SPG (unconstrained) or ALSPG (constrained).
+
+    Args:
+        dynamics: f, ``(*, dx), (*, du) -> (*, dx)``.
+        x0: ``(*B, dx)``; u0: ``(*B, T, du)`` initial controls.
+        cost: c(x, u): ``(*B, T, dx), (*B, T, du) -> (*B,)``.
+        constraints: :class:`TrajectoryConstraint` list (state/control constraints as projections).
+        control_set: C_u, a projection acting on each ``u_t`` (``(*B, T, du)``), or None.
+        jacobians: optional analytic Jacobians of f (see :func:`linearize`).
+        solver_options: forwarded to :func:`control.spg.spg` / :func:`control.spg.alspg`.
+
+    Returns:
+        :class:`ShootingResult`.
+    """
+    _check_traj(x0, u0)
+    for i, c in enumerate(constraints):
+        if not isinstance(c, TrajectoryConstraint):
+            raise TypeError(f"constraints[{i}] must be a TrajectoryConstraint, got {type(c).__name__}")
+    x0 = x0.detach()
+    T, du = u0.shape[-2], u0.shape[-1]
+
+    def unflat(v: Tensor) -> Tensor:
+        return v.reshape(*v.shape[:-1], T, du)
+
+    def flat(v: Tensor) -> Tensor:
+        return v.reshape(*v.shape[:-2], T * du)
+
+    def states(v: Tensor) -> Tensor:
+        return rollout(dynamics, x0, unflat(v))
+
+    def objective(v: Tensor) -> Tensor:
+        return cost(states(v), unflat(v))
+
+    def gfun(c: TrajectoryConstraint) -> Callable[[Tensor], Tensor]:
+        return lambda v: c.fun(states(v), unflat(v))
+
+    def value_and_vjp(v: Tensor):
+        u = unflat(v.detach())
+        with torch.no_grad():
+            xs = rollout(dynamics, x0, u)  # (*B, T, dx)
+        x_prev = torch.cat([x0.unsqueeze(-2), xs[..., :-1, :]], -2)
+        A, B = linearize(dynamics, x_prev, u, jacobians)
+        with torch.enable_grad():
+            xl = xs.clone().requires_grad_(True)
+            ul = u.clone().requires_grad_(True)
+            fx = cost(xl, ul)
+            hs = [c.fun(xl, ul) for c in constraints]
+
+        def pullback(cots: list[Tensor]) -> Tensor:
+            with torch.enable_grad():
+                total = fx.sum() + sum(((h * c.detach()).sum() for h, c in zip(hs, cots)), fx.new_zeros(()))
+                gx, gu = torch.autograd.grad(total, (xl, ul), allow_unused=True)
+            gx = torch.zeros_like(xs) if gx is None else gx
+            gu = torch.zeros_like(u) if gu is None else gu
+            # Eq. (3.11–3.12): ∂/∂u of terms through x, plus their direct dependence on u
+            return flat(adjoint_vjp(A, B, gx) + gu)
+
+        return fx.detach(), [h.detach() for h in hs], pullback
+
+    proj_u = None
+    if control_set is not None:
+        cs = control_set
+
+        def proj_u(v: Tensor) -> Tensor:
+            return flat(cs.project(unflat(v)))
+
+    v0 = flat(u0.detach())
+    if len(constraints) == 0:
+
+        def grad(v: Tensor) -> Tensor:
+            return value_and_vjp(v)[2]([])
+
+        res: SPGResult | ALSPGResult = spg(objective, v0, proj_u, grad, **solver_options)
+    else:
+        cons = [Constraint(gfun(c), c.set, c.name) for c in constraints]
+        res = alspg(objective, v0, cons, proj_u, value_and_vjp=value_and_vjp, **solver_options)
+    u = unflat(res.x)
+    with torch.no_grad():
+        xs = rollout(dynamics, x0, u)
+        c_final = cost(xs, u)
+
+    return ShootingResult(u, xs, c_final, res.converged, res.n_f, res.n_j, res)
