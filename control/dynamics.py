@@ -77,8 +77,7 @@ def _check_arm(q: torch.Tensor, lengths: torch.Tensor | Sequence[float]) -> torc
             f"lengths must have shape (n,) = ({q.shape[-1]},) matching q's last dimension, "
             f"got {tuple(lengths.shape)}"
         )
-    if not torch.isfinite(q).all():
-        raise ValueError("q must be finite (no NaN/inf)")
+    # No data-dependent checks (finiteness) here: the kinematics must stay vmappable (torch.func).
     return lengths
 
 
