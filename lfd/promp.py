@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from lfd.basis import RBFBasis, block_basis
+from lfd.basis import RBFBasis
 from lfd.distributions import Gaussian, GaussianMixture, StudentTMixture
 from lfd.linalg import check_finite, cho_solve, logdet_chol, safe_cholesky, sym
 
@@ -370,9 +370,7 @@ class ProMP(nn.Module):
         with zero columns for the context dims when ``n_context > 0`` (so they act on ``z``)."""
         blocks = self.basis.block(self._phase(t), self.n_dims, max_order=max_order)
         if self.n_context:
-            blocks = tuple(
-                torch.cat([b.new_zeros(*b.shape[:-1], self.n_context), b], dim=-1) for b in blocks
-            )
+            blocks = tuple(torch.cat([b.new_zeros(*b.shape[:-1], self.n_context), b], dim=-1) for b in blocks)
         return blocks
 
     def _phase(self, t: torch.Tensor | float) -> torch.Tensor:
@@ -385,7 +383,9 @@ class ProMP(nn.Module):
         return t
 
     # ------------------------------------------------------------------ fitting
-    def _prepare(self, trajectories: torch.Tensor | Sequence[torch.Tensor], n_steps: int | None) -> torch.Tensor:
+    def _prepare(
+        self, trajectories: torch.Tensor | Sequence[torch.Tensor], n_steps: int | None
+    ) -> torch.Tensor:
         if torch.is_tensor(trajectories):
             if trajectories.dim() != 3:
                 raise ValueError(
@@ -400,7 +400,9 @@ class ProMP(nn.Module):
             raise TypeError("trajectories must be a (N, T, D) tensor or a non-empty list of (T_i, D) tensors")
         for i, tr in enumerate(trajectories):
             if not torch.is_tensor(tr) or tr.dim() != 2:
-                raise ValueError(f"trajectories[{i}] must be a (T_i, D) tensor, got {getattr(tr, 'shape', tr)}")
+                raise ValueError(
+                    f"trajectories[{i}] must be a (T_i, D) tensor, got {getattr(tr, 'shape', tr)}"
+                )
             self._check_traj_tensor(tr, f"trajectories[{i}]")
         if len({tr.dtype for tr in trajectories}) > 1:
             raise TypeError("all trajectories must share a dtype")
@@ -530,7 +532,9 @@ class ProMP(nn.Module):
             for k in ids.tolist():
                 Xk = X[lab == k]
                 if Xk.shape[0] < 2:
-                    raise ValueError(f"mode label {k} has {Xk.shape[0]} demonstration(s); each needs at least 2")
+                    raise ValueError(
+                        f"mode label {k} has {Xk.shape[0]} demonstration(s); each needs at least 2"
+                    )
                 stats.append(self._gaussian_stats(Xk, reg_covar))
             counts = torch.stack([(lab == k).sum() for k in ids.tolist()]).to(X)
             lw = torch.log(counts / counts.sum())
@@ -584,7 +588,9 @@ class ProMP(nn.Module):
         c = slice(0, self.n_context)
         return self._dist(self.log_weights, self.means[..., c], self.covs[..., c, c], self.df)
 
-    def trajectory_distribution(self, t: torch.Tensor | float) -> Gaussian | GaussianMixture | StudentTMixture:
+    def trajectory_distribution(
+        self, t: torch.Tensor | float
+    ) -> Gaussian | GaussianMixture | StudentTMixture:
         """Distribution of the state ``y = [q, q̇] = Ψ(t) w`` with ``Ψ = [Φᵀ, Φ̇ᵀ]ᵀ`` at phases
         ``t (*T,)`` (Eq. 6.13): event dim ``2D``, batch ``(*B, *T)``; a Gaussian for the
         ``"gaussian"`` model, else a (Gaussian or Student-t) mixture with the same weights.
@@ -636,7 +642,9 @@ class ProMP(nn.Module):
         probs = torch.softmax(self.log_weights, -1).reshape(-1, self.log_weights.shape[-1])
         k = torch.multinomial(probs, n, replacement=True, generator=generator).T.reshape(shape)
         idx = k[..., None, None]
-        locs = torch.gather(loc.expand(*shape, *loc.shape[-2:]), -2, idx.expand(*shape, 1, loc.shape[-1]))[..., 0, :]
+        locs = torch.gather(loc.expand(*shape, *loc.shape[-2:]), -2, idx.expand(*shape, 1, loc.shape[-1]))[
+            ..., 0, :
+        ]
         L = safe_cholesky(scale, name="scale")
         Lk = torch.gather(
             L.expand(*shape, *L.shape[-3:]), -3, idx[..., None].expand(*shape, 1, *L.shape[-2:])
@@ -665,7 +673,9 @@ class ProMP(nn.Module):
         else:
             lw, means, covs = dist.log_weights, dist.means, dist.covs
         s2 = self.noise_var.to(trajectories)
-        phi = self.basis_matrix(T, kron=True, dtype=trajectories.dtype, device=trajectories.device)  # (TD, MD)
+        phi = self.basis_matrix(
+            T, kron=True, dtype=trajectories.dtype, device=trajectories.device
+        )  # (TD, MD)
         nb = len(self.batch_shape)
         tau = trajectories.reshape(*trajectories.shape[:-2], 1, 1, T * self.n_dims)  # (*S, 1, 1, TD)
         tau = tau.reshape(*trajectories.shape[:-2], *([1] * nb), 1, T * self.n_dims)  # (*S, 1*nb, 1, TD)
@@ -710,7 +720,9 @@ class ProMP(nn.Module):
             R = eye * 0.0
         elif torch.is_tensor(cov) and cov.dim() >= 2:
             if cov.shape[-2:] != (self.n_dims, self.n_dims):
-                raise ValueError(f"cov must have shape (*B, {self.n_dims}, {self.n_dims}), got {tuple(cov.shape)}")
+                raise ValueError(
+                    f"cov must have shape (*B, {self.n_dims}, {self.n_dims}), got {tuple(cov.shape)}"
+                )
             check_finite(cov, "cov")
             R = sym(cov.to(y))
         else:
@@ -723,7 +735,9 @@ class ProMP(nn.Module):
 
     def _observe(self, H: torch.Tensor, y: torch.Tensor, R: torch.Tensor) -> ProMP:
         if self.is_student_t:
-            lw, m, S, df = condition_linear_student_t(self.log_weights, self.means, self.covs, self.df, H, y, R)
+            lw, m, S, df = condition_linear_student_t(
+                self.log_weights, self.means, self.covs, self.df, H, y, R
+            )
         else:
             lw, m, S, _ = condition_linear_gaussian(self.log_weights, self.means, self.covs, H, y, R)
             df = None
