@@ -192,7 +192,7 @@ class PusherSliderParams:
 
 #: Angles ``θ_f`` of the face frames ``F_f`` w.r.t. the slider frame ``F_s``: left, bottom,
 #: right and top face (the order of Section 6.1).
-FACE_ANGLES = (0.0, math.pi / 2, math.pi, -math.pi / 2)
+FACE_ANGLES = (0.0, math.pi / 2, math.pi, 3 * math.pi / 2)
 
 
 def _rot(theta: torch.Tensor) -> torch.Tensor:
@@ -262,7 +262,7 @@ def _push_frames(x: torch.Tensor, params: PusherSliderParams):
     """Face index, face rotation R_θf, pusher position q_p and velocity v_f in the face frame."""
     q_f, v = x[..., 3:5], x[..., 5:7]
     face = contact_face(q_f.detach(), params)  # (...) piecewise constant, no gradient
-    theta_f = torch.as_tensor(FACE_ANGLES, dtype=x.dtype, device=x.device)[face]  # (...)
+    theta_f = face.to(x.dtype) * (math.pi / 2)  # (...) FACE_ANGLES[face], written vmap-friendly
     R_f = _rot(theta_f)  # (..., 2, 2)
     q_p = (R_f.transpose(-1, -2) @ q_f.unsqueeze(-1)).squeeze(-1)  # (..., 2) q_p = R_θf^T q_f
     v_f = (R_f.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)  # (..., 2) v_f = R_θf^T v
