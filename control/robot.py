@@ -12,24 +12,34 @@ Public API
     the 7 arm joint names ``panda_joint1 .. panda_joint7`` (the fingers are fixed).
 ``class EEFrame(str, Enum)``: ``HAND = "panda_hand"``, ``GRASP = "panda_grasptarget"``
     (the URDF's grasp frame, 0.105 m along the hand's z axis, between the finger tips).
-``@dataclass(frozen=True) class Pose``: ``position (*B, 3)``, ``rotation (*B, 3, 3)``,
-    ``quaternion (*B, 4)`` in **xyzw** order (PyBullet's convention) with the sign fixed to
-    ``w >= 0``; ``matrix (*B, 4, 4)`` property.
-``class RobotModel(Protocol)``: ``n_dof: int``, ``mass_matrix(q)``, ``bias(q, dq)``,
-    ``gravity(q)``, ``coriolis(q, dq)``, ``inverse_dynamics(q, dq, ddq)``,
-    ``forward_dynamics(q, dq, tau)``; every method takes ``(*B, n)`` tensors and returns
-    ``(*B, n)`` (or ``(*B, n, n)`` for ``mass_matrix``).
+``@dataclass(frozen=True) class Pose(position, rotation)``
+    ``position (*B, 3)``, ``rotation (*B, 3, 3)``; properties ``quaternion (*B, 4)`` (lazy) in
+    **xyzw** order (PyBullet's convention) with the sign fixed to ``w >= 0``, and
+    ``matrix (*B, 4, 4)``.
+``class RobotModel(Protocol)`` (runtime-checkable)
+    ``n_dof: int``; ``mass_matrix(q) -> (*B, n, n)``; ``bias(q, dq)``, ``gravity(q)``,
+    ``coriolis(q, dq)``, ``inverse_dynamics(q, dq, ddq)``, ``forward_dynamics(q, dq, tau)``, all
+    taking ``(*B, n)`` tensors and returning ``(*B, n)``.
 ``class Panda(ee_frame=EEFrame.HAND, tool_offset=None, finger_width=0.0, dtype=torch.float64,
-    device="cpu")`` (satisfies ``RobotModel``):
-    - ``n_dof = 7``; ``joint_names``; ``q_min, q_max, dq_max, tau_max`` (``(7,)`` tensors from the
-      URDF ``<limit>`` tags); ``q_neutral`` (a comfortable configuration, ``(7,)``).
+device="cpu")`` (a ``RobotModel``)
+    - ``n_dof = 7``; ``joint_names``; ``ee_frame``; ``finger_width``; ``q_min, q_max, dq_max,
+      tau_max`` (``(7,)`` tensors from the URDF ``<limit>`` tags); ``q_neutral`` ``(7,)``
+      ``[0, -π/4, 0, -3π/4, 0, π/2, π/4]``; ``clamp(q) -> (*B, 7)``.
     - ``to(dtype=None, device=None) -> Panda``: a new model; nothing shared is mutated.
     - ``fk(q) -> Pose``; ``position(q) -> (*B, 3)``; ``jacobian(q) -> (*B, 6, 7)`` geometric
       Jacobian in the base (world) frame, rows ``[v; ω]`` (linear first, PyBullet's order);
-      ``fk_jacobian(q) -> (Pose, J)``. All differentiable w.r.t. ``q`` (plain autograd, so
+      ``fk_jacobian(q) -> (Pose, (*B, 6, 7))``. Differentiable w.r.t. ``q`` (plain autograd, so
       double-backward works). dtype/device follow ``q``; array-likes use the model's dtype.
-    - dynamics (see below).
-``class PointMass(dim=2, mass=1.0)`` (satisfies ``RobotModel``): ``M = m I``, ``C = 0``, ``g = 0``.
+    - ``mass_matrix(q) -> (*B, 7, 7)``, ``bias(q, dq)`` (= ``C q̇ + g``), ``gravity(q)``,
+      ``coriolis(q, dq)`` (= ``C q̇``), ``inverse_dynamics(q, dq, ddq)``,
+      ``forward_dynamics(q, dq, tau)``, ``mass_matrix_and_bias(q, dq) -> (M, b)`` (one MuJoCo
+      pass): MuJoCo, values only (not differentiable), computed in float64 and returned in
+      ``q``'s dtype/device; ``mujoco_model`` (the compiled ``mujoco.MjModel``).
+``class PointMass(dim=2, mass=1.0)`` (a ``RobotModel``)
+    ``M = m I``, ``C = 0``, ``g = 0``; also ``mass_matrix_and_bias``; dtype/device follow ``q``.
+
+Bad input (wrong last dimension, mismatched shapes, NaN/inf) raises ``ValueError`` naming the
+argument; integer tensors raise ``TypeError``.
 
 Kinematics
 ----------
@@ -41,10 +51,7 @@ fixed joint offsets carry ~1e-7 rounding even in float64 (FK agrees with PyBulle
 
 Dynamics (MuJoCo) and the "8 % mass-matrix mismatch" with PyBullet
 -------------------------------------------------------------------
-``Panda.mass_matrix(q) (*B, 7, 7)``, ``bias(q, dq)`` (= ``C q̇ + g``), ``gravity(q)``,
-``coriolis(q, dq)`` (= ``C q̇``), ``inverse_dynamics(q, dq, ddq)``, ``forward_dynamics(q, dq, tau)``
-(all ``(*B, 7)``; values only, not differentiable; result dtype/device follow ``q``, computed in
-float64). MuJoCo compiles the same URDF with ``<visual>``/``<collision>`` stripped (it rejects the
+MuJoCo compiles the same URDF with ``<visual>``/``<collision>`` stripped (it rejects the
 ``package://`` mesh paths), the two finger joints turned into fixed joints at ``finger_width``, and
 the compiler options ``fusestatic="false" discardvisual="true" balanceinertia="false"
 inertiafromgeom="false"``; joint-limit constraints are disabled.
@@ -76,6 +83,7 @@ queries. ``experiments.scenes.panda`` therefore loads the robot with
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import xml.etree.ElementTree as ET
@@ -127,12 +135,17 @@ class Pose:
     Attributes:
         position: ``(*B, 3)`` in the base frame (metres).
         rotation: ``(*B, 3, 3)`` rotation matrix, columns = frame axes in the base frame.
-        quaternion: ``(*B, 4)`` **xyzw** (as PyBullet), sign chosen so that ``w >= 0``.
+        quaternion: ``(*B, 4)`` **xyzw** (as PyBullet), sign chosen so that ``w >= 0``; a lazily
+            computed property.
     """
 
     position: torch.Tensor
     rotation: torch.Tensor
-    quaternion: torch.Tensor
+
+    @functools.cached_property
+    def quaternion(self) -> torch.Tensor:
+        """``(*B, 4)`` xyzw, ``w >= 0`` (computed on first access; differentiable)."""
+        return _matrix_to_quat_xyzw(self.rotation)
 
     @property
     def matrix(self) -> torch.Tensor:
@@ -367,6 +380,8 @@ class Panda:
         self.dq_max = torch.tensor(_LIMITS["velocity"], **kw)
         self.tau_max = torch.tensor(_LIMITS["effort"], **kw)
         self.q_neutral = torch.tensor(_Q_NEUTRAL, **kw)
+        self._data: mujoco.MjData | None = None
+        self._data_lock = threading.Lock()
 
     def __repr__(self) -> str:
         tool = None if self._tool is None else self._tool.tolist()
@@ -412,7 +427,7 @@ class Panda:
         q = self._q(q)
         T, _ = self._transforms(q)
         R = T[..., :3, :3]
-        return Pose(position=T[..., :3, 3], rotation=R, quaternion=_matrix_to_quat_xyzw(R))
+        return Pose(position=T[..., :3, 3], rotation=R)
 
     def position(self, q: Any) -> torch.Tensor:
         """End-effector position ``(*B, 3)`` for ``q`` ``(*B, 7)``."""
@@ -428,7 +443,7 @@ class Panda:
         q = self._q(q)
         T, J = self._transforms(q)
         R = T[..., :3, :3]
-        return Pose(position=T[..., :3, 3], rotation=R, quaternion=_matrix_to_quat_xyzw(R)), J
+        return Pose(position=T[..., :3, 3], rotation=R), J
 
     # --- dynamics (MuJoCo), Eq. (2.8) ------------------------------------------------------
     # Every method loops over the flattened batch in MuJoCo (float64) and returns a tensor with
@@ -441,22 +456,23 @@ class Panda:
 
     def _mj_data(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         model = self.mujoco_model
-        data = getattr(self, "_data", None)
-        if data is None:
-            data = self._data = mujoco.MjData(model)
-            self._data_lock = threading.Lock()
-        return model, data
+        with self._data_lock:
+            if self._data is None:
+                self._data = mujoco.MjData(model)  # per instance: MjData is scratch memory
+        return model, self._data
 
     def _mj_eval(self, what: str, q: torch.Tensor, *others: torch.Tensor) -> torch.Tensor:
         model, data = self._mj_data()
         batch = q.shape[:-1]
         arrs = [x.detach().reshape(-1, self.n_dof).to("cpu", torch.float64).numpy() for x in (q, *others)]
         n = arrs[0].shape[0]
-        out = np.empty((n, self.n_dof, self.n_dof) if what == "M" else (n, self.n_dof))
+        nd = self.n_dof
+        shape = {"M": (n, nd, nd), "M+bias": (n, nd, nd + 1)}.get(what, (n, nd))
+        out = np.empty(shape)
         with self._data_lock:
             for i in range(n):
                 data.qpos[:] = arrs[0][i]
-                data.qvel[:] = arrs[1][i] if what in ("bias", "inverse") else 0.0
+                data.qvel[:] = arrs[1][i] if what in ("bias", "inverse", "M+bias") else 0.0
                 if what == "inverse":
                     data.qacc[:] = arrs[2][i]
                     mujoco.mj_inverse(model, data)  # qfrc_inverse = M q̈ + C q̇ + g
@@ -465,6 +481,10 @@ class Panda:
                 mujoco.mj_forward(model, data)
                 if what == "M":
                     mujoco.mj_fullM(model, data, out[i])  # MuJoCo >= 3.3 signature
+                elif what == "M+bias":
+                    M = np.empty((nd, nd))
+                    mujoco.mj_fullM(model, data, M)
+                    out[i, :, :nd], out[i, :, nd] = M, data.qfrc_bias
                 else:  # qfrc_bias = C(q, q̇) q̇ + g(q) (recursive Newton-Euler with q̈ = 0)
                     out[i] = data.qfrc_bias
         res = torch.from_numpy(out).to(dtype=q.dtype, device=q.device)
@@ -473,6 +493,13 @@ class Panda:
     def mass_matrix(self, q: Any) -> torch.Tensor:
         """Joint-space inertia ``M(q)`` of Eq. (2.8): ``(*B, 7)`` → ``(*B, 7, 7)`` (symmetric PD)."""
         return self._mj_eval("M", self._q(q))
+
+    def mass_matrix_and_bias(self, q: Any, dq: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(M(q) (*B, 7, 7), C(q, q̇) q̇ + g(q) (*B, 7))`` from one MuJoCo pass per sample."""
+        q = self._q(q)
+        dq = _same_batch(q, self._q(dq, "dq"), "dq")
+        both = self._mj_eval("M+bias", q, dq)  # (*B, 7, 8)
+        return both[..., :7].contiguous(), both[..., 7].contiguous()
 
     def bias(self, q: Any, dq: Any) -> torch.Tensor:
         """``C(q, q̇) q̇ + g(q)`` of Eq. (2.8): ``(*B, 7), (*B, 7)`` → ``(*B, 7)``."""
@@ -540,6 +567,10 @@ class PointMass:
         q = self._q(q)
         eye = torch.eye(self.n_dof, dtype=q.dtype, device=q.device)
         return (self.mass * eye).expand(*q.shape[:-1], self.n_dof, self.n_dof).clone()
+
+    def mass_matrix_and_bias(self, q: Any, dq: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(m I (*B, dim, dim), zeros (*B, dim))``."""
+        return self.mass_matrix(q), self.bias(q, dq)
 
     def gravity(self, q: Any) -> torch.Tensor:
         """``(*B, dim)`` → zeros ``(*B, dim)``."""

@@ -218,6 +218,9 @@ def test_mass_matrix_symmetric_pd_and_id_consistency(panda):
     expected = (M @ ddq.unsqueeze(-1)).squeeze(-1) + panda.bias(q, dq)
     torch.testing.assert_close(tau, expected, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(panda.forward_dynamics(q, dq, tau), ddq, rtol=1e-9, atol=1e-9)
+    M2, b2 = panda.mass_matrix_and_bias(q, dq)
+    torch.testing.assert_close(M2, M, rtol=0, atol=0)
+    torch.testing.assert_close(b2, panda.bias(q, dq), rtol=0, atol=0)
     # batched equals loop
     for i in range(2):
         for k in range(4):
@@ -341,6 +344,9 @@ def test_point_mass():
     assert bool((pm.bias(q, dq) == 0).all()) and bool((pm.gravity(q) == 0).all())
     torch.testing.assert_close(pm.forward_dynamics(q, dq, tau), tau / 2.5)
     torch.testing.assert_close(pm.inverse_dynamics(q, dq, tau / 2.5), tau)
+    M, b = pm.mass_matrix_and_bias(q, dq)
+    torch.testing.assert_close(M, pm.mass_matrix(q))
+    assert b.shape == (4, 3, 2) and bool((b == 0).all()) and bool((pm.coriolis(q, dq) == 0).all())
     assert pm.mass_matrix(q.float()).dtype == torch.float32
 
 
