@@ -195,12 +195,6 @@ class PusherSliderParams:
 FACE_ANGLES = (0.0, math.pi / 2, math.pi, 3 * math.pi / 2)
 
 
-def _rot(theta: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices ``(..., 2, 2)`` of angles ``(...)``."""
-    c, s = torch.cos(theta), torch.sin(theta)
-    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
-
-
 def _check_push(x: torch.Tensor, u: torch.Tensor | None = None) -> None:
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"x must be a torch.Tensor of shape (..., 7), got {type(x).__name__}")
@@ -259,26 +253,24 @@ def motion_cone(
 
 
 def _push_frames(x: torch.Tensor, params: PusherSliderParams):
-    """Face index, face rotation R_θf, pusher position q_p and velocity v_f in the face frame."""
-    q_f, v = x[..., 3:5], x[..., 5:7]
-    face = contact_face(q_f.detach(), params)  # (...) piecewise constant, no gradient
+    """Face rotation (cos θ_f, sin θ_f), pusher position q_p and velocity v_f in the face frame."""
+    xf, yf, vx, vy = x[..., 3], x[..., 4], x[..., 5], x[..., 6]
+    face = contact_face(x[..., 3:5].detach(), params)  # (...) piecewise constant, no gradient
     theta_f = face.to(x.dtype) * (math.pi / 2)  # (...) FACE_ANGLES[face], written vmap-friendly
-    R_f = _rot(theta_f)  # (..., 2, 2)
-    q_p = (R_f.transpose(-1, -2) @ q_f.unsqueeze(-1)).squeeze(-1)  # (..., 2) q_p = R_θf^T q_f
-    v_f = (R_f.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)  # (..., 2) v_f = R_θf^T v
-    return face, R_f, q_p, v_f
+    cf, sf = torch.cos(theta_f), torch.sin(theta_f)
+    # q_p = R_θf^T q_f, v_f = R_θf^T v (components, to keep the op count low)
+    p_x, p_y = cf * xf + sf * yf, -sf * xf + cf * yf
+    v_n, v_t = cf * vx + sf * vy, -sf * vx + cf * vy
+    return cf, sf, p_x, p_y, v_n, v_t
 
 
-def _mode_from(q_p: torch.Tensor, v_f: torch.Tensor, params: PusherSliderParams) -> torch.Tensor:
+def _mode_from(p_x, p_y, v_n, v_t, params: PusherSliderParams) -> torch.Tensor:
     # Table A.1. Face-frame convention: x points from the pusher into the slider, so the pusher
     # centre touches the face at p_x = -(r_s + r_p) (the thesis writes |p_x| = r_s + r_p) and
     # v_nf > 0 moves the pusher towards the slider (the set φ).
-    p_x, p_y = q_p[..., 0], q_p[..., 1]
-    v_n, v_t = v_f[..., 0], v_f[..., 1]
     touching = (-p_x <= params.r_s + params.r_p + params.contact_tol) & (p_y.abs() <= params.r_s)  # ψ
     g_up, g_dn = motion_cone(p_y, params)
-    approaching = v_n > 0  # φ; v_n = 0 (no push) is separation
-    contact = touching & approaching
+    contact = touching & (v_n > 0)  # φ; v_n = 0 (no push) is separation
     # v_t / v_n ≤ γ_up and ≥ γ_dn, multiplied through by v_n > 0 to avoid dividing by zero.
     up = v_t > g_up * v_n
     dn = v_t < g_dn * v_n
@@ -297,17 +289,8 @@ def pusher_slider_mode(x: torch.Tensor, params: PusherSliderParams | None = None
     """
     _check_push(x)
     params = params or PusherSliderParams()
-    _, _, q_p, v_f = _push_frames(x, params)
-    return _mode_from(q_p, v_f, params)
-
-
-def _select(mode: torch.Tensor, branches: tuple[torch.Tensor, ...]) -> torch.Tensor:
-    """``branches[mode]`` elementwise; ``mode (...)``, each branch ``(...)`` or ``(..., k)``."""
-    out = branches[-1]
-    for j in range(len(branches) - 2, -1, -1):
-        m = mode if branches[j].ndim == mode.ndim else mode.unsqueeze(-1)
-        out = torch.where(m == j, branches[j], out)
-    return out
+    _, _, p_x, p_y, v_n, v_t = _push_frames(x, params)
+    return _mode_from(p_x, p_y, v_n, v_t, params)
 
 
 def pusher_slider_xdot(
@@ -343,39 +326,41 @@ def pusher_slider_xdot(
     params = params or PusherSliderParams()
     batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     x, u = x.expand(*batch, 7), u.expand(*batch, 2)
-    face, R_f, q_p, v_f = _push_frames(x, params)
-    mode = _mode_from(q_p.detach(), v_f.detach(), params)  # (...)
-    c2 = params.c**2
-    xc = torch.full_like(q_p[..., 0], -params.r_s)
-    yc = q_p[..., 1].clamp(-params.r_s, params.r_s)
+    cf, sf, p_x, p_y, v_n, v_t = _push_frames(x, params)
+    mode = _mode_from(p_x.detach(), p_y.detach(), v_n.detach(), v_t.detach(), params)  # (...)
+    stick, up, dn = mode == PushMode.STICKING, mode == PushMode.SLIDING_UP, mode == PushMode.SLIDING_DOWN
+    c2, xc = params.c**2, -params.r_s
+    yc = p_y.clamp(-params.r_s, params.r_s)
     den = c2 + xc**2 + yc**2
-    Q = (
-        torch.stack([torch.stack([c2 + xc**2, xc * yc], -1), torch.stack([xc * yc, c2 + yc**2], -1)], -2)
-        / den[..., None, None]
-    )  # (..., 2, 2)
-    g_up, g_dn = motion_cone(q_p[..., 1], params)
-    v_n, v_t = v_f[..., 0], v_f[..., 1]
-    zero = torch.zeros_like(v_n)
-    # Effective contact-point velocity P_j v_f (the pusher velocity projected on the cone edge).
-    w_stick = v_f
-    w_up = torch.stack([v_n, g_up * v_n], -1)  # P_2 v_f
-    w_dn = torch.stack([v_n, g_dn * v_n], -1)  # P_3 v_f
-    # θ̇ = b_j v_f
-    om_stick = (-yc * v_n + xc * v_t) / den
-    om_up = (-yc + g_up * xc) * v_n / den
-    om_dn = (-yc + g_dn * xc) * v_n / den
-    # ṗ = [d_j; c_j] v_f (pusher motion relative to the slider, in F_f)
-    pd_stick = torch.stack([zero, zero], -1)
-    pd_up = torch.stack([zero, v_t - g_up * v_n], -1)
-    pd_dn = torch.stack([zero, v_t - g_dn * v_n], -1)
-    pd_sep = v_f
-    w = _select(mode, (w_stick, w_up, w_dn, 0 * v_f))  # (..., 2)
-    om = _select(mode, (om_stick, om_up, om_dn, zero))  # (...)
-    pd = _select(mode, (pd_stick, pd_up, pd_dn, pd_sep))  # (..., 2)
-    R_th = _rot(x[..., 2])  # (..., 2, 2)
-    vel_s = (R_th @ R_f @ Q @ w.unsqueeze(-1)).squeeze(-1)  # (..., 2) slider velocity in F_g
-    qf_dot = (R_f @ pd.unsqueeze(-1)).squeeze(-1)  # (..., 2)
-    return torch.cat([vel_s, om.unsqueeze(-1), qf_dot, u], dim=-1)
+    g_up, g_dn = motion_cone(p_y, params)
+    # Effective contact-point velocity w = P_j v_f: v_f (sticking), (v_n, γ v_n) on a cone edge
+    # (sliding up/down), 0 in separation (P_4 = 0).
+    w_n = torch.where(stick | up | dn, v_n, torch.zeros_like(v_n))
+    w_t = torch.where(
+        stick, v_t, torch.where(up, g_up * v_n, torch.where(dn, g_dn * v_n, torch.zeros_like(v_t)))
+    )
+    # Slider twist in F_f: [v; ω] = [Q w; b_j v_f]. With w, every b_j equals [-y_c, x_c] w / den
+    # (b_2 v_f = (-y_c + γ_up x_c) v_n / den, etc.), and b_4 = 0 since w = 0.
+    vs_n = ((c2 + xc**2) * w_n + xc * yc * w_t) / den  # Q w
+    vs_t = (xc * yc * w_n + (c2 + yc**2) * w_t) / den
+    om = (-yc * w_n + xc * w_t) / den
+    # Pusher motion relative to the slider, [d_j; c_j] v_f = v_f - w: 0 (sticking),
+    # (0, v_t - γ v_n) (sliding), v_f (separation).
+    pd_n, pd_t = v_n - w_n, v_t - w_t
+    # Rotate to the world frame: R_θ R_θf (vs_n, vs_t); q̇_f = R_θf (pd_n, pd_t).
+    th = x[..., 2]
+    c, s_ = torch.cos(th), torch.sin(th)
+    wx, wy = cf * vs_n - sf * vs_t, sf * vs_n + cf * vs_t  # in F_s
+    out = [
+        c * wx - s_ * wy,
+        s_ * wx + c * wy,
+        om,
+        cf * pd_n - sf * pd_t,
+        sf * pd_n + cf * pd_t,
+        u[..., 0],
+        u[..., 1],
+    ]
+    return torch.stack(out, dim=-1)
 
 
 def pusher_slider_step(
