@@ -2,8 +2,9 @@
 
 A unit point mass (``control.robot.PointMass``, ``M = I``, ``C = 0``, ``g = 0``) is driven by the
 proposed probabilistic impedance controller, the original ProMP controller of Paraschos et al.
-and the constant-gain *stiff* tracker (``lfd.impedance``), integrated with semi-implicit Euler at
-the control period ``dt`` (1 ms in the full run, as the 1 kHz loop of Section 6.2.6):
+and the constant-gain *stiff* tracker (``lfd.impedance``); the action is held over each control
+period ``dt`` (1 ms in the full run, the 1 kHz loop of Section 6.2.6; 10 ms with ``--quick``) and
+the point mass is integrated exactly over it:
 
 1. **drawing** (Fig. 6.6): a single-mode ProMP of a figure-eight-like stroke (16 synthetic
    demonstrations with random amplitude, offset and timing variations), ``K = 500 I``,
