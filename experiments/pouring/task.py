@@ -1,0 +1,191 @@
+"""Pouring tasks for :mod:`lfd.context_active` (thesis Section 7.4.2) and a synthetic stand-in.
+
+* :class:`PouringTask` -- the PyBullet pouring scene. ``dims=1``: context = pitcher fill, the goal is
+  a full mug (50 spheres); ``dims=2``: + desired mug fill; both with the tilt angle as trajectory,
+  demonstrations from a database (:mod:`experiments.pouring.make_database`) or generated online.
+  ``dims=3``: + grasp height on the pitcher, 6-D hand trajectory, demonstrations generated online
+  (as in the thesis). Task cost: |spheres in the mug − desired spheres|.
+* :class:`SyntheticTiltTask` -- no physics: the "demonstrations" are a closed-form tilt profile of
+  the context plus seeded noise, the cost is the mean absolute error to that profile in degrees.
+  For tests, the CLI tutorial and quick runs.
+
+Every method is deterministic: a demonstration or an execution for context ``s`` uses a seed derived
+from ``(seed, s)``, whatever order the contexts are asked in.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfd.context_active import ContextSpace
+
+__all__ = ["PouringTask", "SyntheticTiltTask", "context_seed", "DEFAULT_DATABASES"]
+
+_DATA = Path(__file__).resolve().parents[2] / "data"
+DEFAULT_DATABASES = {1: _DATA / "pouring_1d.npz", 2: _DATA / "pouring_2d.npz"}
+_LO = 0.05
+
+
+def context_seed(seed: int, s: np.ndarray) -> int:
+    """A seed determined by ``seed`` and the context ``s`` (rounded to 1e-9)."""
+    key = [int(seed) & 0xFFFFFFFF] + [int(round(float(v) * 1e9)) & 0xFFFFFFFF for v in np.ravel(s)]
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
+
+
+def _grid(dims: int, n: int, lo=_LO, hi=1.0) -> np.ndarray:
+    return ContextSpace(np.array([[lo, hi]] * dims)).grid(n)
+
+
+class SyntheticTiltTask:
+    """Closed-form pouring-like task (no physics), any context dimension.
+
+    Ground truth tilt for context ``s`` in ``[0.05, 1]^dims`` at phase ``z`` in ``[0, 1]``:
+    ``θ(z) = A(s) sin(π z)^(1 + s_1)`` with amplitude ``A = 2.2 − 0.8 s_0 (+ 0.6 s_1 − 0.3)`` -- a fuller
+    pitcher needs less tilt, a fuller mug more (Fig. 7.7's trends). Demonstrations add a seeded
+    smooth perturbation of amplitude ``noise``. ``n_candidates`` per dimension gives a finite
+    candidate set (a "database"); 0 gives a continuous space.
+    """
+
+    def __init__(self, dims: int = 1, T: int = 30, noise: float = 0.02, seed: int = 0, n_candidates: int = 20,
+                 n_test: int = 5) -> None:
+        if dims not in (1, 2, 3):
+            raise ValueError(f"dims must be 1, 2 or 3, got {dims!r}")
+        self.dims, self.T, self.noise, self.seed, self.n_test = int(dims), int(T), float(noise), int(seed), int(n_test)
+        cand = _grid(dims, n_candidates) if n_candidates else None
+        names = ("pitcher_fill", "mug_fill", "grasp")[:dims]
+        self.context_space = ContextSpace(np.array([[_LO, 1.0]] * dims), cand, names)
+        self.trajectory_shape = (self.T, 1)
+
+    def ground_truth(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1)
+        z = np.linspace(0.0, 1.0, self.T)
+        amp = 2.2 - 0.8 * s[0] + (0.6 * s[1] - 0.3 if self.dims > 1 else 0.0)
+        expo = 1.0 + (s[1] if self.dims > 1 else 0.5)
+        base = amp * np.sin(np.pi * z) ** expo
+        if self.dims > 2:
+            base = base + 0.2 * (s[2] - 0.5) * np.sin(2 * np.pi * z)
+        return base[:, None]
+
+    def demonstrate(self, s: np.ndarray) -> np.ndarray:
+        rng = np.random.default_rng(context_seed(self.seed, s))
+        z = np.linspace(0.0, 1.0, self.T)
+        a, ph = rng.normal(0.0, self.noise, 2)
+        return self.ground_truth(s) + (a * np.sin(np.pi * z) + ph * np.sin(3 * np.pi * z))[:, None]
+
+    def execute(self, trajectory: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return np.asarray(trajectory, dtype=np.float64)
+
+    def cost(self, s: np.ndarray, outcome: Any) -> float:
+        return float(np.degrees(np.mean(np.abs(np.asarray(outcome) - self.ground_truth(s)))))
+
+    def test_contexts(self) -> np.ndarray:
+        return _grid(self.dims, self.n_test)
+
+    def entropy_contexts(self) -> np.ndarray:
+        cand = self.context_space.candidates
+        return cand if cand is not None else _grid(self.dims, 10)
+
+
+class PouringTask:
+    """The PyBullet pouring task of Section 7.4.2 (see the module docstring).
+
+    Args:
+        dims: 1, 2 or 3 context dimensions.
+        database: ``.npz`` file of :mod:`experiments.pouring.make_database` (dims 1 and 2); its
+            contexts are the candidate set and ``demonstrate`` looks them up. ``None`` generates
+            demonstrations online with the scripted demonstrator (always for ``dims=3``).
+        n_test: test contexts per dimension for the task cost (a grid of ``n_test ** dims``).
+        n_entropy: contexts per dimension for the mean epistemic entropy when there is no database.
+        quick: a small scene (30 spheres fill the pitcher, 15 fill the mug, shorter episode, no
+            robot) for smoke tests.
+        seed: base seed of the demonstrator's variation and of the executions.
+        with_robot: show/follow with the Panda (IK), default off for speed.
+    """
+
+    def __init__(self, dims: int = 1, database: str | Path | None = None, n_test: int = 5, n_entropy: int = 10,
+                 quick: bool = False, seed: int = 0, with_robot: bool = False, gui: bool = False) -> None:
+        from experiments.pouring.demonstrator import TiltDemonstrator
+        from experiments.scenes.pouring import PouringConfig, PouringScene
+
+        if dims not in (1, 2, 3):
+            raise ValueError(f"dims must be 1, 2 or 3, got {dims!r}")
+        self.dims, self.seed, self.n_test, self.n_entropy = int(dims), int(seed), int(n_test), int(n_entropy)
+        self.db = None
+        self.n_samples = 60
+        if database is not None:
+            if dims == 3:
+                raise ValueError("the 3D study generates its demonstrations online (database must be None)")
+            from experiments.pouring.make_database import load_database
+
+            self.db = load_database(database)
+            if self.db["contexts"].shape[1] != dims:
+                raise ValueError(f"database {database} has {self.db['contexts'].shape[1]}-D contexts, expected {dims}")
+            cfg = PouringConfig(**self.db["meta"]["scene"])
+            self.n_samples = int(self.db["trajectories"].shape[1])
+        elif quick:
+            cfg = PouringConfig(n_full=30, mug_full=15, duration=3.0, tail=0.5, with_robot=False)
+        else:
+            cfg = PouringConfig(with_robot=with_robot)
+        self.scene = PouringScene(cfg, gui=gui)
+        self.demonstrator = TiltDemonstrator(self.scene, n_samples=self.n_samples)
+        names = ("pitcher_fill", "mug_fill", "grasp")[:dims]
+        bounds = np.array([[_LO, 1.0], [_LO, 1.0], [0.0, 1.0]][:dims])
+        cand = self.db["contexts"] if self.db is not None else None
+        self.context_space = ContextSpace(bounds, cand, names)
+        self.trajectory_shape = (self.n_samples, 6 if dims == 3 else 1)
+
+    # -------------------------------------------------------------- context -> physical quantities
+    def n_spheres(self, s: np.ndarray) -> int:
+        """Spheres in the pitcher for context ``s`` (pitcher fill x n_full)."""
+        return int(round(float(s[0]) * self.scene.config.n_full))
+
+    def desired(self, s: np.ndarray) -> int:
+        """Desired spheres in the mug: a full mug in 1D (Section 7.4.2), mug fill x mug_full else."""
+        full = self.scene.config.mug_full
+        return full if self.dims == 1 else int(round(float(s[1]) * full))
+
+    def grasp(self, s: np.ndarray) -> float:
+        return float(s[2]) if self.dims == 3 else 0.5
+
+    # -------------------------------------------------------------- Task protocol
+    def demonstrate(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1)
+        if self.db is not None:
+            d = np.abs(self.db["contexts"] - s).max(1)
+            i = int(np.argmin(d))
+            if d[i] > 1e-9:
+                raise ValueError(f"context {s.tolist()} is not in the database")
+            return self.db["trajectories"][i].copy()
+        demo = self.demonstrator.demonstrate(self.n_spheres(s), self.desired(s), grasp=self.grasp(s),
+                                             seed=context_seed(self.seed, s))
+        return demo.ee if self.dims == 3 else demo.tilt[:, None]
+
+    def execute(self, trajectory: np.ndarray, s: np.ndarray):
+        s = np.asarray(s, dtype=np.float64).reshape(-1)
+        seed = context_seed(self.seed + 1, s)
+        if self.dims == 3:
+            return self.scene.rollout_pose(trajectory, self.n_spheres(s), self.grasp(s), seed=seed)
+        return self.scene.rollout_tilt(np.asarray(trajectory)[:, 0], self.n_spheres(s), seed=seed)
+
+    def cost(self, s: np.ndarray, outcome) -> float:
+        return float(abs(outcome.in_mug - self.desired(s)))
+
+    def test_contexts(self) -> np.ndarray:
+        g = _grid(min(self.dims, 2), self.n_test)
+        if self.dims == 3:
+            g = np.concatenate([np.repeat(g, 2, 0), np.tile([[0.2], [0.8]], (g.shape[0], 1))], 1)
+        return g
+
+    def entropy_contexts(self) -> np.ndarray:
+        if self.db is not None:
+            return self.db["contexts"]
+        g = _grid(self.dims, self.n_entropy)
+        if self.dims == 3:
+            g[:, 2] = (g[:, 2] - _LO) / (1 - _LO)
+        return g
+
+    def close(self) -> None:
+        self.scene.close()

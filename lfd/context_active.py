@@ -1,0 +1,705 @@
+"""Active learning of context-conditioned (Bayesian) ProMPs, thesis Section 7.4.
+
+A teacher demonstrates a trajectory ``τ (T, D)`` for a context ``s (D_s,)``; the learner models
+``p(s, w)`` over the context and the ProMP weights and asks for the next context where its
+*epistemic* uncertainty about ``p(w | s)`` is largest:
+
+* model (Section 7.4.1): ProMP with ``M = 20`` RBFs of width ``h = ((T−1)/M)²``, a Bayesian GMM over
+  ``w̃ = [s, w]`` with scikit-learn's defaults, a diagonal covariance prior of standard deviation 0.1
+  for the contexts and 1 for the weights, at most 5 components and strictly fewer than the
+  demonstrations when there are fewer than 6 (:func:`lfd.bgmm.effective_components`);
+* score: the epistemic part of ``p(w | s)`` moment-matched to a GMM (Eq. 7.19,
+  :meth:`lfd.bgmm.BayesianGMM.decompose`) and its entropy by the Chernoff-α lower bound with
+  α = 1/2, the Bhattacharyya bound (Eqs. 7.20–7.21, :func:`lfd.entropy.chernoff_entropy_lower_bound`);
+* search: argmax over a finite candidate set (the grid or database of the 1D and 2D studies) or by
+  hyperopt's tree-structured Parzen estimator in a box (the 3D study).
+
+Baselines behind the same :class:`ContextModel` interface (Section 7.4.1): ``random`` (same BGMM,
+uniform query), ``gp`` (GP regression context → trajectory, squared-exponential kernel with length
+scale 1 and output variance 0.1², query where the predictive variance is largest) and ``conkey19``
+(Conkey & Hermans 2019 adapted to external contexts: an incrementally grown GMM over ``[s, w]``,
+query the context farthest in Mahalanobis distance from every component, outlier rule β = 3).
+
+A :class:`Task` (context space, ``demonstrate``, ``execute``, ``cost``) plugs in any teacher,
+including a person (see :mod:`lfd.cli`). :class:`ActiveLearningSession` runs the loop and
+checkpoints its whole state atomically after every demonstration, so a killed run resumes where it
+stopped with the same result as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+__all__ = [
+    "Strategy",
+    "Search",
+    "ContextSpace",
+    "Task",
+    "ContextModel",
+    "BGMMContextModel",
+    "GPContextModel",
+    "Conkey19Model",
+    "make_model",
+    "epistemic_entropy",
+    "argmax_candidates",
+    "argmax_tpe",
+    "LoopConfig",
+    "ActiveLearningSession",
+    "SessionCorrupt",
+]
+
+
+class _ParseEnum(str, Enum):
+    @classmethod
+    def parse(cls, value: Any, name: str = "value"):
+        if isinstance(value, cls):
+            return value
+        try:
+            return cls(str(value).lower())
+        except ValueError:
+            valid = ", ".join(repr(v.value) for v in cls)
+            raise ValueError(f"{name} must be one of {valid}, got {value!r}") from None
+
+
+class Strategy(_ParseEnum):
+    """Which context to ask for next (Section 7.4.1)."""
+
+    OURS = "ours"  #: max epistemic entropy of the BGMM-ProMP (Eqs. 7.19–7.21)
+    RANDOM = "random"  #: uniform, same BGMM-ProMP
+    GP = "gp"  #: max GP predictive variance (adaptation of [18])
+    CONKEY19 = "conkey19"  #: max Mahalanobis distance to the GMM components (adaptation of [19])
+
+
+class Search(_ParseEnum):
+    """How the score is maximised over the context space."""
+
+    GRID = "grid"  #: exhaustive over the finite candidate set
+    TPE = "tpe"  #: hyperopt's tree-structured Parzen estimator over the box
+
+
+# ------------------------------------------------------------------------------------ tasks
+@dataclass(frozen=True)
+class ContextSpace:
+    """A box of contexts ``bounds (D_s, 2)`` and optionally a finite candidate set ``(M, D_s)``.
+
+    With ``candidates`` (a database of demonstrations, Section 7.4.2's 1D and 2D studies) every
+    query is one of them and each is asked at most once; without, queries are anywhere in the box.
+    ``names`` label the dimensions.
+    """
+
+    bounds: np.ndarray
+    candidates: np.ndarray | None = None
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        b = np.asarray(self.bounds, dtype=np.float64)
+        if b.ndim != 2 or b.shape[1] != 2 or not np.all(np.isfinite(b)) or np.any(b[:, 1] <= b[:, 0]):
+            raise ValueError(f"bounds must be a finite (D_s, 2) array with low < high, got {b.tolist()}")
+        object.__setattr__(self, "bounds", b)
+        if self.candidates is not None:
+            c = np.asarray(self.candidates, dtype=np.float64)
+            if c.ndim != 2 or c.shape[1] != b.shape[0] or c.shape[0] < 1 or not np.all(np.isfinite(c)):
+                raise ValueError(f"candidates must be a finite (M, {b.shape[0]}) array, got {c.shape}")
+            object.__setattr__(self, "candidates", c)
+        if not self.names:
+            object.__setattr__(self, "names", tuple(f"s{i}" for i in range(b.shape[0])))
+        if len(self.names) != b.shape[0]:
+            raise ValueError(f"names must have {b.shape[0]} entries, got {self.names}")
+
+    @property
+    def dim(self) -> int:
+        return int(self.bounds.shape[0])
+
+    def grid(self, n_per_dim: int) -> np.ndarray:
+        """``n_per_dim ** D_s`` evenly spaced contexts of the box, (M, D_s)."""
+        axes = [np.linspace(lo, hi, n_per_dim) for lo, hi in self.bounds]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, self.dim)
+
+    def sample(self, rng: np.random.Generator, n: int = 1) -> np.ndarray:
+        """``n`` uniform contexts of the box, (n, D_s)."""
+        return rng.uniform(self.bounds[:, 0], self.bounds[:, 1], size=(n, self.dim))
+
+    def contains(self, s: np.ndarray, atol: float = 1e-9) -> bool:
+        s = np.asarray(s, dtype=np.float64).reshape(-1)
+        return bool(
+            s.shape == (self.dim,)
+            and np.all(np.isfinite(s))
+            and np.all(s >= self.bounds[:, 0] - atol)
+            and np.all(s <= self.bounds[:, 1] + atol)
+        )
+
+
+@runtime_checkable
+class Task(Protocol):
+    """What the active learner needs from a task (the pouring tasks, a synthetic one, a person).
+
+    * ``context_space``: a :class:`ContextSpace`;
+    * ``trajectory_shape``: ``(T, D)`` of every demonstration;
+    * ``demonstrate(s) -> (T, D)`` array: the teacher's trajectory for context ``s (D_s,)``;
+    * ``execute(trajectory, s) -> outcome``: run the learned trajectory ``(T, D)`` for context ``s``
+      (a simulation, a robot); the outcome is whatever ``cost`` needs;
+    * ``cost(s, outcome) -> float``: the task cost (Section 7.4.2: |balls in the mug − desired|);
+    * ``test_contexts() -> (M, D_s)``: where the task cost is averaged;
+    * ``entropy_contexts() -> (M, D_s)``: where the mean epistemic entropy is averaged.
+
+    ``execute`` takes the trajectory rather than the model so that a task never depends on how the
+    policy was learned.
+    """
+
+    context_space: ContextSpace
+    trajectory_shape: tuple[int, int]
+
+    def demonstrate(self, s: np.ndarray) -> np.ndarray: ...
+
+    def execute(self, trajectory: np.ndarray, s: np.ndarray) -> Any: ...
+
+    def cost(self, s: np.ndarray, outcome: Any) -> float: ...
+
+    def test_contexts(self) -> np.ndarray: ...
+
+    def entropy_contexts(self) -> np.ndarray: ...
+
+
+# ------------------------------------------------------------------------------------ models
+def _as_t(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+    if torch.is_tensor(x):
+        return x.to(torch.float64)
+    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+def _check_data(S: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    S = np.asarray(S, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    if S.ndim != 2 or Y.ndim != 3 or S.shape[0] != Y.shape[0]:
+        raise ValueError(f"contexts must be (N, D_s) and trajectories (N, T, D), got {S.shape} and {Y.shape}")
+    if S.shape[0] < 2:
+        raise ValueError(f"at least 2 demonstrations are needed, got {S.shape[0]}")
+    if not (np.all(np.isfinite(S)) and np.all(np.isfinite(Y))):
+        raise ValueError("contexts and trajectories must be finite")
+    return S, Y
+
+
+class ContextModel:
+    """Interface of the four strategies' models: fit on demonstrations, predict, score contexts.
+
+    ``fit(S (N, D_s), Y (N, T, D), seed)``; ``trajectory(s (M, D_s)) -> (M, T, D)`` (the mean
+    trajectory the robot executes); ``score(s (M, D_s)) -> (M,)`` (larger = ask there first).
+    """
+
+    strategy: Strategy
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> ContextModel:  # pragma: no cover
+        raise NotImplementedError
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+    def score(self, s: np.ndarray) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+
+def epistemic_entropy(bgmm, s: torch.Tensor, n_context: int, alpha: float = 0.5) -> torch.Tensor:
+    """Entropy lower bound of the epistemic part of ``p(w | s)``, Eqs. (7.19)–(7.21).
+
+    Args:
+        bgmm: a fitted :class:`lfd.bgmm.BayesianGMM` over ``[s, w]`` (contexts first).
+        s: (*S, D_s) contexts; differentiable.
+        n_context: ``D_s``.
+        alpha: Chernoff α (1/2: Bhattacharyya, as in the thesis).
+
+    Returns:
+        (*S,) ``H_lower(p^ep(w | s))``.
+    """
+    from lfd.entropy import chernoff_entropy_lower_bound
+
+    _, epistemic = bgmm.decompose(s, list(range(n_context)))  # Eq. (7.19): moment-matched GMM
+    return chernoff_entropy_lower_bound(epistemic, alpha=alpha)  # Eqs. (7.20)-(7.21)
+
+
+class BGMMContextModel(ContextModel):
+    """BGMM-ProMP of Section 7.4.1; ``score`` is the epistemic entropy (Ours; Random ignores it)."""
+
+    def __init__(self, strategy: Strategy = Strategy.OURS, n_basis: int = 20, n_components: int = 5,
+                 context_std: float = 0.1, weight_std: float = 1.0) -> None:
+        self.strategy = Strategy.parse(strategy, "strategy")
+        self.n_basis, self.n_components = int(n_basis), int(n_components)
+        self.context_std, self.weight_std = float(context_std), float(weight_std)
+        self.promp = None
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> BGMMContextModel:
+        from lfd.promp import ProMP
+
+        S, Y = _check_data(S, Y)
+        self.T, D = Y.shape[1], Y.shape[2]
+        self.n_context = S.shape[1]
+        # Width h = ((T-1)/M)^2 time steps is ProMP's default (1/M^2 in phase units).
+        promp = ProMP(n_dims=D, n_basis=self.n_basis)
+        prior_std = [self.context_std] * self.n_context + [self.weight_std] * promp.n_weights
+        promp.fit(
+            _as_t(Y), contexts=_as_t(S), weight_model="bgmm", n_components=self.n_components, seed=int(seed),
+            prior_std=prior_std,
+        )
+        self.promp = promp
+        self.bgmm = promp.bgmm_model
+        return self
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:
+        parts = self.bgmm.conditional_parts(_as_t(s).reshape(-1, self.n_context), list(range(self.n_context)))
+        w = (torch.softmax(parts.log_weights, -1).unsqueeze(-1) * parts.loc).sum(-2)  # GMR mean, Eq. (7.9)
+        return self.promp.trajectories_from_weights(w, self.T).detach().numpy()
+
+    def score(self, s: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return epistemic_entropy(self.bgmm, _as_t(s).reshape(-1, self.n_context), self.n_context).numpy()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Tensors of the fitted model (ProMP predictive and BGMM posterior) for ``torch.save``."""
+        return {"promp": self.promp.state_dict(), "bgmm": self.bgmm.state_dict()}
+
+
+class GPContextModel(ContextModel):
+    """GP regression context → trajectory (the GP baseline, adaptation of [18], Section 7.4.1).
+
+    Squared-exponential kernel with length scale 1 and output variance 0.1² (the thesis's optimised
+    values, kept fixed), one GP per output with a shared kernel (scikit-learn multi-output), zero
+    prior mean after removing the demonstrations' mean trajectory, a small observation noise
+    ``noise`` (variance) for numerical stability. ``score`` is the predictive variance.
+    """
+
+    strategy = Strategy.GP
+
+    def __init__(self, length_scale: float = 1.0, variance: float = 0.1**2, noise: float = 1e-4) -> None:
+        self.length_scale, self.variance, self.noise = float(length_scale), float(variance), float(noise)
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> GPContextModel:
+        from sklearn.gaussian_process import GaussianProcessRegressor
+        from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+        S, Y = _check_data(S, Y)
+        self.shape = Y.shape[1:]
+        flat = Y.reshape(Y.shape[0], -1)
+        self.mean = flat.mean(0)
+        kernel = ConstantKernel(self.variance, "fixed") * RBF(self.length_scale, "fixed")
+        self.gp = GaussianProcessRegressor(kernel, alpha=self.noise, optimizer=None, normalize_y=False)
+        self.gp.fit(S, flat - self.mean)
+        return self
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1, self.gp.X_train_.shape[1])
+        return (self.gp.predict(s) + self.mean).reshape(-1, *self.shape)
+
+    def score(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1, self.gp.X_train_.shape[1])
+        _, std = self.gp.predict(s, return_std=True)
+        std = np.asarray(std)
+        return (std if std.ndim == 1 else std[:, 0]) ** 2
+
+
+class Conkey19Model(ContextModel):
+    """Adaptation of Conkey & Hermans (2019) to external contexts (the Conkey19 baseline).
+
+    A GMM over ``[s, w]`` grown one demonstration at a time. Each component keeps its own
+    demonstrations; its mean is their mean and its covariance the convex combination
+    ``δ Σ_prior + (1 − δ) Σ_MLE`` with ``δ = exp(−n_k)`` (the reference implementation's estimate),
+    ``Σ_prior`` the diagonal prior of our model (std 0.1 for contexts, 1 for weights). A new
+    demonstration joins the nearest component (Mahalanobis distance) if it lies within that
+    component's threshold, else it starts a new component. The threshold (Eq. 7 of [19]) is the
+    largest Mahalanobis distance of ``n_threshold`` samples of the component once outliers, samples
+    farther than β standard deviations from the samples' mean distance, are discarded (β = 3).
+    Query score: the Mahalanobis distance in the context space to the nearest component's context
+    marginal. Trajectory: GMR with weights proportional to the component sizes.
+    """
+
+    strategy = Strategy.CONKEY19
+
+    def __init__(self, n_basis: int = 20, beta: float = 3.0, context_std: float = 0.1, weight_std: float = 1.0,
+                 n_threshold: int = 200) -> None:
+        self.n_basis, self.beta = int(n_basis), float(beta)
+        self.context_std, self.weight_std, self.n_threshold = float(context_std), float(weight_std), int(n_threshold)
+
+    def _component(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = Z.shape[0]
+        mean = Z.mean(0)
+        mle = (Z - mean).T @ (Z - mean) / n
+        delta = math.exp(-n)
+        return mean, delta * self.prior + (1.0 - delta) * mle
+
+    @staticmethod
+    def _maha(z: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        import scipy.linalg as sla
+
+        L = np.linalg.cholesky(cov + 1e-10 * np.eye(cov.shape[0]))
+        d = sla.solve_triangular(L, (np.atleast_2d(z) - mean).T, lower=True)
+        return np.sqrt(np.sum(d**2, axis=0))
+
+    def _threshold(self, mean: np.ndarray, cov: np.ndarray, rng: np.random.Generator) -> float:
+        x = rng.multivariate_normal(mean, cov, size=self.n_threshold, method="cholesky")
+        d = self._maha(x, mean, cov)
+        keep = np.abs(d - d.mean()) < self.beta * d.std()  # outlier rejection with beta
+        return float(d[keep].max()) if keep.any() else float(d.max())
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> Conkey19Model:
+        from lfd.promp import ProMP
+
+        S, Y = _check_data(S, Y)
+        self.T, self.n_context = Y.shape[1], S.shape[1]
+        self.promp = ProMP(n_dims=Y.shape[2], n_basis=self.n_basis)
+        W = self.promp.weights_from_trajectories(_as_t(Y)).numpy()
+        Z = np.concatenate([S, W], 1)
+        self.prior = np.diag([self.context_std**2] * self.n_context + [self.weight_std**2] * W.shape[1])
+        rng = np.random.default_rng(seed)
+        members: list[list[int]] = [[0]]
+        for i in range(1, Z.shape[0]):  # incremental, in demonstration order
+            params = [self._component(Z[m]) for m in members]
+            dist = np.array([self._maha(Z[i], mu, cov)[0] for mu, cov in params])
+            k = int(np.argmin(dist))
+            if dist[k] <= self._threshold(*params[k], rng):
+                members[k].append(i)
+            else:
+                members.append([i])
+        self.members = members
+        params = [self._component(Z[m]) for m in members]
+        self.means = np.stack([p[0] for p in params])
+        self.covs = np.stack([p[1] for p in params])
+        self.log_weights = np.log(np.array([len(m) for m in members], dtype=np.float64) / Z.shape[0])
+        return self
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:
+        from lfd.distributions import Gaussian, GaussianMixture
+
+        gmm = GaussianMixture(_as_t(self.log_weights), Gaussian(_as_t(self.means), cov=_as_t(self.covs)))
+        cond = gmm.condition(list(range(self.n_context)), _as_t(s).reshape(-1, self.n_context))
+        w = (cond.weights.unsqueeze(-1) * cond.means).sum(-2)  # GMR mean
+        return self.promp.trajectories_from_weights(w, self.T).numpy()
+
+    def score(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1, self.n_context)
+        c = slice(0, self.n_context)
+        d = np.stack([self._maha(s, m[c], S[c, c]) for m, S in zip(self.means, self.covs)])  # (K, M)
+        return d.min(0)
+
+
+def make_model(strategy: Strategy | str, n_basis: int = 20, n_components: int = 5) -> ContextModel:
+    """The model of a strategy (``ours`` and ``random`` share the BGMM-ProMP)."""
+    st = Strategy.parse(strategy, "strategy")
+    if st in (Strategy.OURS, Strategy.RANDOM):
+        return BGMMContextModel(st, n_basis=n_basis, n_components=n_components)
+    if st is Strategy.GP:
+        return GPContextModel()
+    return Conkey19Model(n_basis=n_basis)
+
+
+# ------------------------------------------------------------------------------------ search
+def argmax_candidates(score: Callable[[np.ndarray], np.ndarray], candidates: np.ndarray,
+                      exclude: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Best of ``candidates (M, D_s)`` under ``score``, skipping rows flagged in ``exclude (M,)``."""
+    values = np.asarray(score(candidates), dtype=np.float64).reshape(-1)
+    if values.shape[0] != candidates.shape[0]:
+        raise ValueError("score must return one value per candidate")
+    if exclude is not None:
+        values = np.where(exclude, -np.inf, values)
+    values = np.where(np.isnan(values), -np.inf, values)
+    if not np.isfinite(values).any():
+        raise ValueError("no admissible candidate left (all asked already or scores not finite)")
+    i = int(np.argmax(values))
+    return candidates[i].copy(), float(values[i])
+
+
+def argmax_tpe(score: Callable[[np.ndarray], np.ndarray], bounds: np.ndarray, n_evals: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """Maximise ``score`` over the box ``bounds (D_s, 2)`` with hyperopt's TPE (Section 7.4.2, 3D)."""
+    from hyperopt import STATUS_OK, Trials, fmin, hp, tpe
+
+    space = [hp.uniform(f"s{i}", float(lo), float(hi)) for i, (lo, hi) in enumerate(bounds)]
+
+    def objective(x):
+        v = float(np.asarray(score(np.asarray(x, dtype=np.float64)[None]))[0])
+        return {"loss": -v if np.isfinite(v) else 1e300, "status": STATUS_OK}
+
+    trials = Trials()
+    best = fmin(objective, space, algo=tpe.suggest, max_evals=int(n_evals), trials=trials,
+                rstate=np.random.default_rng(int(rng.integers(2**32))), show_progressbar=False)
+    s = np.array([best[f"s{i}"] for i in range(bounds.shape[0])])
+    return s, -float(min(trials.losses()))
+
+
+# ------------------------------------------------------------------------------------ the loop
+@dataclass(frozen=True)
+class LoopConfig:
+    """Settings of one active-learning run (Section 7.4.2 defaults)."""
+
+    strategy: str = "ours"
+    n_init: int = 2
+    n_basis: int = 20
+    n_components: int = 5
+    search: str = "grid"
+    tpe_evals: int = 60
+    eval_at: tuple[int, ...] | None = None  #: requested-demo counts where the task cost is measured (None: all)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        Strategy.parse(self.strategy, "strategy")
+        Search.parse(self.search, "search")
+        if self.n_init < 2:
+            raise ValueError(f"n_init must be >= 2 (the BGMM needs two demonstrations), got {self.n_init}")
+        if self.eval_at is not None:
+            object.__setattr__(self, "eval_at", tuple(int(i) for i in self.eval_at))
+
+
+class SessionCorrupt(ValueError):
+    """The session folder holds a state that cannot be read."""
+
+
+_STATE = "state.npz"
+_MODEL = "model.pt"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+@dataclass
+class ActiveLearningSession:
+    """State of an active-learning run: demonstrations, history and the random generator.
+
+    ``contexts (N, D_s)`` and ``trajectories (N, T, D)`` are the demonstrations so far (the first
+    ``n_init`` random); ``history`` has one record per model (after the initial demonstrations and
+    after every requested one): ``n_requested``, ``query`` and its ``score``, ``mean_entropy`` (the
+    BGMM epistemic entropy averaged over the task's entropy contexts, for every strategy so that the
+    curves are comparable), ``cost`` (mean task cost over the test contexts, when measured). The
+    random generator is a ``numpy`` PCG64 whose state is saved with the rest.
+
+    With a ``directory``, :meth:`save` writes everything into one ``state.npz`` atomically
+    (temporary file, fsync, rename) and the fitted model to ``model.pt``; :meth:`load` reads it back.
+    """
+
+    task: Task
+    config: LoopConfig
+    directory: Path | None = None
+    contexts: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    trajectories: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0)))
+    history: list[dict] = field(default_factory=list)
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    sources: list[str] = field(default_factory=list)
+
+    # -------------------------------------------------------------- construction & persistence
+    @classmethod
+    def create(cls, task: Task, config: LoopConfig, directory: str | os.PathLike | None = None,
+               *, initial: bool = True) -> ActiveLearningSession:
+        """A new session; with ``initial`` the ``n_init`` random demonstrations are taken now."""
+        if not isinstance(task, Task):
+            raise TypeError(f"task must implement the Task protocol, got {type(task).__name__}")
+        T, D = task.trajectory_shape
+        sess = cls(task=task, config=config, directory=Path(directory) if directory is not None else None,
+                   contexts=np.zeros((0, task.context_space.dim)), trajectories=np.zeros((0, T, D)),
+                   rng=np.random.default_rng(config.seed))
+        if initial:
+            sess.initialize()
+        return sess
+
+    @classmethod
+    def load(cls, task: Task, directory: str | os.PathLike) -> ActiveLearningSession:
+        """Read a session saved by :meth:`save` (``task`` must be the one it was created with)."""
+        directory = Path(directory)
+        path = directory / _STATE
+        if not path.exists():
+            raise FileNotFoundError(f"no session in {directory} (missing {_STATE})")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                contexts, trajectories = z["contexts"].astype(np.float64), z["trajectories"].astype(np.float64)
+        except (OSError, ValueError, KeyError) as exc:
+            raise SessionCorrupt(f"cannot read {path}: {exc}") from exc
+        cfg = LoopConfig(**meta["config"])
+        rng = np.random.default_rng()
+        rng.bit_generator.state = meta["rng"]
+        return cls(task=task, config=cfg, directory=directory, contexts=contexts, trajectories=trajectories,
+                   history=meta["history"], rng=rng, sources=meta.get("sources", []))
+
+    def save(self) -> None:
+        """Atomically write ``state.npz`` (and ``model.pt``) when the session has a directory."""
+        if self.directory is None:
+            return
+        meta = {"config": asdict(self.config), "history": self.history, "rng": self.rng.bit_generator.state,
+                "sources": self.sources, "version": 1}
+        buf = io.BytesIO()
+        np.savez(buf, contexts=self.contexts, trajectories=self.trajectories,
+                 meta=np.array(json.dumps(_jsonable(meta))))
+        model = getattr(self, "_model", None)
+        if isinstance(model, BGMMContextModel) and model.promp is not None:
+            mbuf = io.BytesIO()
+            torch.save({"n_demos": int(self.n_demos), **model.state_dict()}, mbuf)
+            _atomic_write(self.directory / _MODEL, mbuf.getvalue())
+        _atomic_write(self.directory / _STATE, buf.getvalue())  # the commit point
+
+    # -------------------------------------------------------------- the loop
+    @property
+    def n_demos(self) -> int:
+        return int(self.contexts.shape[0])
+
+    @property
+    def n_requested(self) -> int:
+        return max(self.n_demos - self.config.n_init, 0)
+
+    def _fit_seed(self) -> int:
+        return int(np.random.SeedSequence([self.config.seed, self.n_demos]).generate_state(1)[0])
+
+    def fit(self) -> ContextModel:
+        """Fit the strategy's model on the current demonstrations (deterministic given the data)."""
+        model = make_model(self.config.strategy, self.config.n_basis, self.config.n_components)
+        model.fit(self.contexts, self.trajectories, seed=self._fit_seed())
+        self._model = model
+        return model
+
+    def _asked(self, candidates: np.ndarray) -> np.ndarray:
+        if self.n_demos == 0:
+            return np.zeros(candidates.shape[0], dtype=bool)
+        d = np.abs(candidates[:, None, :] - self.contexts[None, :, :]).max(-1)  # (M, N)
+        return (d < 1e-9).any(1)
+
+    def _random_context(self) -> np.ndarray:
+        space = self.task.context_space
+        if space.candidates is not None:
+            free = np.flatnonzero(~self._asked(space.candidates))
+            if free.size == 0:
+                raise ValueError("every candidate context has been demonstrated already")
+            return space.candidates[int(self.rng.choice(free))].copy()
+        return space.sample(self.rng, 1)[0]
+
+    def add_demonstration(self, s: np.ndarray, trajectory: np.ndarray, source: str = "task") -> None:
+        """Append a validated demonstration (does not save)."""
+        s = np.asarray(s, dtype=np.float64).reshape(-1)
+        tr = np.asarray(trajectory, dtype=np.float64)
+        if not self.task.context_space.contains(s):
+            raise ValueError(f"context {s.tolist()} is outside the task's context space "
+                             f"{self.task.context_space.bounds.tolist()}")
+        if tr.shape != tuple(self.task.trajectory_shape):
+            raise ValueError(f"trajectory must have shape {tuple(self.task.trajectory_shape)}, got {tr.shape}")
+        if not np.all(np.isfinite(tr)):
+            raise ValueError("trajectory must be finite")
+        self.contexts = np.concatenate([self.contexts, s[None]], 0)
+        self.trajectories = np.concatenate([self.trajectories, tr[None]], 0)
+        self.sources.append(source)
+
+    def evaluate(self, model: ContextModel) -> dict[str, Any]:
+        """Mean BGMM epistemic entropy over the entropy contexts and (if due) the mean task cost."""
+        rec: dict[str, Any] = {"n_demos": self.n_demos, "n_requested": self.n_requested}
+        ent_model = model if isinstance(model, BGMMContextModel) else None
+        if ent_model is None:
+            ent_model = BGMMContextModel(Strategy.OURS, self.config.n_basis, self.config.n_components).fit(
+                self.contexts, self.trajectories, seed=self._fit_seed())
+        rec["mean_entropy"] = float(np.mean(ent_model.score(self.task.entropy_contexts())))
+        due = self.config.eval_at is None or self.n_requested in self.config.eval_at
+        if due:
+            S = self.task.test_contexts()
+            trajs = model.trajectory(S)
+            costs = [float(self.task.cost(s, self.task.execute(tr, s))) for s, tr in zip(S, trajs)]
+            rec["cost"] = float(np.mean(costs))
+            rec["costs"] = costs
+        return rec
+
+    def initialize(self) -> None:
+        """Take the ``n_init`` random demonstrations, fit, evaluate, save."""
+        if self.n_demos:
+            raise ValueError("session already initialised")
+        for _ in range(self.config.n_init):
+            s = self._random_context()
+            self.add_demonstration(s, self.task.demonstrate(s), "initial")
+        self._record(self.fit(), query=None, score=None)
+
+    def _record(self, model: ContextModel, query, score) -> None:
+        t0 = time.perf_counter()
+        rec = self.evaluate(model)
+        rec.update(query=None if query is None else np.asarray(query).tolist(), score=score,
+                   eval_seconds=time.perf_counter() - t0)
+        self.history.append(rec)
+        self.save()
+
+    def query(self, model: ContextModel | None = None) -> tuple[np.ndarray, float]:
+        """Next context to demonstrate and its score (entropy / variance / distance; NaN: random)."""
+        model = model if model is not None else self.fit()
+        space = self.task.context_space
+        if Strategy.parse(self.config.strategy) is Strategy.RANDOM:
+            return self._random_context(), float("nan")
+        if space.candidates is not None and Search.parse(self.config.search) is Search.GRID:
+            return argmax_candidates(model.score, space.candidates, exclude=self._asked(space.candidates))
+        if Search.parse(self.config.search) is Search.GRID:
+            return argmax_candidates(model.score, space.grid(max(2, int(round(400 ** (1 / space.dim))))))
+        return argmax_tpe(model.score, space.bounds, self.config.tpe_evals, self.rng)
+
+    def step(self, model: ContextModel | None = None) -> dict[str, Any]:
+        """Query, ask the task's teacher, refit, evaluate and checkpoint; returns the new record."""
+        if not self.n_demos:
+            raise ValueError("session not initialised")
+        s, score = self.query(model)
+        self.add_demonstration(s, self.task.demonstrate(s), "task")
+        self._record(self.fit(), query=s, score=score)
+        return self.history[-1]
+
+    def run(self, n_requested: int, *, progress: bool = False,
+            on_step: Callable[[ActiveLearningSession], None] | None = None) -> list[dict]:
+        """Continue until ``n_requested`` demonstrations were requested (resumes a partial run)."""
+        if not self.n_demos:
+            self.initialize()
+        todo = max(0, int(n_requested) - self.n_requested)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=int(n_requested), initial=self.n_requested, desc=f"{self.config.strategy}")
+        for _ in range(todo):
+            self.step()
+            if bar is not None:
+                bar.update(1)
+            if on_step is not None:
+                on_step(self)
+        if bar is not None:
+            bar.close()
+        return self.history
+
+
+def curves(history: Sequence[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(n_requested, values)`` of a history key where present."""
+    pts = [(h["n_requested"], h[key]) for h in history if h.get(key) is not None]
+    if not pts:
+        return np.zeros(0), np.zeros(0)
+    a = np.array(pts, dtype=np.float64)
+    return a[:, 0], a[:, 1]
