@@ -202,7 +202,8 @@ class VariationalGMM(nn.Module):
 
 @dataclass(frozen=True)
 class ReverseKLResult:
-    """Outcome of :func:`fit_reverse_kl`: per-step loss (the KL up to log Z) and q's Rényi entropy."""
+    """Outcome of :func:`fit_reverse_kl`: per-step loss (the KL up to log Z) and q's Rényi entropy
+    (every ``monitor_every`` steps, the last entry after the final step)."""
 
     loss: list[float] = field(default_factory=list)
     entropy: list[float] = field(default_factory=list)
@@ -219,6 +220,7 @@ def fit_reverse_kl(
     generator: torch.Generator | None = None,
     tol: float = 1e-3,
     patience: int = 30,
+    monitor_every: int = 10,
 ) -> ReverseKLResult:
     """Minimise KL(q ‖ p̃) = E_q[log q(x) − log p̃(x)] + log Z over q's parameters (Eq. 7.18).
 
@@ -226,7 +228,8 @@ def fit_reverse_kl(
     draws per component: the discrete component choice is summed exactly (so the logits get exact
     gradients), the continuous part is reparameterised. Adam with learning rate ``lr``; the fit stops
     when the running mean of the loss over ``patience`` steps improves by less than ``tol`` (or after
-    ``n_steps``). ``q`` is updated in place; pass the previous iteration's q to warm-start.
+    ``n_steps``). ``q`` is updated in place; pass the previous iteration's q to warm-start. The
+    Rényi entropy of q is recorded every ``monitor_every`` steps and after the last one.
 
     Args:
         q: the variational mixture (modified in place).
@@ -237,7 +240,8 @@ def fit_reverse_kl(
     """
     if not isinstance(q, VariationalGMM):
         raise TypeError(f"q must be a VariationalGMM, got {type(q).__name__}")
-    for name, v in (("n_steps", n_steps), ("n_samples", n_samples), ("patience", patience)):
+    for name, v in (("n_steps", n_steps), ("n_samples", n_samples), ("patience", patience),
+                    ("monitor_every", monitor_every)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
     if not lr > 0:
@@ -260,14 +264,17 @@ def fit_reverse_kl(
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
-        with torch.no_grad():
-            entropies.append(float(q.entropy()))
+        if step % monitor_every == 0:
+            with torch.no_grad():
+                entropies.append(float(q.entropy()))
         if step >= 2 * patience:
             prev = sum(losses[-2 * patience : -patience]) / patience
             cur = sum(losses[-patience:]) / patience
             if prev - cur < tol * max(1.0, abs(cur)):
                 converged = True
                 break
+    with torch.no_grad():
+        entropies.append(float(q.entropy()))
     return ReverseKLResult(loss=losses, entropy=entropies, n_steps=len(losses), converged=converged)
 
 
