@@ -320,8 +320,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         < draw["perturbed"]["original"]["deviation_from_unperturbed_rms"],
         # Fig. 6.7: every controller switches to the upper mode after the push
         "all_switch_mode_after_push": all(
-            obs[n]["pushed"]["mode_before_push"] == 0 and obs[n]["pushed"]["mode_after_push"] == 1
-            for n in CONTROLLERS
+            obs[n]["pushed"]["mode_before_push"] == 0 and obs[n]["pushed"]["mode_after_push"] == 1 for n in CONTROLLERS
         ),
         # Fig. 6.7: proposed and stiff track better than the original after the push
         "pushed_proposed_and_stiff_track_better_than_original": max(
