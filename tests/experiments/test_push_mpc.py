@@ -1,0 +1,34 @@
+"""experiments.push_mpc --quick: files written, metrics present and sane."""
+
+import json
+import math
+
+import pytest
+
+from experiments import push_mpc
+
+
+def test_quick_run(tmp_path):
+    res = push_mpc.main(["--quick", "--out", str(tmp_path)])
+    assert (tmp_path / "push_mpc.json").exists() and (tmp_path / "push_mpc.png").exists()
+    data = json.loads((tmp_path / "push_mpc.json").read_text())
+    for solver in ("ilqr", "alspg"):
+        for part in ("planning_summary", "mpc_summary"):
+            s = data[part][solver]
+            assert s["time_s"]["mean"] > 0 and s["n_f"]["mean"] >= 1 and s["n_j"]["mean"] >= 1
+            assert s["n_f_steps"]["mean"] == pytest.approx(
+                s["n_f"]["mean"]
+                * (data["config"]["plan_horizon"] if part == "planning_summary" else data["config"]["mpc_horizon"])
+            )
+        for r in res["planning"][solver]:
+            h = r["cost_history"]
+            assert all(math.isfinite(v) for v in h)
+            assert h[-1] <= h[0] + 1e-12  # both solvers decrease the cost from the shared start
+            assert len(r["path"]) == data["config"]["plan_horizon"] + 1
+    assert data["config"]["goals"][0] == pytest.approx([0.1, 0.1, math.pi / 3])
+    assert data["mpc_time_ratio_ilqr_over_alspg"] > 0
+
+
+def test_task_rejects_bad_goal():
+    with pytest.raises(ValueError, match="goal must have shape"):
+        push_mpc.PushTask([0.1, 0.1])
