@@ -34,8 +34,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 
 import torch
+
+from control.sls import feedback_from_responses, sls_feedback, trailing_solve
 
 __all__ = [
     "pinv",
@@ -49,6 +52,7 @@ __all__ = [
     "NullspaceSLSResult",
     "nullspace_sls",
     "BilevelILQRResult",
+    "Merit",
     "bilevel_hierarchical_ilqr",
 ]
 
@@ -249,8 +253,7 @@ def task_priority_step(
     """
     if len(jacobians) == 0 or len(jacobians) != len(errors):
         raise ValueError(
-            f"jacobians and errors must be non-empty sequences of equal length, got "
-            f"{len(jacobians)} and {len(errors)}"
+            f"jacobians and errors must be non-empty sequences of equal length, got {len(jacobians)} and {len(errors)}"
         )
     Js = [_check_tensor(J, f"jacobians[{i}]", 2) for i, J in enumerate(jacobians)]
     es = [_check_tensor(e, f"errors[{i}]", 1) for i, e in enumerate(errors)]
@@ -280,9 +283,11 @@ def _value_and_jacobian(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``f(q) (*B, m)`` and its per-sample Jacobian ``(*B, m, n)`` (f must act sample-wise)."""
 
+    n_batch = q.shape[:-1].numel()
+
     def summed(qq: torch.Tensor):
         out = f(qq)
-        return out.reshape(-1, out.shape[-1]).sum(0), out
+        return out.reshape(n_batch, out.shape[-1]).sum(0), out
 
     Jt, out = torch.func.jacrev(summed, has_aux=True)(q)  # (m, *B, n), (*B, m)
     return out, Jt.movedim(0, -2)
@@ -346,9 +351,7 @@ def hierarchical_ik(
         :class:`HierarchicalIKResult`.
     """
     if len(tasks) == 0 or len(tasks) != len(targets):
-        raise ValueError(
-            f"tasks and targets must be non-empty and of equal length, got {len(tasks)}, {len(targets)}"
-        )
+        raise ValueError(f"tasks and targets must be non-empty and of equal length, got {len(tasks)}, {len(targets)}")
     q0 = _check_tensor(q0, "q0", 1)
     damping = _check_nonneg(damping, "damping")
     if not (isinstance(rho0, (int, float)) and rho0 > 0 and math.isfinite(rho0)):
@@ -373,9 +376,7 @@ def hierarchical_ik(
         for i, (f, x) in enumerate(zip(tasks, targets)):
             r = f(qq) - x
             if r.shape[:-1] != batch:
-                raise ValueError(
-                    f"tasks[{i}] must return shape (*B, m) with B={tuple(batch)}, got {tuple(r.shape)}"
-                )
+                raise ValueError(f"tasks[{i}] must return shape (*B, m) with B={tuple(batch)}, got {tuple(r.shape)}")
             out.append(r)
         return out
 
@@ -549,9 +550,7 @@ def nullspace_lqt(
         nulls.append(N)
         A_aug = torch.cat([A_aug, Qk @ Su], dim=-2)
     costs = torch.stack([_quad(x - mu, Q) for Q, mu in zip(Qs, mus)], dim=-1)
-    return NullspaceLQTResult(
-        u=u, x=x, u_levels=u_levels, x_levels=x_levels, nullspaces=nulls, state_costs=costs
-    )
+    return NullspaceLQTResult(u=u, x=x, u_levels=u_levels, x_levels=x_levels, nullspaces=nulls, state_costs=costs)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -619,8 +618,11 @@ def nullspace_sls(
       ``Su`` from time ``i`` on. The noise scale ``σ_w^i`` multiplies column ``i`` from the right and
       does not change the minimiser.
 
-    Stacking (Section 4.2): ``x = [x_0 .. x_{T-1}]``, ``u = [u_0 .. u_{T-1}]``,
-    ``w = [x_0, w_0, ..., w_{T-2}]``, ``Φx = Sx + Su Φu``, ``d_x = Su d_u``.
+    Stacking (Section 4.2, the convention of :mod:`control.sls`): ``x = [x_0 .. x_{T-1}]``,
+    ``u = [u_0 .. u_{T-1}]`` (the last control acts on nothing), ``w = [x_0, w_0, ..., w_{T-2}]``,
+    ``Φx = Sx + Su Φu``, ``d_x = Su d_u``; ``Sx, Su`` from :func:`control.sls.stacked_transfer_matrices`.
+    The primary feedback is :func:`control.sls.sls_feedback` and ``K`` comes from
+    :func:`control.sls.feedback_from_responses`.
 
     Args:
         Sx: ``(*B, N, N)`` with ``N = T·state_dim``, ``Sx = (I - Z A_d)^-1`` (4.4).
@@ -678,29 +680,25 @@ def nullspace_sls(
     R = R.expand(*batch, M_, M_)
     mv = lambda A, v: (A @ v.unsqueeze(-1)).squeeze(-1)  # noqa: E731
 
-    # --- primary eSLS, Algorithm 4 (implemented here on the stacked matrices; the column
-    # subproblems (A.22)-(A.23) are the same ones the nullspace step (5.17) needs).
-    H1 = Su.mT @ Q1 @ Su + R
-    d_u1 = torch.linalg.solve(H1, (Su.mT @ Q1 @ mu1.unsqueeze(-1))).squeeze(-1)  # (A.26), μ_u = 0
-    d_x1 = mv(Su, d_u1)  # (A.27)
-    Phi_u1 = Su.new_zeros(*batch, M_, N_)
-    Phi_u = Su.new_zeros(*batch, M_, N_)
+    # --- primary eSLS, Algorithm 4: feedback by the column-wise SLS solve (A.22)-(A.23) of
+    # control.sls, feedforward (A.26)-(A.27) from the same trailing Cholesky factor of Suᵀ Q⁽¹⁾ Su + R.
+    fb = sls_feedback(Sx, Su, Q1, R, nx, nu, validate=False)
+    Phi_u1, Phi_x1 = fb.Phi_u, fb.Phi_x
+    d_u1 = trailing_solve(fb.U.expand(*batch, M_, M_), mv(Su.mT @ Q1, mu1).unsqueeze(-1)).squeeze(-1)
+    d_x1 = mv(Su, d_u1)
+    Phi_u = Phi_u1
     for i in range(T):
         r0, c0 = i * nx, i * nu
         Sui = Su[..., r0:, c0:]  # (*B, N-r0, M-c0)  S_u^{i:}
-        Sxi = Sx[..., r0:, r0 : r0 + nx]  # (*B, N-r0, nx)  S_x^i (rows from i)
         Q1i, Q2i = Q1[..., r0:, r0:], Q2[..., r0:, r0:]
         Ri = R[..., c0:, c0:]
-        # Eq. (A.22)
-        P1 = -torch.linalg.solve(Sui.mT @ Q1i @ Sui + Ri, Sui.mT @ Q1i @ Sxi)  # (*B, M-c0, nx)
-        Px1 = Sxi + Sui @ P1  # Eq. (A.23)
+        P1 = Phi_u1[..., c0:, r0 : r0 + nx]  # (*B, M-c0, nx)  Φu⁽¹ⁱ⁾, Eq. (A.22)
+        Px1 = Phi_x1[..., r0:, r0 : r0 + nx]  # (*B, N-r0, nx)  Φx⁽¹ⁱ⁾, Eq. (A.23)
         # Eq. (5.17): feedback in the nullspace of Q⁽¹ⁱ⁾ S_u^{i:}
         Ni = nullspace(Q1i @ Sui, damping=damping, rtol=rtol)
         Hi = Ni @ (Sui.mT @ Q2i @ Sui + Ri) @ Ni
         dP = -pinv(Hi, rtol=rtol) @ (Sui.mT @ Q2i @ Px1 + Ri @ P1)
-        Phi_u1 = _set_block(Phi_u1, c0, r0, nx, P1)
         Phi_u = _set_block(Phi_u, c0, r0, nx, P1 + dP)
-    Phi_x1 = Sx + Su @ Phi_u1
     Phi_x = Sx + Su @ Phi_u  # Eq. (4.4)
     # Eq. (5.16): feedforward in N = N_{Q⁽¹⁾ Su}
     N = nullspace(Q1 @ Su, damping=damping, rtol=rtol)
@@ -709,7 +707,7 @@ def nullspace_sls(
     d_u = d_u1 + mv(pinv(H2, rtol=rtol), g2)
     d_x = mv(Su, d_u)
     # K = Φu Φx^-1 (Φx is lower block triangular with identity diagonal blocks): solve, not invert
-    K = torch.linalg.solve_triangular(Phi_x, Phi_u, upper=False, left=False)
+    K = feedback_from_responses(Phi_x, Phi_u)
     k = d_u - mv(K @ Su, d_u)  # k = (I - K Su) d_u
 
     def exp_cost(Px, dx, Q, mu):
@@ -752,6 +750,21 @@ def _set_block(P: torch.Tensor, r0: int, c0: int, width: int, block: torch.Tenso
 # ----------------------------------------------------------------------------------------------
 
 
+class Merit(str, Enum):
+    """Violation term of the line-search merit of :func:`bilevel_hierarchical_ilqr`."""
+
+    KKT_L1 = "kkt_l1"  # μ ‖∇g_1ᵀ g_1‖_1, Section 5.5
+    PENALTY = "penalty"  # μ ‖g_1‖², the quadratic penalty of Section 5.1
+
+    @classmethod
+    def parse(cls, value: Merit | str) -> Merit:
+        try:
+            return cls(value)
+        except ValueError:
+            valid = ", ".join(repr(m.value) for m in cls)
+            raise ValueError(f"merit must be one of {valid}, got {value!r}") from None
+
+
 @dataclass
 class BilevelILQRResult:
     """Result of :func:`bilevel_hierarchical_ilqr`.
@@ -762,7 +775,8 @@ class BilevelILQRResult:
         n_f, n_j: residual and Jacobian evaluations (batched calls).
         mu: ``(*B,)`` final merit weight.
         primary_cost: ``(*B,)`` ``‖g_1(u)‖²``; secondary_cost: ``(*B,)`` ``‖g_2(u)‖² + ‖u‖²_R``;
-        stationarity: ``(*B,)`` ``‖∇g_1ᵀ g_1‖_1`` (the KKT residual of the lower level).
+        stationarity: ``(*B,)`` the violation term of the merit: ``‖∇g_1ᵀ g_1‖_1`` (the KKT residual
+            of the lower level) for ``Merit.KKT_L1``, ``‖g_1‖²`` for ``Merit.PENALTY``.
         history: per iteration the ``(*B,)`` merit values.
     """
 
@@ -789,6 +803,8 @@ def bilevel_hierarchical_ilqr(
     max_iter: int = 50,
     tol: float = 1e-9,
     max_line_search: int = 30,
+    merit: Merit | str = "kkt_l1",
+    second_order_correction: bool = True,
 ) -> BilevelILQRResult:
     """Bilevel hierarchical iLQR (Section 5.5).
 
@@ -800,9 +816,14 @@ def bilevel_hierarchical_ilqr(
     - (5.25): ``y* = -(N_1 (∇g_2ᵀ∇g_2 + R) N_1)^† (∇g_2ᵀ(∇g_2 Δu⁽¹⁾ + g_2) + R (Δu⁽¹⁾ + u_k))``;
     - (5.26): ``Δu* = Δu⁽¹⁾ + N_1 y*``;
 
-    followed by a backtracking line search on the merit function
-    ``M(u) = ‖g_2(u)‖² + ‖u‖²_R + μ ‖∇g_1(u)ᵀ g_1(u)‖_1`` (accept when ``M`` does not increase, as in
-    (5.7)); ``μ ← 10 μ`` when the stationarity residual did not decrease or no step was accepted
+    followed by a backtracking line search on the merit function of Section 5.5
+    ``M(u) = ‖g_2(u)‖² + ‖u‖²_R + μ ‖∇g_1(u)ᵀ g_1(u)‖_1`` (``merit="kkt_l1"``, accept when ``M`` does
+    not increase, as in (5.7)), or on the quadratic-penalty merit of Section 5.1 with ``‖g_1(u)‖²`` in
+    place of the KKT residual (``merit="penalty"``). The Gauss–Newton direction always decreases
+    ``‖g_1‖²`` to first order, whereas ``‖∇g_1ᵀ g_1‖_1`` also contains the neglected second
+    derivatives of ``g_1``, so far from a zero-residual solution the KKT merit can stall (all step
+    sizes rejected) where the penalty merit keeps going. μ is raised to the N&W bound below before
+    each line search and ``μ ← 10 μ`` when the violation did not decrease or no step was accepted
     (Algorithm 3's heuristic). ``g_i`` are residuals of the trajectory (the dynamics
     ``x = F(x0, u)`` composed inside), so for quadratic costs (5.27)–(5.29) one unit step is exact.
 
@@ -811,6 +832,10 @@ def bilevel_hierarchical_ilqr(
         u0: ``(*B, M)`` initial controls.
         R: ``(*B, M, M)`` (or ``(M, M)``) positive-definite control precision.
         mu0: initial merit weight (> 0). damping, rtol: pseudoinverse options.
+        merit: :class:`Merit` (or its value) selecting the violation term of the merit function.
+        second_order_correction: when a trial point is rejected, also try it followed by the
+            Gauss–Newton restoration step ``-∇g_1^† g_1`` evaluated there (Nocedal & Wright 18.3)
+            before halving the step; it leaves the quadratic case (one exact step) unchanged.
         max_iter, tol, max_line_search: stopping parameters (``tol`` on ``‖α Δu‖_∞``).
 
     Returns:
@@ -829,6 +854,7 @@ def bilevel_hierarchical_ilqr(
     if not (isinstance(max_iter, int) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive int, got {max_iter!r}")
     damping = _check_nonneg(damping, "damping")
+    merit = Merit.parse(merit)
     batch = u0.shape[:-1]
     n_f = n_j = 0
 
@@ -837,15 +863,17 @@ def bilevel_hierarchical_ilqr(
         r2, J2 = _value_and_jacobian(g2, u)
         for name, r in (("g1", r1), ("g2", r2)):
             if r.shape[:-1] != batch:
-                raise ValueError(
-                    f"{name} must return shape (*B, m) with B={tuple(batch)}, got {tuple(r.shape)}"
-                )
+                raise ValueError(f"{name} must return shape (*B, m) with B={tuple(batch)}, got {tuple(r.shape)}")
         return r1, J1, r2, J2
 
+    def violation(r1, J1):
+        if merit is Merit.KKT_L1:
+            return (J1.mT @ r1.unsqueeze(-1)).squeeze(-1).abs().sum(-1)  # ‖∇g_1ᵀ g_1‖_1
+        return (r1 * r1).sum(-1)  # ‖g_1‖² (Section 5.1)
+
     def merit_parts(u, r1, J1, r2):
-        stat = (J1.mT @ r1.unsqueeze(-1)).squeeze(-1).abs().sum(-1)  # ‖∇g_1ᵀ g_1‖_1
         sec = (r2 * r2).sum(-1) + _quad(u, R.expand(*batch, M_, M_))
-        return sec, stat
+        return sec, violation(r1, J1)
 
     u = u0.clone()
     mu = u0.new_full(batch, float(mu0))
@@ -869,44 +897,60 @@ def bilevel_hierarchical_ilqr(
         du = du1 + (N1 @ y.unsqueeze(-1)).squeeze(-1)  # Eq. (5.26)
         du = torch.where(converged.unsqueeze(-1), torch.zeros_like(du), du)
         sec0, stat0 = merit_parts(u, r1, J1, r2)
-        # "ρ chosen large enough" (Section 5.1, [104]): the l1 merit weight must dominate the model
-        # change of the upper objective along Δu, μ ≥ (∇secᵀΔu + ΔuᵀHΔu) / (½ ‖∇g_1ᵀg_1‖_1)
-        # (Nocedal & Wright, Eq. (18.36)); the linearised KKT residual decreases by ‖∇g_1ᵀg_1‖_1.
+        # "ρ chosen large enough" (Section 5.1, [104]): the merit weight must dominate the model
+        # change of the upper objective along Δu, μ ≥ (∇secᵀΔu + ΔuᵀHΔu) / (½ pred) with ``pred``
+        # the decrease of the violation predicted by the linearisation (Nocedal & Wright, (18.36)).
         grad_sec = 2.0 * ((J2.mT @ r2.unsqueeze(-1)).squeeze(-1) + (Rb @ u.unsqueeze(-1)).squeeze(-1))
         J2du = (J2 @ du.unsqueeze(-1)).squeeze(-1)
         model = (grad_sec * du).sum(-1) + (J2du * J2du).sum(-1) + _quad(du, Rb)
-        need = torch.where(
-            stat0 > 0, model / (0.5 * stat0.clamp(min=torch.finfo(u.dtype).tiny)), torch.zeros_like(mu)
-        )
+        pred = stat0 - violation(r1 + (J1 @ du.unsqueeze(-1)).squeeze(-1), J1)
+        tiny = torch.finfo(u.dtype).tiny
+        need = torch.where(pred > 0, model / (0.5 * pred.clamp(min=tiny)), torch.zeros_like(mu))
         mu = torch.minimum(torch.maximum(mu, need), mu.new_full((), _MAX_PENALTY))
         m0 = sec0 + mu * stat0
         alpha = u.new_ones(batch)
         accepted = converged.clone()
+        u_old = u
         nr1, nJ1, nr2, nJ2 = r1, J1, r2, J2
+
+        def take(mask, pt, e):
+            nonlocal u, nr1, nr2, nJ1, nJ2
+            w = mask.unsqueeze(-1)
+            u = torch.where(w, pt, u)
+            nr1, nr2 = torch.where(w, e[0], nr1), torch.where(w, e[2], nr2)
+            nJ1 = torch.where(w.unsqueeze(-1), e[1], nJ1)
+            nJ2 = torch.where(w.unsqueeze(-1), e[3], nJ2)
+
         for _ in range(max_line_search):
-            trial = u + alpha.unsqueeze(-1) * du
-            tr1, tJ1, tr2, tJ2 = evaluate(trial)
+            trial = u_old + alpha.unsqueeze(-1) * du
+            ev = evaluate(trial)
             n_f += 1
             n_j += 1
-            sec, stat = merit_parts(trial, tr1, tJ1, tr2)
-            ok = sec + mu * stat <= m0 + 1e-12 * m0.abs()
-            newly = ok & ~accepted
-            if bool(newly.any()):
-                w = newly.unsqueeze(-1)
-                u = torch.where(w, trial, u)
-                nr1 = torch.where(w, tr1, nr1)
-                nr2 = torch.where(w, tr2, nr2)
-                nJ1 = torch.where(w.unsqueeze(-1), tJ1, nJ1)
-                nJ2 = torch.where(w.unsqueeze(-1), tJ2, nJ2)
+            sec, stat = merit_parts(trial, ev[0], ev[1], ev[2])
+            ok = (sec + mu * stat <= m0 + 1e-12 * m0.abs()) & ~accepted
+            take(ok, trial, ev)
             accepted = accepted | ok
+            if second_order_correction and not bool(accepted.all()):
+                # second-order correction (Nocedal & Wright, Section 18.3): a Gauss–Newton restoration
+                # step on g_1 at the trial point repairs the curvature of the primary task that the
+                # nullspace step ignored (the Maratos effect), before the step size is reduced.
+                soc = -(pinv(ev[1], damping=damping, rtol=rtol) @ ev[0].unsqueeze(-1)).squeeze(-1)
+                trial_c = trial + soc
+                ev_c = evaluate(trial_c)
+                n_f += 1
+                n_j += 1
+                sec_c, stat_c = merit_parts(trial_c, ev_c[0], ev_c[1], ev_c[2])
+                ok_c = (sec_c + mu * stat_c <= m0 + 1e-12 * m0.abs()) & ~accepted
+                take(ok_c, trial_c, ev_c)
+                accepted = accepted | ok_c
             if bool(accepted.all()):
                 break
             alpha = torch.where(accepted, alpha, 0.5 * alpha)
         r1, J1, r2, J2 = nr1, nJ1, nr2, nJ2
         sec, stat = merit_parts(u, r1, J1, r2)
-        worse = stat > stat0 * (1.0 + 1e-9) + 1e-300
-        mu = torch.where((~accepted | worse) & ~converged, (10.0 * mu).clamp(max=_MAX_PENALTY), mu)
-        step = (alpha.unsqueeze(-1) * du).abs().amax(-1)
+        # μ ← 10 μ when no step size was accepted (the violation term then needs more weight)
+        mu = torch.where(~accepted & ~converged, (10.0 * mu).clamp(max=_MAX_PENALTY), mu)
+        step = (u - u_old).abs().amax(-1)
         converged = converged | (accepted & (step < tol))
         history.append((sec + mu * stat).detach())
         if bool(converged.all()):
