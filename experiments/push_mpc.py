@@ -240,6 +240,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = None
+    for solver in ("ilqr", "alspg"):  # warm-up (torch.func tracing caches), not timed
+        plan(solver, PushTask(goals[0]), 3, 1)
     for solver in ("ilqr", "alspg"):
         it = range(n_goals)
         it = tqdm(it, desc=f"{solver} plan+MPC", disable=args.quick) if tqdm else it

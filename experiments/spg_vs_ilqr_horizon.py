@@ -123,6 +123,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = None
+    for solver in ("ilqr", "spg"):  # warm-up (torch.func / kinematics caches), not timed
+        solve_reach(solver, ReachTask(goals[0], panda), 3, 1)
     jobs = [(T, i) for T in horizons for i in range(n_goals)]
     for T, i in tqdm(jobs, desc=NAME, disable=args.quick) if tqdm else jobs:
         task = ReachTask(goals[i], panda)
