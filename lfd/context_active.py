@@ -619,8 +619,10 @@ class ActiveLearningSession:
         self.trajectories = np.concatenate([self.trajectories, tr[None]], 0)
         self.sources.append(source)
 
-    def evaluate(self, model: ContextModel) -> dict[str, Any]:
-        """Mean BGMM epistemic entropy over the entropy contexts and (if due) the mean task cost."""
+    def evaluate(self, model: ContextModel, with_cost: bool | None = None) -> dict[str, Any]:
+        """Mean BGMM epistemic entropy over the entropy contexts and the mean task cost over the test
+        contexts (when ``with_cost``; ``None``: when the number of requested demonstrations is in
+        ``config.eval_at``, or always if that is ``None``)."""
         rec: dict[str, Any] = {"n_demos": self.n_demos, "n_requested": self.n_requested}
         ent_model = model if isinstance(model, BGMMContextModel) else None
         if ent_model is None:
@@ -628,7 +630,7 @@ class ActiveLearningSession:
                 self.contexts, self.trajectories, seed=self._fit_seed())
         rec["mean_entropy"] = float(np.mean(ent_model.score(self.task.entropy_contexts())))
         due = self.config.eval_at is None or self.n_requested in self.config.eval_at
-        if due:
+        if with_cost if with_cost is not None else due:
             S = self.task.test_contexts()
             trajs = model.trajectory(S)
             costs = [float(self.task.cost(s, self.task.execute(tr, s))) for s, tr in zip(S, trajs)]

@@ -46,14 +46,16 @@ class SyntheticTiltTask:
     ``θ(z) = A(s) sin(π z)^(1 + s_1)`` with amplitude ``A = 2.2 − 0.8 s_0 (+ 0.6 s_1 − 0.3)`` -- a fuller
     pitcher needs less tilt, a fuller mug more (Fig. 7.7's trends). Demonstrations add a seeded
     smooth perturbation of amplitude ``noise``. ``n_candidates`` per dimension gives a finite
-    candidate set (a "database"); 0 gives a continuous space.
+    candidate set (a "database"); 0 gives a continuous space. ``delay`` makes each demonstration
+    take that many seconds (a slow teacher, to test interrupted runs).
     """
 
     def __init__(self, dims: int = 1, T: int = 30, noise: float = 0.02, seed: int = 0, n_candidates: int = 20,
-                 n_test: int = 5) -> None:
+                 n_test: int = 5, delay: float = 0.0) -> None:
         if dims not in (1, 2, 3):
             raise ValueError(f"dims must be 1, 2 or 3, got {dims!r}")
         self.dims, self.T, self.noise, self.seed, self.n_test = int(dims), int(T), float(noise), int(seed), int(n_test)
+        self.delay = float(delay)  # seconds a demonstration takes (a slow teacher, for interruption tests)
         cand = _grid(dims, n_candidates) if n_candidates else None
         names = ("pitcher_fill", "mug_fill", "grasp")[:dims]
         self.context_space = ContextSpace(np.array([[_LO, 1.0]] * dims), cand, names)
@@ -70,6 +72,10 @@ class SyntheticTiltTask:
         return base[:, None]
 
     def demonstrate(self, s: np.ndarray) -> np.ndarray:
+        if self.delay > 0:
+            import time
+
+            time.sleep(self.delay)
         rng = np.random.default_rng(context_seed(self.seed, s))
         z = np.linspace(0.0, 1.0, self.T)
         a, ph = rng.normal(0.0, self.noise, 2)
