@@ -320,12 +320,20 @@ def select_query(
 
 
 # ------------------------------------------------------------------------------ constraints
-def _log_lognormal_cdf(y: torch.Tensor, mu: float, sigma: float, softness: float) -> torch.Tensor:
-    # log F_LN(y) = log Φ((log y − μ)/σ) for y > 0. The argument is passed through a softplus of
-    # width ``softness`` so that the term stays finite, with a gradient pointing back inside, when
-    # y ≤ 0 (outside the limit), instead of log 0 = −∞.
-    y_pos = softness * nn.functional.softplus(y / softness)
-    return torch.special.log_ndtr((torch.log(y_pos) - mu) / sigma)
+def _log_lognormal_cdf(y: torch.Tensor, mu: float, sigma: float, knee: float) -> torch.Tensor:
+    # log F_LN(y) = log Φ((log y − μ)/σ) for y ≥ ε, ε = exp(μ − knee·σ) (``knee`` log-sigmas below
+    # the median). Below ε — and for y ≤ 0, i.e. beyond the limit, where the CDF is 0 and its log
+    # −∞ — the tangent line at ε continues it, so the term stays finite with a constant gradient
+    # pointing back inside the limits.
+    eps = math.exp(mu - knee * sigma)
+    y_safe = torch.clamp(y, min=eps)
+    z = (torch.log(y_safe) - mu) / sigma
+    val = torch.special.log_ndtr(z)
+    z_eps = torch.tensor(-knee, dtype=y.dtype, device=y.device)
+    log_phi = -0.5 * z_eps**2 - 0.5 * math.log(2 * math.pi)
+    slope = torch.exp(log_phi - torch.special.log_ndtr(z_eps)) / (sigma * eps)  # d/dy log F_LN at ε
+    tangent = torch.special.log_ndtr(z_eps) + slope * (y - eps)
+    return torch.where(y >= eps, val, tangent)
 
 
 def joint_limit_log_density(
@@ -334,13 +342,15 @@ def joint_limit_log_density(
     upper: torch.Tensor,
     margin: float = 0.1,
     sigma: float = 0.5,
-    softness: float = 1e-3,
+    knee: float = 3.0,
 ) -> torch.Tensor:
     """``f_limits(q) = Σ_j log F_LN(q_j − lower_j) + log F_LN(upper_j − q_j)`` (Section 7.3.4) → (*S,).
 
     A sum of log log-normal CDFs, one per inequality ``q_j ≥ lower_j`` and ``q_j ≤ upper_j``: ≈ 0
     well inside the limits, falling smoothly as a joint approaches a limit. The log-normal has median
-    ``margin`` (the CDF is ½ at a distance ``margin`` from the limit) and log-scale ``sigma``.
+    ``margin`` (the CDF is ½ at a distance ``margin`` from the limit) and log-scale ``sigma``; closer
+    than ``margin·exp(−knee·σ)`` to a limit, and beyond it, the log CDF is continued by its tangent
+    (finite, gradient pointing inside) instead of falling to −∞.
 
     Args:
         q: (*S, n) configurations; lower, upper: (n,).
@@ -349,11 +359,11 @@ def joint_limit_log_density(
         raise ValueError(
             f"q (*S, n), lower (n,), upper (n,) must agree, got {tuple(q.shape)}, {tuple(lower.shape)}"
         )
-    if not (margin > 0 and sigma > 0 and softness > 0):
-        raise ValueError("margin, sigma and softness must be positive")
+    if not (margin > 0 and sigma > 0 and knee > 0):
+        raise ValueError("margin, sigma and knee must be positive")
     mu = math.log(margin)
-    lo = _log_lognormal_cdf(q - lower, mu, sigma, softness)
-    hi = _log_lognormal_cdf(upper - q, mu, sigma, softness)
+    lo = _log_lognormal_cdf(q - lower, mu, sigma, knee)
+    hi = _log_lognormal_cdf(upper - q, mu, sigma, knee)
     return (lo + hi).sum(-1)
 
 

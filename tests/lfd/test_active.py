@@ -188,12 +188,18 @@ def test_joint_limit_density_vs_scipy_lognormal():
     dist = lognorm(s=0.5, scale=0.1)
     ref = (dist.logcdf((q - lower).numpy()) + dist.logcdf((upper - q).numpy())).sum(-1)
     np.testing.assert_allclose(got.numpy(), ref, rtol=1e-6)
-    # outside a limit: finite, much lower, gradient pointing back inside
-    x = torch.tensor([[2.1, 0.0, 1.0]], dtype=f64, requires_grad=True)
+    # outside a limit (even far): finite, much lower, gradient pointing back inside, continuous
+    x = torch.tensor([[2.1, 0.0, 1.0], [50.0, 0.0, 1.0]], dtype=f64, requires_grad=True)
     val = joint_limit_log_density(x, lower, upper)
     val.sum().backward()
-    assert torch.isfinite(val).all() and val.item() < ref.min() - 10
-    assert x.grad[0, 0] < 0
+    assert torch.isfinite(val).all() and val[0].item() < ref.min() - 10 and val[1] < val[0]
+    assert bool((x.grad[:, 0] < 0).all())
+    eps = 0.1 * np.exp(-1.5)  # the knee: margin · exp(−3σ)
+    y = torch.tensor([[2.0 - eps - 1e-9, 0.0, 1.0], [2.0 - eps + 1e-9, 0.0, 1.0]], dtype=f64)
+    v = joint_limit_log_density(y, lower, upper)
+    assert abs(v[0] - v[1]).item() < 1e-5
+    xg = torch.tensor([[1.97, 0.3, 1.0], [2.3, -1.2, 0.5]], dtype=f64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda z: joint_limit_log_density(z, lower, upper), (xg,))
     with pytest.raises(ValueError, match="must agree"):
         joint_limit_log_density(q, lower[:2], upper)
 
