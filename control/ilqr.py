@@ -238,53 +238,69 @@ def _derivatives(dynamics, running_cost, terminal_cost, x, u, terminal_vmap):
 
 
 def _backward(A, B, lg, lH, vT, VT, mu):
-    """Riccati-like backward pass. Returns K (N,T,m,n), k (N,T,m), dV1, dV2 (N,), ok (N,) bool."""
+    """Riccati-like backward pass. Returns K (N,T,m,n), k (N,T,m), dV1, dV2 (N,), ok (N,) bool.
+
+    Written in homogeneous coordinates ẑ = [δx; 1; δu] to keep the per-step op count low: with
+    F̂_t = [[A_t, 0, B_t], [0, 1, 0]] and V̂ = [[V_xx, V_x], [V_xᵀ, 0]], the Q-function is
+    Q̂ = l̂_t + F̂_tᵀ V̂ F̂_t, whose blocks are Q_xx, Q_x, Q_ux, Q_u, Q_uu.
+    """
     N, T, n, m = B.shape
-    eye = torch.eye(m, dtype=B.dtype, device=B.device)
-    K = B.new_zeros(N, T, m, n)
-    k = B.new_zeros(N, T, m)
-    dV1 = B.new_zeros(N)
-    dV2 = B.new_zeros(N)
-    ok = torch.ones(N, dtype=torch.bool, device=B.device)
-    Vx, Vxx = vT, VT  # (N, n), (N, n, n)
+    dt, dev = B.dtype, B.device
+    eye = torch.eye(m, dtype=dt, device=dev)
+    # F̂ (N, T, n+1, n+1+m)
+    Fh = B.new_zeros(N, T, n + 1, n + 1 + m)
+    Fh[..., :n, :n] = A
+    Fh[..., :n, n + 1 :] = B
+    Fh[..., n, n] = 1.0
+    FhT = Fh.transpose(-1, -2)
+    # l̂ (N, T, n+1+m, n+1+m) in the order [x, 1, u]
+    lh = B.new_zeros(N, T, n + 1 + m, n + 1 + m)
+    lh[..., :n, :n] = lH[..., :n, :n]
+    lh[..., :n, n + 1 :] = lH[..., :n, n:]
+    lh[..., n + 1 :, :n] = lH[..., n:, :n]
+    lh[..., n + 1 :, n + 1 :] = lH[..., n:, n:]
+    lh[..., :n, n] = lg[..., :n]
+    lh[..., n, :n] = lg[..., :n]
+    lh[..., n + 1 :, n] = lg[..., n:]
+    lh[..., n, n + 1 :] = lg[..., n:]
+    ok = torch.ones(N, dtype=torch.bool, device=dev)
+    Vh = B.new_zeros(N, n + 1, n + 1)
+    Vh[:, :n, :n], Vh[:, :n, n], Vh[:, n, :n] = VT, vT, vT
+    mu_eye = mu[:, None, None] * eye  # Levenberg term μ I
+    sols, Qus, Quus = [], [], []
     for t in range(T - 1, -1, -1):
-        At, Bt = A[:, t], B[:, t]  # (N, n, n), (N, n, m)
-        AtT, BtT = At.transpose(-1, -2), Bt.transpose(-1, -2)
-        Qx = lg[:, t, :n] + (AtT @ Vx.unsqueeze(-1)).squeeze(-1)  # (N, n)
-        Qu = lg[:, t, n:] + (BtT @ Vx.unsqueeze(-1)).squeeze(-1)  # (N, m)
-        VA, VB = Vxx @ At, Vxx @ Bt  # (N, n, n), (N, n, m)
-        Qxx = lH[:, t, :n, :n] + AtT @ VA  # (N, n, n)
-        Qux = lH[:, t, n:, :n] + BtT @ VA  # (N, m, n)
-        Quu = lH[:, t, n:, n:] + BtT @ VB  # (N, m, m)
-        Quu = 0.5 * (Quu + Quu.transpose(-1, -2))
-        L, info = torch.linalg.cholesky_ex(Quu + mu[:, None, None] * eye)  # Levenberg term μ I
+        Qh = lh[:, t] + FhT[:, t] @ Vh @ Fh[:, t]  # (N, n+1+m, n+1+m)
+        rhs = Qh[:, n + 1 :, : n + 1]  # [Q_ux | Q_u] (N, m, n+1)
+        Quu = Qh[:, n + 1 :, n + 1 :]  # (N, m, m)
+        L, info = torch.linalg.cholesky_ex(Quu + mu_eye)
         ok &= info == 0
-        L = torch.where((info == 0)[:, None, None], L, eye.expand_as(L))
-        rhs = torch.cat([Qu.unsqueeze(-1), Qux], dim=-1)  # (N, m, 1+n)
-        sol = -torch.cholesky_solve(rhs, L)  # (N, m, 1+n); solve, never invert
-        kt, Kt = sol[..., 0], sol[..., 1:]  # (N, m), (N, m, n)
-        K[:, t], k[:, t] = Kt, kt
-        dV1 += (kt * Qu).sum(-1)
-        dV2 += 0.5 * (kt.unsqueeze(-2) @ Quu @ kt.unsqueeze(-1)).squeeze(-1).squeeze(-1)
-        KtT = Kt.transpose(-1, -2)  # (N, n, m)
-        QuuK = Quu @ Kt  # (N, m, n)
-        Vx = (
-            Qx
-            + (KtT @ (Quu @ kt.unsqueeze(-1))).squeeze(-1)
-            + (KtT @ Qu.unsqueeze(-1)).squeeze(-1)
-            + (Qux.transpose(-1, -2) @ kt.unsqueeze(-1)).squeeze(-1)
-        )
-        Vxx = Qxx + KtT @ QuuK + KtT @ Qux + Qux.transpose(-1, -2) @ Kt
-        Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
+        L = torch.where((info == 0)[:, None, None], L, eye)
+        sol = -torch.cholesky_solve(rhs, L)  # [K | k] (N, m, n+1); solve, never invert
+        Kt = sol[..., :n]  # (N, m, n)
+        W = Quu @ sol + rhs  # [Q_uu K + Q_ux | Q_uu k + Q_u]
+        # [V_xx | V_x] = [Q_xx | Q_x] + Kᵀ W + Q_uxᵀ [K | k]
+        top = Qh[:, :n, : n + 1] + Kt.transpose(-1, -2) @ W + rhs[..., :n].transpose(-1, -2) @ sol  # (N, n, n+1)
+        Vxx = top[..., :n]
+        Vh = torch.cat([torch.cat([0.5 * (Vxx + Vxx.transpose(-1, -2)), top[..., n:]], -1),
+                        torch.cat([top[..., n:].transpose(-1, -2), Vh[:, n:, n:]], -1)], -2)  # fmt: skip
+        sols.append(sol)
+        Qus.append(rhs[..., n])
+        Quus.append(Quu)
+    sol = torch.stack(sols[::-1], 1)  # (N, T, m, n+1)
+    K, k = sol[..., :n], sol[..., n]
+    Qu, Quu = torch.stack(Qus[::-1], 1), torch.stack(Quus[::-1], 1)  # (N, T, m), (N, T, m, m)
+    dV1 = (k * Qu).sum((-1, -2))
+    dV2 = 0.5 * (k.unsqueeze(-2) @ Quu @ k.unsqueeze(-1)).squeeze(-1).squeeze(-1).sum(-1)
     return K, k, dV1, dV2, ok
 
 
 def _forward(dynamics, x, u, K, k, alpha):
     """Closed-loop rollout of Eq. (6.3) with step ``alpha (N,)``: returns x_new (N,T+1,n), u_new (N,T,m)."""
     xs, us = [x[:, 0]], []
+    ff = u + alpha[:, None, None] * k  # (N, T, m) û_t + α k_t
     for t in range(u.shape[1]):
         dx = xs[-1] - x[:, t]  # (N, n)
-        ut = u[:, t] + (K[:, t] @ dx.unsqueeze(-1)).squeeze(-1) + alpha[:, None] * k[:, t]  # (N, m)
+        ut = ff[:, t] + (K[:, t] @ dx.unsqueeze(-1)).squeeze(-1)  # (N, m)
         us.append(ut)
         xs.append(dynamics(xs[-1], ut))
     return torch.stack(xs, 1), torch.stack(us, 1)
