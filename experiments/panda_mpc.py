@@ -2,7 +2,7 @@
 end-effector position, pushed off course between 20 and 30 s (Section 3.5.4, Fig. 3.7).
 
 Plant: the torque-controlled PyBullet Panda of :mod:`experiments.scenes.panda` (240 Hz). Every
-``dt_mpc = 0.1`` s an ALSPG direct-shooting problem (Eqs. 3.9–3.10, :func:`control.shooting.solve_shooting`)
+``dt_mpc = 0.2`` s (0.1 s in quick mode) an ALSPG direct-shooting problem (Eqs. 3.9–3.10, :func:`control.shooting.solve_shooting`)
 is solved from the measured joint state, with a double-integrator joint model
 (:func:`control.dynamics.double_integrator`, control = joint accelerations) over a horizon of
 ``H = 50`` steps::
@@ -11,7 +11,10 @@ is solved from the measured joint state, with a double-integrator joint model
 
 with ``p(·)`` the Panda's forward kinematics (:class:`control.robot.Panda`), ``p*`` the target's
 current position (its future motion is unknown to the controller, as with a tracked marker) and
-the box an axis-aligned :class:`control.projections.BoxInside` handled as a projection. The first
+the box an axis-aligned :class:`control.projections.BoxInside` handled as a projection. Each solve
+is warm-started with the shifted controls and capped at 3 outer × 15 inner iterations (real-time
+budget); ``ρ₀ = 10`` instead of Algorithm 3's 0.1 so that the box is enforced within the 3 outer
+iterations (with ρ₀ = 0.1 the planned end effector left the box by ~2.4 cm). The first
 planned step is tracked by computed torque (Eq. 2.8 inverted) with compliant gains. The target
 moves on a circle that leaves the box, so the constraint is active. Between 20 and 30 s an external
 force on the hand (as ``Jᵀ F``) pushes the robot away (the thesis's human push).
@@ -55,10 +58,11 @@ def run(
     duration: float,
     push: tuple[float, float],
     horizon: int = 50,
-    dt_mpc: float = 0.1,
+    dt_mpc: float = 0.2,
     force: float = 20.0,
-    max_outer: int = 4,
-    max_inner: int = 25,
+    max_outer: int = 3,
+    max_inner: int = 15,
+    rho0: float = 10.0,
     seed: int = 0,
     gui: bool = False,
     w_p: float = 10.0,
@@ -88,7 +92,9 @@ def run(
 
             con = TrajectoryConstraint(lambda xs, us: model.position(xs[..., :7]), box, "ee_box")
             t0 = time.perf_counter()
-            res = solve_shooting(f, x0, u, cost, [con], jacobians=jac, max_outer=max_outer, max_inner=max_inner)
+            res = solve_shooting(
+                f, x0, u, cost, [con], jacobians=jac, max_outer=max_outer, max_inner=max_inner, rho0=rho0
+            )
             solve_time = time.perf_counter() - t0
             u = res.u
             ee = model.position(q)
@@ -149,8 +155,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     duration = args.duration or (2.0 if args.quick else 60.0)
     push = (0.8, 1.3) if args.quick else (20.0, 30.0)
     horizon = 10 if args.quick else 50
-    log = run(duration, push, horizon=horizon, seed=args.seed, gui=args.gui,
-              max_outer=2 if args.quick else 4, max_inner=10 if args.quick else 25)  # fmt: skip
+    log = run(duration, push, horizon=horizon, dt_mpc=0.1 if args.quick else 0.2, seed=args.seed,
+              gui=args.gui, max_outer=2 if args.quick else 3, max_inner=10 if args.quick else 15)  # fmt: skip
     t = np.asarray(log["t"])
     c = np.asarray(log["constraint_sq"])
     before = t < push[0]
@@ -171,7 +177,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     res = {
         "log": log,
         "summary": summary,
-        "config": {"duration": duration, "push": push, "horizon": horizon, "dt_mpc": 0.1,
+        "config": {"duration": duration, "push": push, "horizon": horizon, "dt_mpc": 0.1 if args.quick else 0.2,
                    "box_center": BOX_CENTER, "box_half_width": BOX_HALF, "quick": args.quick},
     }  # fmt: skip
     save_results(args.out, NAME, res, _plot(log, push))
