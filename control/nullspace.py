@@ -279,7 +279,7 @@ def task_priority_step(
 
 
 def _value_and_jacobian(
-    f: Callable[[torch.Tensor], torch.Tensor], q: torch.Tensor
+    f: Callable[[torch.Tensor], torch.Tensor], q: torch.Tensor, name: str = "f"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``f(q) (*B, m)`` and its per-sample Jacobian ``(*B, m, n)`` (f must act sample-wise)."""
 
@@ -287,6 +287,9 @@ def _value_and_jacobian(
 
     def summed(qq: torch.Tensor):
         out = f(qq)
+        if not isinstance(out, torch.Tensor) or out.ndim == 0 or out.shape[:-1] != qq.shape[:-1]:
+            shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise ValueError(f"{name} must return shape (*B, m) with B={tuple(qq.shape[:-1])}, got {shape}")
         return out.reshape(n_batch, out.shape[-1]).sum(0), out
 
     Jt, out = torch.func.jacrev(summed, has_aux=True)(q)  # (m, *B, n), (*B, m)
@@ -394,8 +397,8 @@ def hierarchical_ik(
     while it < max_iter:
         it += 1
         Js, errs = [], []
-        for f, x in zip(tasks, targets):
-            val, J = _value_and_jacobian(f, q)
+        for i, (f, x) in enumerate(zip(tasks, targets)):
+            val, J = _value_and_jacobian(f, q, f"tasks[{i}]")
             Js.append(J)
             errs.append(x - val)  # δx_i = x_i - f_i(q_k)
         n_j += 1
@@ -778,6 +781,7 @@ class BilevelILQRResult:
         stationarity: ``(*B,)`` the violation term of the merit: ``‖∇g_1ᵀ g_1‖_1`` (the KKT residual
             of the lower level) for ``Merit.KKT_L1``, ``‖g_1‖²`` for ``Merit.PENALTY``.
         history: per iteration the ``(*B,)`` merit values.
+        step_sizes: per iteration the ``(*B,)`` accepted step sizes ``α`` (0 where none was accepted).
     """
 
     u: torch.Tensor
@@ -790,6 +794,7 @@ class BilevelILQRResult:
     secondary_cost: torch.Tensor
     stationarity: torch.Tensor
     history: list[torch.Tensor] = field(default_factory=list)
+    step_sizes: list[torch.Tensor] = field(default_factory=list)
 
 
 def bilevel_hierarchical_ilqr(
@@ -802,6 +807,7 @@ def bilevel_hierarchical_ilqr(
     rtol: float | None = None,
     max_iter: int = 50,
     tol: float = 1e-9,
+    ftol: float = 1e-12,
     max_line_search: int = 30,
     merit: Merit | str = "kkt_l1",
     second_order_correction: bool = True,
@@ -836,7 +842,8 @@ def bilevel_hierarchical_ilqr(
         second_order_correction: when a trial point is rejected, also try it followed by the
             Gauss–Newton restoration step ``-∇g_1^† g_1`` evaluated there (Nocedal & Wright 18.3)
             before halving the step; it leaves the quadratic case (one exact step) unchanged.
-        max_iter, tol, max_line_search: stopping parameters (``tol`` on ``‖α Δu‖_∞``).
+        max_iter, tol, ftol, max_line_search: stopping parameters: converged when an accepted step
+            has ``‖u_{k+1} - u_k‖_∞ < tol`` or changes the merit by at most ``ftol (1 + |M|)``.
 
     Returns:
         :class:`BilevelILQRResult`.
@@ -854,13 +861,14 @@ def bilevel_hierarchical_ilqr(
     if not (isinstance(max_iter, int) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive int, got {max_iter!r}")
     damping = _check_nonneg(damping, "damping")
+    ftol = _check_nonneg(ftol, "ftol")
     merit = Merit.parse(merit)
     batch = u0.shape[:-1]
     n_f = n_j = 0
 
     def evaluate(u: torch.Tensor):
-        r1, J1 = _value_and_jacobian(g1, u)
-        r2, J2 = _value_and_jacobian(g2, u)
+        r1, J1 = _value_and_jacobian(g1, u, "g1")
+        r2, J2 = _value_and_jacobian(g2, u, "g2")
         for name, r in (("g1", r1), ("g2", r2)):
             if r.shape[:-1] != batch:
                 raise ValueError(f"{name} must return shape (*B, m) with B={tuple(batch)}, got {tuple(r.shape)}")
@@ -883,6 +891,7 @@ def bilevel_hierarchical_ilqr(
     converged = torch.zeros(batch, dtype=torch.bool, device=u.device)
     history: list[torch.Tensor] = []
     it = 0
+    step_sizes: list[torch.Tensor] = []
     Rb = R.expand(*batch, M_, M_)
     while it < max_iter:
         it += 1
@@ -951,8 +960,11 @@ def bilevel_hierarchical_ilqr(
         # μ ← 10 μ when no step size was accepted (the violation term then needs more weight)
         mu = torch.where(~accepted & ~converged, (10.0 * mu).clamp(max=_MAX_PENALTY), mu)
         step = (u - u_old).abs().amax(-1)
-        converged = converged | (accepted & (step < tol))
-        history.append((sec + mu * stat).detach())
+        m1 = sec + mu * stat
+        small_change = (m0 - m1).abs() <= ftol * (1.0 + m0.abs())  # stop on the change in merit
+        converged = converged | (accepted & ((step < tol) | small_change))
+        history.append(m1.detach())
+        step_sizes.append(torch.where(accepted, alpha, torch.zeros_like(alpha)).detach())
         if bool(converged.all()):
             break
     sec, stat = merit_parts(u, r1, J1, r2)
@@ -967,4 +979,5 @@ def bilevel_hierarchical_ilqr(
         secondary_cost=sec,
         stationarity=stat,
         history=history,
+        step_sizes=step_sizes,
     )

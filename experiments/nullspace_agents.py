@@ -224,16 +224,27 @@ def planar_arm(
         X = states(u)
         return ilqr_w2 * (X[..., tm : T - 1, 2:4] - math.pi / 2).reshape(*u.shape[:-1], -1)
 
-    # cold start: the arm resting at q_init (zero accelerations)
+    # cold start: the arm resting at q_init (zero accelerations); both merit functions of Chapter 5
     u0 = torch.zeros(T * nu, dtype=DT)
-    t0 = time.perf_counter()
-    il = bilevel_hierarchical_ilqr(g1, g2, u0, R_il, max_iter=ilqr_iters)
-    ilqr_time = time.perf_counter() - t0
-    X3 = torch.cat([x0, states(il.u).reshape(-1)]).reshape(T + 1, nx)
-    # the same iLQR without the secondary task (empty g2) as a reference for the primary-only motion
-    il0 = bilevel_hierarchical_ilqr(g1, lambda u: u[..., :0], u0, R_il, max_iter=ilqr_iters)
-    X0 = torch.cat([x0, states(il0.u).reshape(-1)]).reshape(T + 1, nx)
     ee = lambda X, t: planar_arm_fk(X[t, :4], lengths)  # noqa: E731
+    ilqr_out, ilqr_X = {}, {}
+    for merit in ("kkt_l1", "penalty"):
+        t0 = time.perf_counter()
+        il = bilevel_hierarchical_ilqr(g1, g2, u0, R_il, max_iter=ilqr_iters, ftol=1e-8, merit=merit)
+        ilqr_time = time.perf_counter() - t0
+        X3 = torch.cat([x0, states(il.u).reshape(-1)]).reshape(T + 1, nx)
+        ilqr_X[merit] = X3
+        ilqr_out[merit] = {
+            "iterations": il.iterations, "converged": bool(il.converged), "time_s": ilqr_time,
+            "primary_cost": float(il.primary_cost), "secondary_cost": float(il.secondary_cost),
+            "pick_error": float((ee(X3, tm) - cup_pick).norm()),
+            "place_error": float((ee(X3, T) - cup_place).norm()),
+            "with_secondary": angle_stats(X3),
+        }  # fmt: skip
+    # the same iLQR without the secondary task (empty g2) as a reference for the primary-only motion
+    il0 = bilevel_hierarchical_ilqr(g1, lambda u: u[..., :0], u0, R_il, max_iter=ilqr_iters, ftol=1e-8)
+    X0 = torch.cat([x0, states(il0.u).reshape(-1)]).reshape(T + 1, nx)
+    X3 = ilqr_X["kkt_l1"]
     return {
         "T": T, "dt": dt, "r": r, "prec": prec, "prec2": prec2, "lengths": lengths, "q_init": q_init,
         "q_pick": q_pick, "q_place": q_place, "cup_pick": cup_pick, "cup_place": cup_place,
@@ -244,12 +255,8 @@ def planar_arm(
             "place_error": float((ee(X2, T) - cup_place).norm()),
         },
         "bilevel_ilqr": {
-            "w2": ilqr_w2, "r": ilqr_r, "max_iter": ilqr_iters,
-            "iterations": il.iterations, "converged": bool(il.converged), "time_s": ilqr_time,
-            "primary_cost": float(il.primary_cost), "stationarity": float(il.stationarity),
-            "pick_error": float((ee(X3, tm) - cup_pick).norm()),
-            "place_error": float((ee(X3, T) - cup_place).norm()),
-            "without_secondary": angle_stats(X0), "with_secondary": angle_stats(X3),
+            "w2": ilqr_w2, "r": ilqr_r, "max_iter": ilqr_iters, "without_secondary": angle_stats(X0),
+            "primary_only_iterations": il0.iterations, **ilqr_out,
         },
         "_trajs": {"primary": X1, "nullspace": X2, "ilqr_primary": X0, "ilqr": X3},
     }  # fmt: skip
@@ -290,7 +297,8 @@ def _plot(ra: dict, rb: dict):
         f"  without {rb['lqt']['without_secondary']['mean_abs_error_middle_half_deg']:.1f}°, "
         f"with {rb['lqt']['with_secondary']['mean_abs_error_middle_half_deg']:.2f}°\n"
         f"  primary cost change {rb['lqt']['primary_cost_change']:.2e}\n"
-        f"arm, bilevel iLQR: with {rb['bilevel_ilqr']['with_secondary']['mean_abs_error_middle_half_deg']:.2f}°"
+        f"arm, bilevel iLQR (KKT merit): with "
+        f"{rb['bilevel_ilqr']['kkt_l1']['with_secondary']['mean_abs_error_middle_half_deg']:.2f}°"
     )
     axes[0, 1].text(0.0, 0.5, txt, fontsize=9, va="center", family="monospace")
     lengths = rb["lengths"]

@@ -134,9 +134,7 @@ def test_damped_pinv_matches_eq_5_8_and_limit():
     np.testing.assert_allclose(X, ref1, atol=1e-12)
     np.testing.assert_allclose(X, ref2, atol=1e-12)
     # damping limit: λ → 0 recovers the Moore–Penrose inverse
-    errs = [
-        np.abs(pinv(_t(J), damping=lam_).numpy() - np.linalg.pinv(J)).max() for lam_ in (1e-2, 1e-4, 1e-6)
-    ]
+    errs = [np.abs(pinv(_t(J), damping=lam_).numpy() - np.linalg.pinv(J)).max() for lam_ in (1e-2, 1e-4, 1e-6)]
     assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-5
     # damped nullspace (A.8) from a numpy SVD
     U, S, Vt = np.linalg.svd(J)
@@ -242,15 +240,11 @@ def test_task_priority_batched_and_gradcheck():
     e2 = torch.randn(3, 2, dtype=DT, generator=g, requires_grad=True)
     dq = task_priority_step([J1, J2], [e1, e2]).dq
     for b in range(3):
-        np.testing.assert_allclose(
-            dq[b].detach(), task_priority_step([J1[b], J2[b]], [e1[b], e2[b]]).dq.detach()
-        )
+        np.testing.assert_allclose(dq[b].detach(), task_priority_step([J1[b], J2[b]], [e1[b], e2[b]]).dq.detach())
     assert torch.autograd.gradcheck(
         lambda a, b, c, d: task_priority_step([a, b], [c, d], damping=1e-3).dq, (J1[0], J2[0], e1[0], e2[0])
     )
-    assert torch.autograd.gradcheck(
-        lambda a, b, c, d: task_priority_step([a, b], [c, d]).dq, (J1, J2, e1, e2)
-    )
+    assert torch.autograd.gradcheck(lambda a, b, c, d: task_priority_step([a, b], [c, d]).dq, (J1, J2, e1, e2))
 
 
 def test_hierarchical_ik_planar_arm_vs_scipy_slsqp():
@@ -278,9 +272,7 @@ def test_hierarchical_ik_planar_arm_vs_scipy_slsqp():
     np.testing.assert_allclose(res.q.numpy(), ref.x, atol=1e-6)
     # batched IK equals the per-sample runs, with a merit history that never increases
     Q0 = _t(np.stack([q0, q0 + 0.2, q0 - 0.1]))
-    resb = hierarchical_ik(
-        [lambda q: planar_fk_torch(q, lengths), lambda q: q], [_t(x1), _t(q_ref)], Q0, max_iter=200
-    )
+    resb = hierarchical_ik([lambda q: planar_fk_torch(q, lengths), lambda q: q], [_t(x1), _t(q_ref)], Q0, max_iter=200)
     for b in range(3):
         rb = hierarchical_ik(
             [lambda q: planar_fk_torch(q, lengths), lambda q: q], [_t(x1), _t(q_ref)], Q0[b], max_iter=200
@@ -375,9 +367,21 @@ def test_nullspace_lqt_vs_numpy_hierarchy_and_primary_cost():
     N = res.nullspaces[0].numpy()
     H2 = Su.T @ Qs[1] @ Su + R
     g2 = Su.T @ Qs[1] @ (mus[1] - res.x_levels[0].numpy()) - R @ res.u_levels[0].numpy()
-    np.testing.assert_allclose(
-        N @ np.linalg.pinv(N @ H2 @ N) @ N @ g2, np.linalg.pinv(N @ H2 @ N) @ g2, atol=1e-8
-    )
+    np.testing.assert_allclose(N @ np.linalg.pinv(N @ H2 @ N) @ N @ g2, np.linalg.pinv(N @ H2 @ N) @ g2, atol=1e-8)
+
+
+def test_nullspace_lqt_level1_is_batch_lqt_and_uses_lqt_transfer_matrices():
+    from control.dynamics import double_integrator
+    from control.lqt import batch_lqt, transfer_matrices
+
+    Sx, Su, x0, Qs, mus, R = _lqt_problem(T=10, seed=13)
+    A, B = double_integrator(2, 0.1)
+    Sx_t, Su_t = transfer_matrices(A, B, horizon=10)
+    np.testing.assert_allclose(Sx_t.numpy(), Sx, atol=1e-12)
+    np.testing.assert_allclose(Su_t.numpy(), Su, atol=1e-12)
+    res = nullspace_lqt(Sx_t, Su_t, _t(x0), [_t(Qs[0]), _t(Qs[1])], [_t(mus[0]), _t(mus[1])], _t(R))
+    ref = batch_lqt(A, B, _t(x0), _t(mus[0]).reshape(10, 4), _t(Qs[0]), _t(R), horizon=10)
+    np.testing.assert_allclose(res.u_levels[0].numpy(), ref.u.reshape(-1).numpy(), atol=1e-9)
 
 
 def test_nullspace_lqt_batched_and_gradcheck():
@@ -585,6 +589,11 @@ def test_bilevel_ilqr_nonlinear_vs_scipy():
     )
     assert ref.success
     np.testing.assert_allclose(res.u.numpy(), ref.x, atol=1e-5)
+    for merit, soc in (("penalty", True), ("kkt_l1", False)):
+        other = bilevel_hierarchical_ilqr(
+            g1, g2, torch.zeros(6, dtype=DT), R, max_iter=200, merit=merit, second_order_correction=soc
+        )
+        np.testing.assert_allclose(other.u.numpy(), ref.x, atol=1e-5)
     # batched run equals the per-sample runs
     U0 = torch.stack([torch.zeros(6, dtype=DT), 0.1 * torch.ones(6, dtype=DT)])
     rb = bilevel_hierarchical_ilqr(g1, g2, U0, R, max_iter=100)
@@ -601,3 +610,7 @@ def test_bilevel_ilqr_bad_input():
         bilevel_hierarchical_ilqr(None, lambda u: u, torch.zeros(3, dtype=DT), R)
     with pytest.raises(ValueError, match="mu0"):
         bilevel_hierarchical_ilqr(lambda u: u, lambda u: u, torch.zeros(3, dtype=DT), R, mu0=-1.0)
+    with pytest.raises(ValueError, match="merit must be one of 'kkt_l1', 'penalty'"):
+        bilevel_hierarchical_ilqr(lambda u: u, lambda u: u, torch.zeros(3, dtype=DT), R, merit="l2")
+    with pytest.raises(ValueError, match="g1 must return shape"):
+        bilevel_hierarchical_ilqr(lambda u: u.sum(), lambda u: u, torch.zeros(3, dtype=DT), R)

@@ -28,8 +28,7 @@ def test_nullspace_agents_quick(tmp_path):
     # held only where it does not conflict with the pick and place states
     assert lqt["with_secondary"]["error_first_hold_step_deg"] > 5.0
     il = b["bilevel_ilqr"]
-    assert il["pick_error"] < 1e-3 and il["place_error"] < 1e-3
-    assert (
-        il["with_secondary"]["mean_abs_error_middle_half_deg"]
-        < il["without_secondary"]["mean_abs_error_middle_half_deg"]
-    )
+    for merit, tol in (("kkt_l1", 1e-3), ("penalty", 2e-2)):  # 15 iterations in --quick
+        assert il[merit]["pick_error"] < tol and il[merit]["place_error"] < tol
+        mid = il[merit]["with_secondary"]["mean_abs_error_middle_half_deg"]
+        assert mid < 0.2 * il["without_secondary"]["mean_abs_error_middle_half_deg"]
