@@ -2,8 +2,8 @@
 end-effector position, pushed off course between 20 and 30 s (Section 3.5.4, Fig. 3.7).
 
 Plant: the torque-controlled PyBullet Panda of :mod:`experiments.scenes.panda` (240 Hz). Every
-``dt_mpc = 0.2`` s (0.1 s in quick mode) an ALSPG direct-shooting problem (Eqs. 3.9–3.10, :func:`control.shooting.solve_shooting`)
-is solved from the measured joint state, with a double-integrator joint model
+``dt_mpc = 0.2`` s (0.1 s in quick mode) an ALSPG direct-shooting problem (Eqs. 3.9–3.10,
+:func:`control.shooting.solve_shooting`) is solved from the measured joint state, with a double-integrator joint model
 (:func:`control.dynamics.double_integrator`, control = joint accelerations) over a horizon of
 ``H = 50`` steps::
 
