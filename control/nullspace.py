@@ -469,7 +469,7 @@ class NullspaceLQTResult:
     state_costs: torch.Tensor
 
 
-def _check_lqt_inputs(Sx, Su, x0, Qs, mus, R):
+def _check_lqt_inputs(Sx, Su, x0, Qs, mus, R, q_names=None, mu_names=None):
     Su = _check_tensor(Su, "Su", 2)
     Sx = _check_tensor(Sx, "Sx", 2)
     x0 = _check_tensor(x0, "x0", 1)
@@ -484,14 +484,16 @@ def _check_lqt_inputs(Sx, Su, x0, Qs, mus, R):
     _check_pd(R, "R")
     if len(Qs) == 0 or len(Qs) != len(mus):
         raise ValueError(f"Qs and mus must be non-empty lists of equal length, got {len(Qs)} and {len(mus)}")
-    Qs = [_check_tensor(Q, f"Qs[{k}]", 2) for k, Q in enumerate(Qs)]
-    mus = [_check_tensor(mu, f"mus[{k}]", 1) for k, mu in enumerate(mus)]
+    qn = q_names or [f"Qs[{k}]" for k in range(len(Qs))]
+    mn = mu_names or [f"mus[{k}]" for k in range(len(mus))]
+    Qs = [_check_tensor(Q, qn[k], 2) for k, Q in enumerate(Qs)]
+    mus = [_check_tensor(mu, mn[k], 1) for k, mu in enumerate(mus)]
     for k, (Q, mu) in enumerate(zip(Qs, mus)):
         if Q.shape[-2:] != (N, N):
-            raise ValueError(f"Qs[{k}] must have shape (*B, {N}, {N}), got {tuple(Q.shape)}")
-        _check_psd(Q, f"Qs[{k}]")
+            raise ValueError(f"{qn[k]} must have shape (*B, {N}, {N}), got {tuple(Q.shape)}")
+        _check_psd(Q, qn[k])
         if mu.shape[-1] != N:
-            raise ValueError(f"mus[{k}] must have last dimension {N}, got {tuple(mu.shape)}")
+            raise ValueError(f"{mn[k]} must have last dimension {N}, got {tuple(mu.shape)}")
     return Sx, Su, x0, Qs, mus, R
 
 
@@ -653,7 +655,9 @@ def nullspace_sls(
     if M_ % T != 0:
         raise ValueError(f"Su must have T·nu columns with T={T}, got {M_}")
     nx, nu = state_dim, M_ // T
-    Sx0, Su0, _, Qs, mus, R = _check_lqt_inputs(Sx, Su, Sx.new_zeros(N_), [Q1, Q2], [mu1, mu2], R)
+    _, _, _, Qs, mus, R = _check_lqt_inputs(
+        Sx, Su, Sx.new_zeros(N_), [Q1, Q2], [mu1, mu2], R, ["Q1", "Q2"], ["mu1", "mu2"]
+    )
     Q1, Q2 = Qs
     mu1, mu2 = mus
     damping = _check_nonneg(damping, "damping")

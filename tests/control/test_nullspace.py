@@ -495,6 +495,19 @@ def test_nullspace_sls_against_numpy_and_primary_cost():
     np.testing.assert_allclose(x, res.Phi_x.numpy() @ w + res.d_x.numpy(), atol=1e-8)
 
 
+def test_nullspace_sls_batched_equals_loop():
+    A, B, Sx, Su, Q1, mu1, Q2, mu2, R = _sls_problem(T=6)
+    rng = _rng(14)
+    mu2b = _t(np.stack([mu2, rng.standard_normal(mu2.shape), rng.standard_normal(mu2.shape)]))
+    Q2b = _t(np.stack([Q2, 2.0 * Q2, 0.5 * Q2]))
+    res = nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(mu1), Q2b, mu2b, _t(R), state_dim=4)
+    for b in range(3):
+        r = nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(mu1), Q2b[b], mu2b[b], _t(R), state_dim=4)
+        np.testing.assert_allclose(res.K[b].numpy(), r.K.numpy(), atol=1e-10)
+        np.testing.assert_allclose(res.k[b].numpy(), r.k.numpy(), atol=1e-10)
+        assert abs(float(res.primary_cost[b] - r.primary_cost)) < 1e-8
+
+
 def test_nullspace_sls_gradcheck():
     A, B, Sx, Su, Q1, mu1, Q2, mu2, R = _sls_problem(T=6)
     m2 = _t(mu2).requires_grad_(True)
@@ -513,7 +526,7 @@ def test_nullspace_sls_bad_input():
         nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(mu1), _t(Q2), _t(mu2), _t(R), state_dim=5)
     with pytest.raises(ValueError, match="Sx must be square"):
         nullspace_sls(_t(Sx[:, :4]), _t(Su), _t(Q1), _t(mu1), _t(Q2), _t(mu2), _t(R), state_dim=4)
-    with pytest.raises(ValueError, match="Qs\\[1\\]"):
+    with pytest.raises(ValueError, match="Q2 must be positive semi-definite"):
         nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(mu1), _t(-Q2 - np.eye(24)), _t(mu2), _t(R), state_dim=4)
 
 
