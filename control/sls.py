@@ -530,8 +530,13 @@ class Correlation:
 
 
 def build_precision(
-    N: int, nx: int, terms: Sequence[Viapoint | Correlation], dtype=torch.float64, device=None
-) -> tuple[torch.Tensor, torch.Tensor]:
+    N: int,
+    nx: int,
+    terms: Sequence[Viapoint | Correlation],
+    dtype=torch.float64,
+    device=None,
+    return_constant: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor] | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Stacked precision ``Q`` ``(N*nx, N*nx)`` and linear term ``q`` ``(N*nx,)``: terms ``= x'Qx - 2q'x + c``.
 
     A :class:`Viapoint` adds ``Q`` to block ``(t, t)`` and ``Q target`` to ``q_t``. A
@@ -543,10 +548,13 @@ def build_precision(
 
     Returns:
         Q: ``(N*nx, N*nx)`` symmetric PSD; q: ``(N*nx,)``. Pass ``q`` to :func:`esls`/:func:`isls`.
+        With ``return_constant`` also the constant ``c`` (a 0-d tensor), so that ``x'Qx - 2q'x + c``
+        is the exact sum of the terms.
     """
     Q = torch.zeros(N * nx, N * nx, dtype=dtype, device=device)
     q = torch.zeros(N * nx, dtype=dtype, device=device)
     eye = torch.eye(nx, dtype=dtype, device=device)
+    const = torch.zeros((), dtype=dtype, device=device)
 
     def blk(t: int) -> slice:
         if not (isinstance(t, int) and 0 <= t < N):
@@ -562,6 +570,7 @@ def build_precision(
             s = blk(term.t)
             Q[s, s] += term.Q
             q[s] += term.Q @ term.target
+            const = const + term.target @ term.Q @ term.target
         elif isinstance(term, Correlation):
             C = eye if term.C is None else term.C
             c = torch.zeros(nx, dtype=dtype, device=device) if term.c is None else term.c
@@ -576,8 +585,11 @@ def build_precision(
             Q[s2, s1] += -Qc @ C
             q[s1] += -C.T @ Qc @ c
             q[s2] += Qc @ c
+            const = const + c @ Qc @ c
         else:
             raise TypeError(f"terms[{i}] must be a Viapoint or a Correlation, got {type(term).__name__}")
+    if return_constant:
+        return 0.5 * (Q + Q.T), q, const
     return 0.5 * (Q + Q.T), q
 
 
@@ -586,16 +598,18 @@ def build_precision(
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class QuadraticCost:
-    """Stacked quadratic cost ``x'Qx - 2q'x + u'Ru - 2r'u`` (``= ||x - x_d||^2_Q + ||u - u_d||^2_R + const``).
+    """Stacked quadratic cost ``x'Qx - 2q'x + u'Ru - 2r'u + const`` (``= ||x - x_d||^2_Q + ||u - u_d||^2_R``).
 
     Attributes:
-        Q: ``(N*nx, N*nx)`` PSD; q: ``(N*nx,)``; R: ``(N*nu, N*nu)`` PD; r: ``(N*nu,)``.
+        Q: ``(N*nx, N*nx)`` PSD; q: ``(N*nx,)``; R: ``(N*nu, N*nu)`` PD; r: ``(N*nu,)``;
+        const: constant (only changes reported values, e.g. from ``build_precision(return_constant=True)``).
     """
 
     Q: torch.Tensor
     q: torch.Tensor
     R: torch.Tensor
     r: torch.Tensor
+    const: float = 0.0
 
     @staticmethod
     def tracking(Q: torch.Tensor, R: torch.Tensor, x_d: torch.Tensor, u_d: torch.Tensor | None = None) -> QuadraticCost:
@@ -608,7 +622,8 @@ class QuadraticCost:
         """Value for ``x`` ``(*B, N, nx)``, ``u`` ``(*B, N, nu)``; returns ``(*B,)``."""
         xs = x.reshape(*x.shape[:-2], -1)
         us = u.reshape(*u.shape[:-2], -1)
-        return (xs * (_mv(self.Q, xs) - 2 * self.q)).sum(-1) + (us * (_mv(self.R, us) - 2 * self.r)).sum(-1)
+        quad = (xs * (_mv(self.Q, xs) - 2 * self.q)).sum(-1) + (us * (_mv(self.R, us) - 2 * self.r)).sum(-1)
+        return quad + self.const
 
 
 @dataclass(frozen=True)

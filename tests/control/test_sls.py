@@ -195,13 +195,14 @@ def test_build_precision_matches_explicit_cost():
     Qc = _rand_psd(g, nx)
     Qv = _rand_psd(g, nx)
     tgt = torch.randn(nx, generator=g, dtype=D)
-    Q, q = build_precision(N, nx, [Correlation(1, 4, Qc, C, c), Viapoint(1, tgt, Qv)])
+    Q, q, k0 = build_precision(N, nx, [Correlation(1, 4, Qc, C, c), Viapoint(1, tgt, Qv)], return_constant=True)
     x = torch.randn(N, nx, generator=g, dtype=D)
     e = C @ x[1] + c - x[4]
     explicit = e @ Qc @ e + (x[1] - tgt) @ Qv @ (x[1] - tgt)
     const = c @ Qc @ c + tgt @ Qv @ tgt
     xs = x.reshape(-1)
     assert float(xs @ Q @ xs - 2 * q @ xs + const) == pytest.approx(float(explicit), rel=1e-10)
+    assert float(k0) == pytest.approx(float(const), rel=1e-12)
 
 
 def _pendulum(x, u, dt=0.1):
