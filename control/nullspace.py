@@ -576,6 +576,8 @@ class NullspaceSLSResult:
         primary_cost, primary_cost_1: ``(*B,)`` expected primary state cost
             ``‖Φx Σ_w^{1/2}‖²_{Q⁽¹⁾} + ‖d_x - μ⁽¹⁾‖²_{Q⁽¹⁾}`` with and without the secondary task.
         secondary_cost, secondary_cost_1: the same for task 2 (state and control parts).
+        F_1: ``(*B, M, N)``, F_2: ``(*B, M, N)``, F_u2: ``(*B, M, M)`` adaptation maps (with
+            ``adaptation=True``, else ``None``): ``k = F_1 μ⁽¹⁾ + F_2 μ⁽²⁾ + F_u2 μ_u⁽²⁾``, see :meth:`adapt`.
     """
 
     Phi_x: torch.Tensor
@@ -592,6 +594,33 @@ class NullspaceSLSResult:
     primary_cost_1: torch.Tensor
     secondary_cost: torch.Tensor
     secondary_cost_1: torch.Tensor
+    F_1: torch.Tensor | None = None
+    F_2: torch.Tensor | None = None
+    F_u2: torch.Tensor | None = None
+
+    def adapt(self, mu1: torch.Tensor, mu2: torch.Tensor, mu_u2: torch.Tensor | None = None) -> torch.Tensor:
+        """Feedforward ``k (*B, M)`` for new references by matrix–vector products (Section 5.4).
+
+        The references enter ``δd_u*`` (5.16) and ``d_u⁽¹⁾`` (A.26) linearly while ``K`` does not
+        depend on them, so ``k = (I - K Su) d_u`` is a fixed linear map of ``(μ⁽¹⁾, μ⁽²⁾, μ_u⁽²⁾)``
+        (the same observation as Section 4.3.2's adaptation of eSLS).
+
+        Args:
+            mu1, mu2: ``(*B, N)`` new stacked references; mu_u2: optional ``(*B, M)``.
+        """
+        if self.F_1 is None:
+            raise ValueError("adapt needs the maps: call nullspace_sls(..., adaptation=True)")
+        mu1 = _check_tensor(mu1, "mu1", 1)
+        mu2 = _check_tensor(mu2, "mu2", 1)
+        if mu1.shape[-1] != self.F_1.shape[-1] or mu2.shape[-1] != self.F_2.shape[-1]:
+            raise ValueError(f"mu1 and mu2 must have last dimension {self.F_1.shape[-1]}")
+        k = (self.F_1 @ mu1.unsqueeze(-1) + self.F_2 @ mu2.unsqueeze(-1)).squeeze(-1)
+        if mu_u2 is not None:
+            mu_u2 = _check_tensor(mu_u2, "mu_u2", 1)
+            if mu_u2.shape[-1] != self.F_u2.shape[-1]:
+                raise ValueError(f"mu_u2 must have last dimension {self.F_u2.shape[-1]}")
+            k = k + (self.F_u2 @ mu_u2.unsqueeze(-1)).squeeze(-1)
+        return k
 
 
 def nullspace_sls(
@@ -607,6 +636,7 @@ def nullspace_sls(
     sigma_w: torch.Tensor | None = None,
     damping: float = 0.0,
     rtol: float | None = None,
+    adaptation: bool = False,
 ) -> NullspaceSLSResult:
     """Nullspace feedback controller in system level synthesis (Section 5.4).
 
@@ -640,6 +670,7 @@ def nullspace_sls(
         sigma_w: optional ``(*B, N)`` noise standard deviations for the reported expected costs
             (default 1).
         damping, rtol: nullspace/pseudoinverse options.
+        adaptation: also return the maps ``F_1, F_2, F_u2`` of :meth:`NullspaceSLSResult.adapt`.
 
     Returns:
         :class:`NullspaceSLSResult`. Differentiable w.r.t. the references and precision values.
@@ -711,11 +742,21 @@ def nullspace_sls(
     N = nullspace(Q1 @ Su, damping=damping, rtol=rtol)
     H2 = N @ (Su.mT @ Q2 @ Su + R) @ N
     g2 = mv(Su.mT @ Q2, mu2 - d_x1) + mv(R, mu_u2 - d_u1)
-    d_u = d_u1 + mv(pinv(H2, rtol=rtol), g2)
+    H2p = pinv(H2, rtol=rtol)
+    d_u = d_u1 + mv(H2p, g2)
     d_x = mv(Su, d_u)
     # K = Φu Φx^-1 (Φx is lower block triangular with identity diagonal blocks): solve, not invert
     K = feedback_from_responses(Phi_x, Phi_u)
     k = d_u - mv(K @ Su, d_u)  # k = (I - K Su) d_u
+    F_1 = F_2 = F_u2 = None
+    if adaptation:
+        # d_u⁽¹⁾ = G_1 μ⁽¹⁾ with G_1 = H_1^-1 Suᵀ Q⁽¹⁾; d_u = [G_1 - P (Suᵀ Q⁽²⁾ Su + R) G_1] μ⁽¹⁾
+        # + P Suᵀ Q⁽²⁾ μ⁽²⁾ + P R μ_u⁽²⁾ with P = (N (Suᵀ Q⁽²⁾ Su + R) N)^†, and k = (I - K Su) d_u.
+        G1 = trailing_solve(fb.U.expand(*batch, M_, M_), Su.mT @ Q1)  # (*B, M, N)
+        IKS = torch.eye(M_, dtype=Su.dtype, device=Su.device) - K @ Su  # (*B, M, M)
+        F_1 = IKS @ (G1 - H2p @ ((Su.mT @ Q2 @ Su + R) @ G1))
+        F_2 = IKS @ (H2p @ (Su.mT @ Q2))
+        F_u2 = IKS @ (H2p @ R)
 
     def exp_cost(Px, dx, Q, mu):
         Pw = Px * sigma_w.unsqueeze(-2)  # (*B, N, N) Φx Σ_w^{1/2}
@@ -740,6 +781,9 @@ def nullspace_sls(
         primary_cost_1=exp_cost(Phi_x1, d_x1, Q1, mu1),
         secondary_cost=exp_cost(Phi_x, d_x, Q2, mu2) + exp_ucost(Phi_u, d_u),
         secondary_cost_1=exp_cost(Phi_x1, d_x1, Q2, mu2) + exp_ucost(Phi_u1, d_u1),
+        F_1=F_1,
+        F_2=F_2,
+        F_u2=F_u2,
     )
 
 

@@ -223,8 +223,17 @@ def fig56(T: int = 100, dt: float = 0.1, n_runs: int = 10, noise: float = 0.01, 
     sigma_w = torch.full((N * nx,), noise, dtype=DT)
     sigma_w[:nx] = init_std
     t0 = time.perf_counter()
-    res = nullspace_sls(Sx, Su, Q1, mu1, Q2, mu2, R, state_dim=nx, sigma_w=sigma_w)
+    res = nullspace_sls(Sx, Su, Q1, mu1, Q2, mu2, R, state_dim=nx, sigma_w=sigma_w, adaptation=True)
     solve_time = time.perf_counter() - t0
+    # fast adaptation (Section 5.4): a new secondary viapoint changes only k, by matrix-vector products
+    _, mu2_new = _stack(N, nx, [(t30, Wp, _state(purple30 + torch.tensor([0.4, -0.3], dtype=DT))),
+                                (t70, Wp, _state(purple70))], offset=0)  # fmt: skip
+    t0 = time.perf_counter()
+    k_adapt = res.adapt(mu1, mu2_new)
+    adapt_time = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    k_resolve = nullspace_sls(Sx, Su, Q1, mu1, Q2, mu2_new, R, state_dim=nx).k
+    resolve_time = time.perf_counter() - t0
     K1 = feedback_from_responses(res.Phi_x1, res.Phi_u1)
     k1 = res.d_u1 - K1 @ (Su @ res.d_u1)
     g = torch.Generator().manual_seed(seed)
@@ -256,6 +265,9 @@ def fig56(T: int = 100, dt: float = 0.1, n_runs: int = 10, noise: float = 0.01, 
         "expected_secondary_cost": {"primary": float(res.secondary_cost_1),
                                     "nullspace": float(res.secondary_cost)},
         "controller_solve_time_s": solve_time, "summary": summary,
+        "adaptation": {"time_s": adapt_time, "resolve_time_s": resolve_time,
+                       "speedup": resolve_time / max(adapt_time, 1e-12),
+                       "max_abs_diff_k": float((k_adapt - k_resolve).abs().max())},
         "targets": {"green40": green40, "green70": green70, "goal": goal, "purple30": purple30,
                     "purple70": purple70},
         "_trajs": {"primary": X1, "nullspace": Xn,
@@ -310,9 +322,7 @@ def _plot(r52: dict, r53: dict, r56: dict):
     for ax, key in zip(axes[1, 1:], ("primary", "nullspace")):
         X = r56["_trajs"][key].numpy()
         for i in range(X.shape[0]):
-            ax.plot(
-                X[i, :, 0], X[i, :, 1], color="tab:orange" if key == "primary" else "k", lw=0.8, alpha=0.8
-            )
+            ax.plot(X[i, :, 0], X[i, :, 1], color="tab:orange" if key == "primary" else "k", lw=0.8, alpha=0.8)
         tg = r56["targets"]
         for n_, c_ in (
             ("green40", "g"),

@@ -508,6 +508,20 @@ def test_nullspace_sls_batched_equals_loop():
         assert abs(float(res.primary_cost[b] - r.primary_cost)) < 1e-8
 
 
+def test_nullspace_sls_adaptation_equals_resolve():
+    A, B, Sx, Su, Q1, mu1, Q2, mu2, R = _sls_problem(T=7)
+    res = nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(mu1), _t(Q2), _t(mu2), _t(R), state_dim=4, adaptation=True)
+    np.testing.assert_allclose(res.adapt(_t(mu1), _t(mu2)).numpy(), res.k.numpy(), atol=1e-9)
+    rng = _rng(15)
+    m1, m2 = rng.standard_normal(mu1.shape), rng.standard_normal(mu2.shape)
+    mu_u = rng.standard_normal(Su.shape[1])
+    new = nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(m1), _t(Q2), _t(m2), _t(R), state_dim=4, mu_u2=_t(mu_u))
+    np.testing.assert_allclose(res.adapt(_t(m1), _t(m2), _t(mu_u)).numpy(), new.k.numpy(), atol=1e-8)
+    np.testing.assert_allclose(res.K.numpy(), new.K.numpy(), atol=1e-10)  # K does not depend on μ
+    with pytest.raises(ValueError, match="adaptation=True"):
+        new.adapt(_t(m1), _t(m2))
+
+
 def test_nullspace_sls_gradcheck():
     A, B, Sx, Su, Q1, mu1, Q2, mu2, R = _sls_problem(T=6)
     m2 = _t(mu2).requires_grad_(True)

@@ -30,5 +30,6 @@ def test_nullspace_viapoints_quick(tmp_path):
     for key in ("dist_green40", "dist_green70", "goal_error", "dist_p20_p50"):
         assert abs(s["nullspace"][key]["mean"] - s["primary"][key]["mean"]) < 1e-6
         assert s["nullspace"][key]["max"] < 0.1
+    assert m["fig5_6"]["adaptation"]["max_abs_diff_k"] < 1e-6
     e = m["fig5_6"]["expected_primary_cost"]
     assert abs(e["nullspace"] - e["primary"]) < 1e-8 * (1 + e["primary"])
