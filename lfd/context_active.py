@@ -341,7 +341,7 @@ class Conkey19Model(ContextModel):
     def _maha(z: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         import scipy.linalg as sla
 
-        L = np.linalg.cholesky(cov + 1e-10 * np.eye(cov.shape[0]))
+        L = np.linalg.cholesky(cov)  # PD: the prior term δ Σ_prior keeps it so
         d = sla.solve_triangular(L, (np.atleast_2d(z) - mean).T, lower=True)
         return np.sqrt(np.sum(d**2, axis=0))
 
@@ -650,6 +650,7 @@ class ActiveLearningSession:
     def _record(self, model: ContextModel, query, score) -> None:
         t0 = time.perf_counter()
         rec = self.evaluate(model)
+        score = None if score is None or not math.isfinite(float(score)) else float(score)  # JSON-safe
         rec.update(query=None if query is None else np.asarray(query).tolist(), score=score,
                    eval_seconds=time.perf_counter() - t0)
         self.history.append(rec)

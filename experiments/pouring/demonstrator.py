@@ -90,13 +90,13 @@ class TiltDemonstrator:
             flow = (history[-1] - history[max(0, len(history) - 1 - lag)]) / prm.rate_window
             expected = anticipation + prm.return_time * flow
             if st["phase"] in ("onset", "pour"):
-                if poured >= max(target - expected, 1) or target == 0:
+                if in_pitcher == 0 and 0 < poured < target:
+                    st["phase"] = "hold"  # empty before the target: keep it tilted
+                elif poured >= max(target - expected, 1) or target == 0:
                     if st["t_reached"] is None:
                         st["t_reached"] = t_s
                     if t_s - st["t_reached"] >= delay:
                         st["phase"] = "back"
-                elif in_pitcher == 0 and poured > 0:
-                    st["phase"] = "hold"  # empty before the target: keep it tilted
                 elif poured > 0 or st["theta"] >= approach:
                     st["phase"] = "pour"
             if st["phase"] == "onset":

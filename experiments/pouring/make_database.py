@@ -146,6 +146,10 @@ def load_database(path: str | Path) -> dict:
             if missing:
                 raise ValueError(f"{path} is not a pouring database: missing keys {missing}")
             db = {k: z[k] for k in _KEYS}
+    except ValueError as exc:
+        if "missing keys" in str(exc):
+            raise
+        raise ValueError(f"{path} is not a readable .npz file without pickles: {exc}") from exc
     except (OSError, EOFError) as exc:
         raise ValueError(f"{path} is not a readable .npz file: {exc}") from exc
     db["meta"] = json.loads(str(db["meta"]))

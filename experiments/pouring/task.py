@@ -109,16 +109,19 @@ class PouringTask:
             robot) for smoke tests.
         seed: base seed of the demonstrator's variation and of the executions.
         with_robot: show/follow with the Panda (IK), default off for speed.
+        test: explicit test contexts (M, D_s) instead of the ``n_test`` grid.
     """
 
     def __init__(self, dims: int = 1, database: str | Path | None = None, n_test: int = 5, n_entropy: int = 10,
-                 quick: bool = False, seed: int = 0, with_robot: bool = False, gui: bool = False) -> None:
+                 quick: bool = False, seed: int = 0, with_robot: bool = False, gui: bool = False,
+                 test: list | None = None) -> None:
         from experiments.pouring.demonstrator import TiltDemonstrator
         from experiments.scenes.pouring import PouringConfig, PouringScene
 
         if dims not in (1, 2, 3):
             raise ValueError(f"dims must be 1, 2 or 3, got {dims!r}")
         self.dims, self.seed, self.n_test, self.n_entropy = int(dims), int(seed), int(n_test), int(n_entropy)
+        self._test = None if test is None else np.asarray(test, dtype=np.float64).reshape(-1, dims)
         self.db = None
         self.n_samples = 60
         if database is not None:
@@ -180,6 +183,8 @@ class PouringTask:
         return float(abs(outcome.in_mug - self.desired(s)))
 
     def test_contexts(self) -> np.ndarray:
+        if self._test is not None:
+            return self._test.copy()
         g = _grid(min(self.dims, 2), self.n_test)
         if self.dims == 3:
             g = np.concatenate([np.repeat(g, 2, 0), np.tile([[0.2], [0.8]], (g.shape[0], 1))], 1)
