@@ -1,0 +1,160 @@
+"""lfd-active / lfd-train end to end: init, query, run, kill and resume, status, add, bad files."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lfd.cli import main_active, main_train
+
+ROOT = Path(__file__).resolve().parents[2]
+TASK = "experiments.pouring.task:SyntheticTiltTask"
+
+
+def _init(d, *extra):
+    args = ["init", str(d), "--task", TASK, "--task-arg", "dims=2", "--task-arg", "n_candidates=6",
+            "--task-arg", "n_test=2", "--seed", "3", *extra]
+    assert main_active(args) == 0
+
+
+def _state(d):
+    with np.load(d / "state.npz") as z:
+        meta = json.loads(str(z["meta"]))
+        return z["contexts"].copy(), z["trajectories"].copy(), meta
+
+
+def _strip(history):
+    return [{k: v for k, v in h.items() if k != "eval_seconds"} for h in history]
+
+
+def test_cli_end_to_end_with_killed_run(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    _init(a)
+    capsys.readouterr()
+    assert main_active(["query", str(a)]) == 0
+    out = capsys.readouterr().out
+    q = json.loads(out.splitlines()[0])
+    assert set(q["context"]) == {"pitcher_fill", "mug_fill"} and np.isfinite(q["score"])
+    assert (a / "query.png").stat().st_size > 0
+    assert main_active(["run", str(a), "--iterations", "2", "--no-progress"]) == 0
+    assert _state(a)[2]["history"][-1]["n_requested"] == 2
+    # The query printed before equals the context the run then asked first.
+    assert np.allclose(_state(a)[0][2], [q["context"]["pitcher_fill"], q["context"]["mug_fill"]])
+
+    # A slow teacher (0.25 s per demonstration) so that the run can be killed in the middle.
+    _init(b, "--task-arg", "delay=0.25")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "lfd.cli", "active", "run", str(b), "--iterations", "4", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while time.time() - t0 < 60:
+        if len(_state(b)[2]["history"]) >= 2:  # first requested demonstration checkpointed
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = _state(b)[2]["history"][-1]["n_requested"]
+    assert 1 <= done < 4, "the run must have been interrupted mid-way"
+    assert main_active(["run", str(b), "--iterations", "4", "--no-progress"]) == 0
+
+    # Same as an uninterrupted run of the same session.
+    c = tmp_path / "c"
+    _init(c, "--task-arg", "delay=0.25")
+    assert main_active(["run", str(c), "--iterations", "4", "--no-progress"]) == 0
+    cb, tb, mb = _state(b)
+    cc, tc, mc = _state(c)
+    np.testing.assert_array_equal(cb, cc)
+    np.testing.assert_array_equal(tb, tc)
+    assert _strip(mb["history"]) == _strip(mc["history"])
+    assert mb["rng"] == mc["rng"]
+    assert len(mb["history"]) == 5  # initial + 4 requests, none lost, none duplicated
+
+    capsys.readouterr()
+    assert main_active(["status", str(b)]) == 0
+    table = capsys.readouterr().out
+    assert "requested" in table and len(table.splitlines()) >= 8
+    assert (b / "status.png").stat().st_size > 0
+    state = torch.load(b / "model.pt", weights_only=True)
+    assert state["n_demos"] == 6
+
+
+def test_add_demo_and_malformed_files(tmp_path, capsys):
+    d = tmp_path / "s"
+    _init(d, "--manual")
+    good = tmp_path / "good.npz"
+    np.savez(good, trajectory=np.sin(np.linspace(0, 3, 30))[:, None], context=np.array([0.4, 0.6]))
+    assert main_active(["add", str(d), "--demo", str(good)]) == 0
+    np.savez(tmp_path / "g2.npz", trajectory=np.cos(np.linspace(0, 3, 30))[:, None])
+    assert main_active(["add", str(d), "--demo", str(tmp_path / "g2.npz"), "--context", "0.9", "0.2"]) == 0
+    before = (d / "state.npz").read_bytes()
+
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"\x00not an npz at all")
+    np.savez(tmp_path / "nokey.npz", traj=np.zeros((30, 1)), context=np.array([0.5, 0.5]))
+    np.savez(tmp_path / "shape.npz", trajectory=np.zeros((29, 1)), context=np.array([0.5, 0.5]))
+    np.savez(tmp_path / "nan.npz", trajectory=np.full((30, 1), np.nan), context=np.array([0.5, 0.5]))
+    np.savez(tmp_path / "ctx.npz", trajectory=np.zeros((30, 1)), context=np.array([0.5, 3.0]))
+    np.savez(tmp_path / "ctxdim.npz", trajectory=np.zeros((30, 1)), context=np.array([0.5]))
+    np.savez(tmp_path / "noctx.npz", trajectory=np.zeros((30, 1)))
+    cases = {
+        "garbage.npz": "not a readable .npz",
+        "nokey.npz": "expected a key 'trajectory'",
+        "shape.npz": r"trajectory must have shape (30, 1)",
+        "nan.npz": "finite",
+        "ctx.npz": "outside the task's context space",
+        "ctxdim.npz": "'context' must hold 2 numbers",
+        "noctx.npz": "no context",
+        "missing.npz": "does not exist",
+    }
+    capsys.readouterr()
+    for name, msg in cases.items():
+        assert main_active(["add", str(d), "--demo", str(tmp_path / name)]) == 2, name
+        err = capsys.readouterr().err
+        assert err.startswith("error:") and msg in err, (name, err)
+        assert (d / "state.npz").read_bytes() == before, f"{name} changed the session"
+    assert main_active(["query", str(d)]) == 0
+    assert main_active(["status", str(tmp_path / "nowhere")]) == 2
+    assert main_active(["init", str(d), "--task", TASK]) == 2  # exists already
+    assert main_active(["init", str(tmp_path / "x"), "--task", "no.such.module:Task"]) == 2
+    assert main_active(["init", str(tmp_path / "y"), "--task", TASK, "--strategy", "magic"]) == 2
+    assert "strategy must be one of" in capsys.readouterr().err
+
+
+def test_lfd_train_promp(tmp_path, capsys):
+    from lfd.promp import ProMP
+
+    rng = np.random.default_rng(0)
+    z = np.linspace(0, 1, 40)
+    S = rng.uniform(0, 1, (12, 1))
+    Y = np.stack([(1 + s) * np.sin(np.pi * z)[:, None] + 0.01 * rng.normal(size=(40, 1)) for s in S[:, 0]])
+    data = tmp_path / "demos.npz"
+    np.savez(data, trajectories=Y, contexts=S)
+    out = tmp_path / "model.pt"
+    assert main_train(["promp", "--data", str(data), "--out", str(out), "--weight-model", "gaussian"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_demos"] == 12 and info["n_context"] == 1
+    promp = ProMP(1, 20)
+    promp.load_state_dict(torch.load(out, weights_only=True))
+    # The joint Gaussian's context-conditioned mean reproduces the data's linear trend in s.
+    traj = promp.condition_on_context(torch.tensor([[0.5]], dtype=torch.float64)).mean_trajectory(40)
+    np.testing.assert_allclose(traj[0, :, 0].numpy(), 1.5 * np.sin(np.pi * z), atol=0.05)
+    assert main_train(["promp", "--data", str(data), "--out", str(tmp_path / "b.pt")]) == 0  # BGMM default
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, trajectories=np.zeros((1, 5, 1)))
+    assert main_train(["promp", "--data", str(bad), "--out", str(tmp_path / "c.pt")]) == 2
+    assert "N >= 2" in capsys.readouterr().err
+    assert not (tmp_path / "c.pt").exists()
+
+
+@pytest.mark.parametrize("argv", [["frobnicate"], []])
+def test_module_entry_usage(argv):
+    from lfd.cli import main
+
+    assert main(argv) == 2
