@@ -302,6 +302,17 @@ def _plot(draw_runs, obs_runs, tgt_runs):
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
+    # The control loops use tiny matrices: intra-op threads only add overhead (about 10x slower on
+    # a loaded 2-core machine), so run single-threaded and restore the caller's setting.
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _main(argv)
+    finally:
+        torch.set_num_threads(n_threads)
+
+
+def _main(argv: Sequence[str] | None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     args = parser.parse_args(argv)
     use_agg()

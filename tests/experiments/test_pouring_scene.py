@@ -51,15 +51,17 @@ def test_count_known_positions(tiny_scene):
     r = c.radius
     # Upright pitcher inner floor centre, by hand: the lip is the top of the +x inner wall.
     floor = np.array([c.lip_x - c.pitcher_half, 0.0, c.lip_height - c.pitcher_height])
-    pts = np.array([
-        [0.0, 0.0, c.wall + r],  # mug floor
-        [0.7 * c.mug_half, -0.7 * c.mug_half, c.wall + c.mug_height - r],  # mug, near the rim
-        floor + [0.0, 0.0, r],  # pitcher floor
-        floor + [0.5 * c.pitcher_half, 0.5 * c.pitcher_half, 0.5 * c.pitcher_height],  # pitcher
-        [0.3, 0.0, r],  # on the table
-        [0.0, c.mug_half + 2 * r, r],  # beside the mug
-        [0.0, 0.0, c.wall + c.mug_height + 3 * r],  # above the mug rim (in flight)
-    ])
+    pts = np.array(
+        [
+            [0.0, 0.0, c.wall + r],  # mug floor
+            [0.7 * c.mug_half, -0.7 * c.mug_half, c.wall + c.mug_height - r],  # mug, near the rim
+            floor + [0.0, 0.0, r],  # pitcher floor
+            floor + [0.5 * c.pitcher_half, 0.5 * c.pitcher_half, 0.5 * c.pitcher_height],  # pitcher
+            [0.3, 0.0, r],  # on the table
+            [0.0, c.mug_half + 2 * r, r],  # beside the mug
+            [0.0, 0.0, c.wall + c.mug_height + 3 * r],  # above the mug rim (in flight)
+        ]
+    )
     assert tiny_scene.count(pts) == (2, 2, 3)
 
 
@@ -106,8 +108,7 @@ def test_robot_follows_the_hand():
         assert out.joint_trajectory is not None and out.joint_trajectory.shape[1] == 7
         import pybullet as p
 
-        hand = np.asarray(p.getLinkState(sc._robot, 11, computeForwardKinematics=True,
-                                         physicsClientId=sc._cid)[4])
+        hand = np.asarray(p.getLinkState(sc._robot, 11, computeForwardKinematics=True, physicsClientId=sc._cid)[4])
         target = ee_pose_from_tilt(np.array([0.5]), 0.5, cfg)[0, :3]
         assert np.linalg.norm(hand - target) < 0.03
 

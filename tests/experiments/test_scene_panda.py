@@ -116,12 +116,8 @@ def test_controllers_vs_numpy():
         q, dq, qd, dqd, ddqd = (rng.normal(size=7) * s for s in (0.5, 0.3, 0.5, 0.3, 1.0))
         K, D = rng.uniform(1, 10, size=7), rng.uniform(1, 10, size=(7, 7))
         qf = list(q) + [0.0, 0.0]
-        g = np.array(
-            p.calculateInverseDynamics(sc.robot, qf, [0.0] * 9, [0.0] * 9, physicsClientId=sc.client)
-        )[:7]
-        tau = joint_impedance(
-            sc.model, *(torch.tensor(x) for x in (q, dq, qd, dqd)), torch.tensor(K), torch.tensor(D)
-        )
+        g = np.array(p.calculateInverseDynamics(sc.robot, qf, [0.0] * 9, [0.0] * 9, physicsClientId=sc.client))[:7]
+        tau = joint_impedance(sc.model, *(torch.tensor(x) for x in (q, dq, qd, dqd)), torch.tensor(K), torch.tensor(D))
         np.testing.assert_allclose(tau.numpy(), K * (qd - q) + D @ (dqd - dq) + g, atol=1e-9)
         tau0 = joint_impedance(
             sc.model, *(torch.tensor(x) for x in (q, dq, qd, dqd)), 3.0, 2.0, gravity_compensation=False
@@ -129,13 +125,9 @@ def test_controllers_vs_numpy():
         np.testing.assert_allclose(tau0.numpy(), 3.0 * (qd - q) + 2.0 * (dqd - dq), atol=1e-12)
         M = np.array(p.calculateMassMatrix(sc.robot, qf, physicsClientId=sc.client))[:7, :7]
         b = np.array(
-            p.calculateInverseDynamics(
-                sc.robot, qf, list(dq) + [0.0, 0.0], [0.0] * 9, physicsClientId=sc.client
-            )
+            p.calculateInverseDynamics(sc.robot, qf, list(dq) + [0.0, 0.0], [0.0] * 9, physicsClientId=sc.client)
         )[:7]
-        ct = computed_torque(
-            sc.model, *(torch.tensor(x) for x in (q, dq, qd, dqd, ddqd)), torch.tensor(K), 4.0
-        )
+        ct = computed_torque(sc.model, *(torch.tensor(x) for x in (q, dq, qd, dqd, ddqd)), torch.tensor(K), 4.0)
         np.testing.assert_allclose(ct.numpy(), M @ (ddqd + K * (qd - q) + 4.0 * (dqd - dq)) + b, atol=1e-8)
     # batched, with the point-mass model
     pm = PointMass(2, mass=2.0)

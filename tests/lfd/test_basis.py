@@ -7,6 +7,15 @@ import torch
 from lfd.basis import RBFBasis, block_basis, width_from_steps
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """Tiny matrices: intra-op threads only add overhead (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def np_basis(z, n, h, normalized=True):
     c = np.linspace(0, 1, n)
     b = np.exp(-((z[:, None] - c[None]) ** 2) / (2 * h))

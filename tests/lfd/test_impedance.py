@@ -14,6 +14,16 @@ from lfd.impedance import (
 )
 from lfd.promp import ProMP
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """Tiny matrices: intra-op threads only add overhead (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 F64 = torch.float64
 
 
@@ -34,9 +44,7 @@ class TwoLink:
         return np.array([[-h * dq[1], -h * (dq[0] + dq[1])], [h * dq[0], 0.0]])
 
     def g_np(self, q):
-        g1 = (self.m1 + self.m2) * self.g0 * self.l1 * np.cos(q[0]) + self.m2 * self.g0 * self.l2 * np.cos(
-            q[0] + q[1]
-        )
+        g1 = (self.m1 + self.m2) * self.g0 * self.l1 * np.cos(q[0]) + self.m2 * self.g0 * self.l2 * np.cos(q[0] + q[1])
         return np.array([g1, self.m2 * self.g0 * self.l2 * np.cos(q[0] + q[1])])
 
     # the torch interface the controllers use: mass_matrix and bias only
@@ -70,11 +78,7 @@ def make_promp(D=2, M=6, N=16, seed=0, gmm=False, contexts=False, duration=2.0):
     z = np.linspace(0, 1, T)
     base = np.stack([np.sin(2 * z + k) for k in range(D)], -1)
     s = rng.uniform(-1, 1, size=(N, 1))
-    Y = (
-        base[None]
-        + 0.1 * rng.normal(size=(N, 1, D)) * z[None, :, None]
-        + 0.2 * s[:, :, None] * z[None, :, None] ** 2
-    )
+    Y = base[None] + 0.1 * rng.normal(size=(N, 1, D)) * z[None, :, None] + 0.2 * s[:, :, None] * z[None, :, None] ** 2
     labels = None
     if gmm:
         Y[N // 2 :] += 0.5 * np.sin(np.pi * z)[None, :, None]
@@ -108,9 +112,7 @@ def np_proposed(mu, S, pi, q, dq, z, n, Kp, Kd, sq, sdq, Mq, Cq, gq, duration):
         Kt = Kp - A @ Swy @ Phi.T / sq
         Dt = Kd - A @ Swy @ dPhi.T / sdq
         # Eq. (6.20) form of the same mean
-        u620 = (
-            -Kt @ (q - Phi @ mu[k]) - Dt @ (dq - dPhi @ mu[k]) + Mq @ ddPhi @ mu[k] + Cq @ dPhi @ mu[k] + gq
-        )
+        u620 = -Kt @ (q - Phi @ mu[k]) - Dt @ (dq - dPhi @ mu[k]) + Mq @ ddPhi @ mu[k] + Cq @ dPhi @ mu[k] + gq
         ll = np.log(pi[k]) + multivariate_normal(Psi @ mu[k], Sy + Psi @ S[k] @ Psi.T).logpdf(y)
         out.append((u, u620, A @ Swy @ A.T, Kt, Dt, ll))
     lls = np.array([o[-1] for o in out])
@@ -278,9 +280,7 @@ def test_batch_equals_loop_and_gradcheck():
         c = cls(p, robot, 100.0, 30.0, 1e-3, 1e-2)
         ob = c(q, dq, t, s)
         for i in range(4):
-            np.testing.assert_allclose(
-                ob.u[i].numpy(), c(q[i], dq[i], float(t[i]), s[i]).u.numpy(), rtol=1e-9
-            )
+            np.testing.assert_allclose(ob.u[i].numpy(), c(q[i], dq[i], float(t[i]), s[i]).u.numpy(), rtol=1e-9)
 
     means0 = p.means.clone()
 
@@ -288,9 +288,7 @@ def test_batch_equals_loop_and_gradcheck():
         p.means = means
         return ctl(q[:2], dq[:2], t[:2], sv).u_modes
 
-    assert torch.autograd.gradcheck(
-        action, (means0.clone().requires_grad_(True), s[:2].clone().requires_grad_(True))
-    )
+    assert torch.autograd.gradcheck(action, (means0.clone().requires_grad_(True), s[:2].clone().requires_grad_(True)))
     p.means = means0
 
 

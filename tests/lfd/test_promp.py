@@ -9,6 +9,16 @@ from scipy.stats import multivariate_normal
 
 from lfd.promp import ProMP, WeightModel
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """Tiny matrices: intra-op threads only add overhead (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 F64 = torch.float64
 
 
@@ -123,9 +133,7 @@ def test_viapoint_gmm_weights_and_batch():
         H = np.kron(np_phi_at(float(t[b]), 8)[None], np.eye(3))
         lws = []
         for k in range(2):
-            mu, S, ll = np_condition_lin(
-                p.means[k].numpy(), p.covs[k].numpy(), H, ys[b].numpy(), 1e-2 * np.eye(3)
-            )
+            mu, S, ll = np_condition_lin(p.means[k].numpy(), p.covs[k].numpy(), H, ys[b].numpy(), 1e-2 * np.eye(3))
             np.testing.assert_allclose(pv.means[b, k].numpy(), mu, atol=1e-7)
             np.testing.assert_allclose(pv.covs[b, k].numpy(), S, atol=1e-7)
             lws.append(np.log(0.5) + ll)
@@ -175,9 +183,7 @@ def test_bgmm_context_conditioning_matches_bayesian_gmm():
     _, Y = make_demos(N=12, D=1, M=5, seed=10)
     s = np.linspace(0, 1, 12)[:, None]
     Y = Y + s[:, :, None]
-    p = ProMP(1, 5).fit(
-        torch.from_numpy(Y), contexts=torch.from_numpy(s), weight_model="bgmm", n_components=2, seed=0
-    )
+    p = ProMP(1, 5).fit(torch.from_numpy(Y), contexts=torch.from_numpy(s), weight_model="bgmm", n_components=2, seed=0)
     assert p.is_student_t
     X = torch.from_numpy(np.concatenate([s, np_weights(Y, 5)], 1))
     ref = BayesianGMM(2, random_state=0).fit(X).condition(torch.tensor([0.4], dtype=F64), [0])
@@ -233,9 +239,9 @@ def test_log_likelihood_vs_scipy():
     for i in range(3):
         comps = [
             np.log(float(p.log_weights[k].exp()))
-            + multivariate_normal(
-                Phi @ p.means[k].numpy(), Phi @ p.covs[k].numpy() @ Phi.T + s2 * np.eye(40)
-            ).logpdf(Y[i].reshape(-1))
+            + multivariate_normal(Phi @ p.means[k].numpy(), Phi @ p.covs[k].numpy() @ Phi.T + s2 * np.eye(40)).logpdf(
+                Y[i].reshape(-1)
+            )
             for k in range(2)
         ]
         assert ll[i] == pytest.approx(np.logaddexp.reduce(comps), rel=1e-8)
