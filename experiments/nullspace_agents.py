@@ -335,7 +335,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
-    ra = two_agents(T=40 if args.quick else 50)
+    ra = two_agents(T=30 if args.quick else 50)
     rb = planar_arm(T=30 if args.quick else 60, ilqr_iters=15 if args.quick else 150)
     metrics = {
         "fig5_4": {k: v for k, v in ra.items() if not k.startswith("_")},
