@@ -1,0 +1,43 @@
+"""The pouring study (Section 7.4.2) in --quick mode, and its aggregation against numpy."""
+
+import json
+
+import numpy as np
+
+from experiments.pouring_active import aggregate, claims, main
+
+
+def test_quick_1d(tmp_path):
+    m = main(["--dims", "1", "--quick", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "pouring_active_1d.json").read_text())
+    assert (tmp_path / "pouring_active_1d.png").stat().st_size > 0
+    assert saved["dims"] == 1 and saved["quick"] is True
+    assert set(saved["entropy"]) == {"ours", "random", "gp", "conkey19"}
+    for st, c in saved["cost"].items():
+        assert c["n"] == [0, 2], st
+        assert all(0 <= v <= 30 for v in c["mean"])  # |in mug - desired| of a 30-sphere pitcher
+    for st, e in saved["entropy"].items():
+        assert e["n"] == [0, 1, 2] and all(np.isfinite(e["mean"]))
+    # The same initial demonstrations for every strategy.
+    firsts = {tuple(map(tuple, q[:2])) for q in saved["queries"].values()}
+    assert len(firsts) == 1
+    assert m["iteration_wall_s_mean"] > 0
+
+
+def test_aggregate_and_claims():
+    hist = lambda vals: [{"n_requested": i, "cost": v, "mean_entropy": -v} for i, v in enumerate(vals)]  # noqa: E731
+    res = [
+        {"strategy": "ours", "history": hist([5.0] + [1.0] * 20)},
+        {"strategy": "ours", "history": hist([7.0] + [3.0] * 20)},
+        {"strategy": "random", "history": hist([6.0] + [4.0] * 20)},
+        {"strategy": "gp", "history": hist([6.0] + [9.0] * 20)},
+    ]
+    cost = aggregate(res, "cost")
+    assert cost["ours"]["n"] == list(range(21))
+    np.testing.assert_allclose(cost["ours"]["mean"][:2], [6.0, 2.0])
+    np.testing.assert_allclose(cost["ours"]["std"][:2], [np.std([5, 7]), np.std([1, 3])])
+    ent = aggregate(res, "mean_entropy")
+    c = claims(2, ent, cost)
+    assert c["cost_ours5_below_random10"] is True and c["cost_ours10_below_random20"] is True
+    assert c["cost_bgmm_ours_below_gp_mean"] is True
+    assert c["entropy_ours_below_random_at_5"] is False  # -2 vs -4
