@@ -16,7 +16,7 @@ def test_quick_1d(tmp_path):
     for st, c in saved["cost"].items():
         assert c["n"] == [0, 2], st
         assert all(0 <= v <= 30 for v in c["mean"])  # |in mug - desired| of a 30-sphere pitcher
-    for st, e in saved["entropy"].items():
+    for e in saved["entropy"].values():
         assert e["n"] == [0, 1, 2] and all(np.isfinite(e["mean"]))
     # The same initial demonstrations for every strategy.
     firsts = {tuple(map(tuple, q[:2])) for q in saved["queries"].values()}
