@@ -1,3 +1,31 @@
-"""Pouring experiments of thesis Section 7.4.2: scripted demonstrator, tasks, demonstration databases."""
+"""Pouring experiments of thesis Section 7.4.2: scripted demonstrator, tasks, demonstration databases.
+
+Modules: :mod:`~experiments.pouring.demonstrator` (the closed-loop scripted teacher),
+:mod:`~experiments.pouring.task` (``PouringTask`` for 1D/2D/3D contexts, ``SyntheticTiltTask``),
+:mod:`~experiments.pouring.make_database` (``python -m experiments.pouring.make_database``). The scene
+itself is :mod:`experiments.scenes.pouring`; the study is :mod:`experiments.pouring_active`.
+
+Database files (``data/pouring_1d.npz``: 100 contexts, ``data/pouring_2d.npz``: 20 x 20 grid,
+``data/pouring_test.npz``: 6 contexts of a 30-sphere scene, committed for the tests), written with
+``numpy.savez_compressed``, readable with ``allow_pickle=False``:
+
+===================  ============  =============================================================
+key                  shape, dtype  meaning
+===================  ============  =============================================================
+``contexts``         (M, D_s) f8   context of each demonstration, in [0.05, 1]
+``context_names``    (D_s,) str    ``pitcher_fill`` [, ``mug_fill``]
+``trajectories``     (M, T, 1) f8  pitcher tilt about its lip (rad) at T evenly spaced times over
+                                   the episode's trajectory phase (``meta.scene.duration`` s)
+``n_spheres``        (M,) i8       spheres in the pitcher = round(pitcher fill x n_full)
+``target``           (M,) i8       desired spheres in the mug (1D: mug_full; 2D: round(mug fill x
+                                   mug_full))
+``in_mug``           (M,) i8       spheres in the mug at the end of the demonstration
+``in_pitcher``       (M,) i8       spheres left in the pitcher
+``spilled``          (M,) i8       spheres elsewhere (in_mug + in_pitcher + spilled = n_spheres)
+``meta``             () str        JSON: ``scene`` (all :class:`~experiments.scenes.pouring.
+                                   PouringConfig` fields), ``demonstrator`` (DemonstratorParams),
+                                   ``seed``, ``dims``, ``n_samples`` (= T), ``version`` (1)
+===================  ============  =============================================================
+"""
 
 __all__: list[str] = []
