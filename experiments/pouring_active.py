@@ -127,7 +127,7 @@ def _plot(dims: int, entropy: dict, cost: dict):
         ax.set_xlabel("number of requested demonstrations")
         ax.set_ylabel(label)
         ax.legend(fontsize=8)
-    fig.suptitle(f"Simulated pouring, {dims}D context (Fig. {7.7 + dims:.0f})".replace("7.7", "7."))
+    fig.suptitle(f"Simulated pouring, {dims}D context (cf. Fig. {({1: '7.8', 2: '7.9', 3: '7.10'})[dims]})")
     fig.tight_layout()
     return fig
 
