@@ -63,10 +63,6 @@ def run_job(job: Job) -> dict[str, Any]:
     """Run (or resume) one job; returns its history and timing."""
     from lfd.context_active import ActiveLearningSession, LoopConfig
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
     task = load_task(job.task, job.task_kwargs)
     cfg = LoopConfig(strategy=job.strategy, seed=job.seed, **job.loop)
     directory = None if job.checkpoint is None else Path(job.checkpoint) / f"{job.strategy}_{job.seed}"
@@ -85,6 +81,19 @@ def run_job(job: Job) -> dict[str, Any]:
             "contexts": sess.contexts.tolist()}
 
 
+def _worker_init() -> None:
+    """One thread per worker process: the parallelism is across jobs."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _run_job_in_worker(job: Job) -> dict[str, Any]:
+    _worker_init()
+    return run_job(job)
+
+
 def run_sweep(jobs: Sequence[Job], backend: str = "process", workers: int | None = None,
               ray_address: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run ``jobs`` with ``backend`` in ``{"serial", "process", "ray"}``; results in job order."""
@@ -100,7 +109,7 @@ def run_sweep(jobs: Sequence[Job], backend: str = "process", workers: int | None
 
         n = workers or os.cpu_count() or 1
         # "spawn": PyBullet clients and torch threads do not survive a fork cleanly.
-        with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as ex:
+        with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"), initializer=_worker_init) as ex:
             if progress:
                 from tqdm import tqdm
 
@@ -115,7 +124,7 @@ def run_sweep(jobs: Sequence[Job], backend: str = "process", workers: int | None
         raise ImportError("the Ray backend needs `pip install anticipatory[cluster]` (ray)") from exc
     if not ray.is_initialized():
         ray.init(address=None if ray_address in (None, "local") else ray_address)
-    remote = ray.remote(run_job)
+    remote = ray.remote(_run_job_in_worker)
     return ray.get([remote.remote(j) for j in jobs])
 
 
