@@ -1,4 +1,8 @@
-"""Test-wide settings: headless plotting, deterministic threads, float64 helpers."""
+"""Test-wide settings: headless plotting and one torch thread.
+
+The tests use small tensors, for which intra-op threading costs more than it gains (and on a
+loaded 2-core machine oversubscription makes it far slower).
+"""
 
 import os
 
@@ -6,4 +10,4 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import torch  # noqa: E402
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+torch.set_num_threads(1)
