@@ -6,15 +6,17 @@ bottom and open on its sides, starting from anywhere, without tilting the cup an
 Protocol:
 
 1. Scene (PyBullet, DIRECT unless ``--gui``): the Panda of ``experiments/scenes/panda.py``, a box
-   (interior x ∈ [0.5, 0.7], y ∈ [−0.15, 0.15], z ∈ [0.08, 0.62] m; top and bottom plates and
-   two posts at the back corners) and a cup (cylinder, radius 3 cm, height 9 cm) attached at the grasp frame.
-   Motion is kinematic: the policy commands joint velocities, ``q_{t+1} = q_t + Δt q̇_t``; PyBullet
-   is the collision checker (arm links and cup against the box and the floor).
+   (interior x ∈ [0.5, 0.7], y ∈ [−0.15, 0.15], z ∈ [0.08, 0.62] m; top and bottom plates, two
+   posts at the back corners, the right side walled — see ``CupBoxScene``) and a cup (cylinder,
+   radius 3 cm, height 9 cm) attached at the grasp frame. Motion is kinematic: the policy commands
+   joint velocities, ``q_{t+1} = q_t + Δt q̇_t``; PyBullet is the collision checker (arm links and
+   cup against the box and the floor).
 2. Scripted demonstrator (documented stand-in for kinesthetic teaching): task-space waypoints —
    lift above the box if the cup starts over it, move to an approach point 12 cm outside the
-   open side facing the start (front, left or right), at the goal height, then into the box to the
-   goal (0.6, 0, 0.15) — tracked at 0.2 m/s by damped least-squares differential IK on the grasp
-   position and the hand's tilt (z axis down), with a nullspace pull to the neutral posture.
+   open side facing the start (front or left; from the right, in front of the box first), at the
+   goal height, then into the box to the goal (0.6, 0, 0.15) — tracked at 0.2 m/s by damped
+   least-squares differential IK on the grasp position and the hand's tilt (z axis down), with a
+   nullspace pull to the neutral posture.
 3. Policy: a BGMM on ``[q, q̇]`` (14-D), p(q̇ | q) (Sections 7.2.1, 7.3.4), learned from the
    demonstrations of 11 initial configurations (Fig. 7.5 b, left).
 4. Queries: q(x) with 10 components in joint space fitted by reverse KL (Eq. 7.18) to
@@ -89,10 +91,13 @@ class CupBoxScene:
             shapes.append([hx, hy, PLATE / 2])
             pos.append([cx, cy, z])
         hz = (BOX_HI[2] - BOX_LO[2]) / 2
-        for sx in (1,):  # two posts at the back corners hold the top plate (front and sides open)
-            for sy in (-1, 1):
-                shapes.append([PLATE / 2, PLATE / 2, hz])
-                pos.append([cx + sx * (hx - PLATE / 2), cy + sy * (hy - PLATE / 2), BOX_LO[2] + hz])
+        for sy in (-1, 1):  # two posts at the back corners hold the top plate
+            shapes.append([PLATE / 2, PLATE / 2, hz])
+            pos.append([cx + hx - PLATE / 2, cy + sy * (hy - PLATE / 2), BOX_LO[2] + hz])
+        # the right side (−y) is closed by a wall: with the Panda's elbow, an entry from −y under the
+        # top plate is not reachable without collision; the front and the left side stay open
+        shapes.append([hx, PLATE / 2, hz])
+        pos.append([cx, BOX_LO[1] - PLATE / 2, BOX_LO[2] + hz])
         col = p.createCollisionShapeArray(
             [p.GEOM_BOX] * len(shapes), halfExtents=shapes, collisionFramePositions=pos, physicsClientId=cid
         )
@@ -155,11 +160,11 @@ def _waypoints(start: np.ndarray) -> list[np.ndarray]:
         z = max(z, BOX_HI[2] + 0.15)
         wps.append(np.array([start[0], start[1], z]))
     if start[1] > BOX_HI[1] and (start[0] > BOX_LO[0] or start[1] - BOX_HI[1] > BOX_LO[0] - start[0]):
-        side = np.array([GOAL[0], BOX_HI[1] + APPROACH])
-    elif start[1] < BOX_LO[1] and (start[0] > BOX_LO[0] or BOX_LO[1] - start[1] > BOX_LO[0] - start[0]):
-        side = np.array([GOAL[0], BOX_LO[1] - APPROACH])
+        side = np.array([GOAL[0], BOX_HI[1] + APPROACH])  # left opening
     else:
-        side = np.array([BOX_LO[0] - APPROACH, GOAL[1]])
+        side = np.array([BOX_LO[0] - APPROACH, GOAL[1]])  # front opening
+        if start[0] > BOX_LO[0] - APPROACH:  # beside the box (right wall side): first step in front of it
+            wps.append(np.array([BOX_LO[0] - APPROACH, start[1], z]))
     wps.append(np.array([side[0], side[1], z]))
     wps.append(np.array([side[0], side[1], GOAL[2]]))
     wps.append(GOAL.copy())
@@ -343,19 +348,39 @@ def main(argv: Sequence[str] | None = None) -> dict:
         qw, qt_mean, qt_max = stats(queries)
         sw, st_mean, st_max = stats(samples)
         query_np = queries.numpy()
-        added, skipped = 0, 0
+        # a query whose configuration (or demonstration) is not feasible moves to the closest
+        # feasible configuration (Section 7.3.4): the nearest sample of q, in joint space, that is
+        # collision free, within the limits, upright (< 15°), with the cup outside the box, and
+        # whose demonstration is collision free
+        cand = samples.numpy()
+        cand_pos = model.fk(samples).position.numpy()
+        cand_tilt = np.degrees(tilt_angle(model.fk(samples).rotation).numpy())
+        outside = ~np.all((cand_pos > BOX_LO - 0.05) & (cand_pos < BOX_HI + 0.05), axis=1)
+        cand_ok = (
+            outside
+            & (cand_tilt < 15)
+            & np.all((cand > lo.numpy() + 0.02) & (cand < hi.numpy() - 0.02), axis=1)
+        )
+        added, moved, skipped, used = 0, 0, 0, set()
+        executed = []
         for q0 in tqdm(query_np, desc="queried demonstrations", disable=quick):
-            q0 = np.clip(q0, lo.numpy() + 1e-3, hi.numpy() - 1e-3)
-            if cb.in_collision(q0):
+            order_c = np.argsort(np.linalg.norm(cand - q0, axis=1))
+            options = [(-1, q0)] + [(int(j), cand[j]) for j in order_c if cand_ok[j] and int(j) not in used]
+            for j, qc in options[:30]:
+                if np.any(qc < lo.numpy()) or np.any(qc > hi.numpy()) or cb.in_collision(qc):
+                    continue
+                qd, dqd = demonstrate(model, qc)
+                if _collision_free(cb, qd):
+                    qs.append(qd)
+                    dqs.append(dqd)
+                    executed.append(qc)
+                    added += 1
+                    if j >= 0:
+                        moved += 1
+                        used.add(j)
+                    break
+            else:
                 skipped += 1
-                continue
-            qd, dqd = demonstrate(model, q0)
-            if not _collision_free(cb, qd):
-                skipped += 1
-                continue
-            qs.append(qd)
-            dqs.append(dqd)
-            added += 1
         policy_after = _fit(qs, dqs, args.seed, args.n_components)
         after, res_after = _evaluate(policy_after, model, cb, test, n_steps, args.seed + 7)
         start_pos = model.fk(torch.from_numpy(starts)).position.numpy()
@@ -374,7 +399,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "initial_starts_rejected": rejected,
         "n_queries": n_queries,
         "queries_added": added,
+        "queries_moved_to_closest_feasible": moved,
         "queries_skipped_collision": skipped,
+        "executed_query_configurations": np.asarray(executed),
         "query_configurations": query_np,
         "query_within_joint_limits": qw,
         "query_tilt_deg_mean": qt_mean,

@@ -74,4 +74,5 @@ def test_quick_run(tmp_path):
     assert 0.0 <= data["query_tilt_deg_mean"] <= 180.0
     assert np.asarray(data["query_configurations"]).shape == (data["n_queries"], 7)
     assert data["queries_added"] + data["queries_skipped_collision"] == data["n_queries"]
+    assert data["queries_moved_to_closest_feasible"] <= data["queries_added"]
     assert m["n_initial_demos"] == 4
