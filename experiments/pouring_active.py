@@ -144,8 +144,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--serial", action="store_true")
     parser.add_argument("--ray", default=None, metavar="auto|ADDRESS|local")
     parser.add_argument("--checkpoint", default=None, help="folder of per-run sessions (resumable)")
+    parser.add_argument("--n-test", type=int, default=None, help="override test contexts per dimension")
+    parser.add_argument("--eval-at", type=int, nargs="+", default=None,
+                        help="override the requested-demo counts where the task cost is measured")
     args = parser.parse_args(argv)
     cfg = study_settings(args.dims, args.quick)
+    if args.n_test is not None:
+        cfg["task_kwargs"]["n_test"] = args.n_test
+        cfg["task_kwargs"].pop("test", None)
+    if args.eval_at is not None:
+        cfg["loop"]["eval_at"] = tuple(args.eval_at)
     reps = args.reps or cfg["reps"]
     iters = args.iterations if args.iterations is not None else cfg["iterations"]
     db = cfg["task_kwargs"].get("database")
