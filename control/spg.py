@@ -109,6 +109,12 @@ def inequality_constraint(
     hᵢ(x) = max(0, gᵢ(x)), shape ``(*B, M)``, one multiplier per inequality. Both are zero exactly
     when all gᵢ(x) ≤ 0 (Theorem 1); the first is cheaper per iteration, the second keeps each
     constraint's gradient direction (the trade-off of Section 3.3.3).
+
+    Note: with h = max(0, g) the augmented-Lagrangian term ρ/2 (h + λ/ρ)² = λh + ρh²/2 + const is an
+    exact, nonsmooth (L1-type) penalty: at an active constraint the subproblem's minimiser sits on
+    the kink of h, where SPG reaches a feasible, near-optimal point but may not meet the projected-
+    gradient test. The smooth alternative is the projection constraint ``Constraint(g,
+    Bounds(upper=0))`` (the standard augmented Lagrangian for inequalities).
     """
     mode = InequalityMode.parse(mode)
 
