@@ -639,7 +639,9 @@ class ISLSResult:
         x: ``(N, nx)`` nominal states; u: ``(N, nu)`` nominal controls.
         controller: :class:`ESLSResult` of the final linearisation (``F_x, F_u`` included).
         cost: final cost; converged: ``|Δc| <= tol``; iterations; history: costs of accepted iterates
-        (monotonically decreasing); n_rollouts: number of nonlinear closed-loop rollouts.
+        (monotonically decreasing); n_rollouts: number of nonlinear closed-loop rollouts; times:
+        seconds per iteration; Qx, Ru: ``Q x_hat`` and ``R u_hat`` of a :class:`QuadraticCost`, cached
+        so that :meth:`adapt` costs two matrix-vector products only.
     """
 
     x: torch.Tensor
@@ -651,6 +653,8 @@ class ISLSResult:
     history: list[float] = field(default_factory=list)
     n_rollouts: int = 0
     times: list[float] = field(default_factory=list)
+    Qx: torch.Tensor | None = None
+    Ru: torch.Tensor | None = None
 
     @property
     def K(self) -> torch.Tensor:
@@ -665,11 +669,12 @@ class ISLSResult:
 
         In the increments ``Δx = x - x_hat``: ``q_Δ = q - Q x_hat``, ``r_Δ = r - R u_hat`` and
         ``k = F_q q_Δ + F_r r_Δ`` (Section 4.3.2). Exact for linear dynamics; for nonlinear ones only
-        valid near the nominal.
+        valid near the nominal. ``cost.Q`` and ``cost.R`` must be those of the solve.
         """
         c = self.controller
-        q_d = cost.q - _mv(cost.Q, self.x.reshape(-1))
-        r_d = cost.r - _mv(cost.R, self.u.reshape(-1))
+        Qx = _mv(cost.Q, self.x.reshape(-1)) if self.Qx is None else self.Qx
+        Ru = _mv(cost.R, self.u.reshape(-1)) if self.Ru is None else self.Ru
+        q_d, r_d = cost.q - Qx, cost.r - Ru
         return _mv(c.F_q, q_d) + _mv(c.F_r, r_d)
 
     def rollout(
@@ -860,7 +865,8 @@ def isls(
     ctrl = esls(A, B, Q, R, q=q, r=r, adaptation=True, validate=False)
     return ISLSResult(
         x=x, u=u, controller=ctrl, cost=c, converged=converged, iterations=iterations, history=history,
-        n_rollouts=n_roll, times=times,
+        n_rollouts=n_roll, times=times, Qx=_mv(Q, x.reshape(-1)) if isinstance(cost, QuadraticCost) else None,
+        Ru=_mv(R, u.reshape(-1)) if isinstance(cost, QuadraticCost) else None,
     )  # fmt: skip
 
 

@@ -2,7 +2,7 @@
 
 State (31-D, Section 4.4.2) ``z = [θ (7), θ̇ (7), x (3), ẋ (3), Log_{q0}(q) (4), f_lim (7)]`` with
 joint-acceleration control ``u = θ̈`` (7) and the forward model
-``θ' = θ + θ̇ δt``, ``θ̇' = θ̇ + u δt``, ``x' = f_kin^pos(θ')``, ``ẋ' = J(θ') θ̇'``,
+``θ' = θ + θ̇ δt (+ u δt²/2)``, ``θ̇' = θ̇ + u δt``, ``x' = f_kin^pos(θ')``, ``ẋ' = J(θ') θ̇'``,
 ``Log' = Log_{q0}(f_kin^orn(θ'))``, ``f_lim' = (max(θ_l - θ', 0) + max(θ' - θ_u, 0))^2``.
 
 * ``Log_{q0}`` is the logarithmic map of the unit-quaternion sphere at the upright reference
@@ -10,7 +10,9 @@ joint-acceleration control ``u = θ̈`` (7) and the forward model
   rotation vector would give 30). Rotations about the world z axis through ``q0`` move along one
   tangent direction ``v_z = (k ⊗ q0)``; the orientation precision ``I - v_z v_z' - q0 q0'`` is
   therefore "upright but free to turn around z" exactly.
-* The thesis uses ``J(θ_{t+1}) θ̇_t``; we use ``θ̇_{t+1}``, the velocity at the same time step.
+* The thesis uses ``J(θ_{t+1}) θ̇_t``; we use ``θ̇_{t+1}``, the velocity at the same time step, and
+  the exact zero-order-hold position update (``+ u δt²/2``, absent in the thesis's Euler step) so
+  that the plan matches the constant-acceleration reference the impedance controller tracks.
 
 Cost (precisions on the stacked state, time correlations (4.13)): grasp at 3 s (precise x-y of the
 object centre and zero velocity, *low* precision on z, so the grasp height is free); lift at 4.5 s
@@ -131,7 +133,7 @@ class PickPlaceTask:
 
     def f(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One step of the 31-D forward model; ``z`` ``(*B, 31)``, ``u`` ``(*B, 7)`` (time batches allowed)."""
-        th = z[..., TH] + z[..., DTH] * self.dt
+        th = z[..., TH] + z[..., DTH] * self.dt + 0.5 * u * self.dt**2
         dth = z[..., DTH] + u * self.dt
         return self.observe(th, dth)
 
@@ -146,7 +148,7 @@ class PickPlaceTask:
         g = zero.clone()
         g[14:16] = self.obj_xy
         g[16] = self.obj_z
-        grasp_Q = self._sel(slice(14, 17), torch.tensor([1e5, 1e5, 1e1])) + self._sel(DX, 1e3)
+        grasp_Q = self._sel(slice(14, 17), torch.tensor([1e5, 1e5, 3.0])) + self._sel(DX, 1e3)  # z: low precision
         place = zero.clone()
         place[14:16] = place_xy
         place_Q = self._sel(slice(14, 16), 1e5) + self._sel(DX, 1e3) + self._sel(DTH, 1e2)
@@ -181,11 +183,30 @@ class PickPlaceTask:
         return QuadraticCost(Q=self.Q, q=self.q, R=self.R, r=torch.zeros(self.N * NU, dtype=D), const=float(self.const))
 
 
-def _run_sim(task: PickPlaceTask, res, q_init, k_schedule=None, push=None, gui=False, substeps=None):
+def _run_sim(
+    task: PickPlaceTask,
+    res,
+    q_init,
+    k_schedule=None,
+    push=None,
+    gui=False,
+    substeps=None,
+    continuous_reference=True,
+    gains=(25.0, 10.0),
+):
     """Execute the memory controller in PyBullet; returns the measured plan-rate states ``(N, 31)``.
 
     ``k_schedule``: list of ``(t_switch, k)`` feedforward terms, each used from plan step
     ``t_switch`` on. ``push``: ``(t0, t1, force (3,))`` external force on the hand in N.
+    The iSLS controller runs at the plan rate on the *measured* state; its desired joint
+    acceleration ``u`` is integrated (zero-order hold) into the desired joint state tracked by the
+    impedance (computed-torque) controller at the simulation rate, with compliant gains
+    ``gains = (K, D)`` (per unit inertia). With ``continuous_reference`` (default) the desired state
+    is integrated continuously, so the arm tracks it to sub-millimetre accuracy and a push deflects
+    it against the compliant impedance while the memory controller re-plans from the measured
+    state. Restarting the reference at the measured state every plan step instead (``False``)
+    makes pushes move the reference too, but then every restart discards the impedance's
+    tracking error and the arm drifts (about 5 cm in z over 8 s at 12.5 Hz in our runs).
     """
     dt_sim = task.dt / substeps
     N = task.N
@@ -202,7 +223,7 @@ def _run_sim(task: PickPlaceTask, res, q_init, k_schedule=None, push=None, gui=F
         grasp_offset = None
         zs, dzs = [], []
         x_hat, u_hat, K = res.x, res.u, res.K
-        kp, kd = 400.0, 40.0
+        kp, kd = gains
         for t in range(N):
             th, dth = sc.get_joint_states()
             z = task.observe(torch.tensor(th, dtype=D), torch.tensor(dth, dtype=D)).detach()
@@ -215,10 +236,15 @@ def _run_sim(task: PickPlaceTask, res, q_init, k_schedule=None, push=None, gui=F
                 break
             k = [kk for (ts, kk) in ks if ts <= t][-1]
             u = u_hat[t] + K[t * NU : (t + 1) * NU, : (t + 1) * NX] @ torch.cat(dzs) + k[t * NU : (t + 1) * NU]
-            q_r, dq_r = torch.tensor(th, dtype=D), torch.tensor(dth, dtype=D)
+            if t == 0:
+                q_r, dq_r = torch.tensor(th, dtype=D), torch.tensor(dth, dtype=D)
+            if not continuous_reference:  # restart the reference at the measured state
+                q_r, dq_r = torch.tensor(th, dtype=D), torch.tensor(dth, dtype=D)
+            q_t, dq_t = q_r, dq_r
             for s in range(substeps):
-                dq_r = dq_r + u * dt_sim
-                q_r = q_r + dq_r * dt_sim
+                h = (s + 1) * dt_sim  # constant-acceleration (zero-order-hold) reference, as the plan model
+                dq_r = dq_t + u * h
+                q_r = q_t + dq_t * h + 0.5 * u * h * h
                 qm, dqm = sc.get_joint_states()
                 tau = computed_torque(sc.model, torch.tensor(qm), torch.tensor(dqm), q_r, dq_r, u, kp, kd)
                 sc.apply_torques(tau.numpy())
@@ -287,7 +313,7 @@ def main(argv=None) -> dict:
     g = torch.Generator().manual_seed(args.seed)
     n_cfg = 1 if args.quick else 3
     runs, plots = [], []
-    q_inits = [model.q_neutral + 0.15 * (2 * torch.rand(7, generator=g, dtype=D) - 1) for _ in range(n_cfg)]
+    q_inits = [model.q_neutral + 0.3 * (2 * torch.rand(7, generator=g, dtype=D) - 1) for _ in range(n_cfg)]
     for qi in q_inits:  # (1) different initial configurations, same controller
         zs, obj = _run_sim(task, res, qi, gui=args.gui, substeps=substeps)
         runs.append(_summary(task, zs, obj))
