@@ -9,14 +9,12 @@
 
 Ratios are ``reference time / ours`` (> 1: ALSPG/SPG faster).
 
-    python benchmarks/bench_alspg.py [--goals 3] [--mpc-iters 5] [--threads 1]
+    python benchmarks/bench_alspg.py [--goals 3] [--settings 5] [--mpc-iters 5] [--horizons 1000 5000]
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import inspect
 
 import numpy as np
 import torch
@@ -37,16 +35,23 @@ def bench_push(n_goals: int, mpc_iters: int) -> dict:
     return out
 
 
-def bench_obstacles() -> dict | None:
-    try:
-        obstacles = importlib.import_module("experiments.obstacles")
-    except ModuleNotFoundError:
-        return None
-    run = getattr(obstacles, "benchmark", None) or getattr(obstacles, "compare", None)
-    if run is None:
-        return {"error": "experiments.obstacles has no benchmark()/compare() function"}
-    kwargs = {"quick": False} if "quick" in inspect.signature(run).parameters else {}
-    return run(**kwargs)
+def bench_obstacles(n_settings: int) -> dict:
+    from experiments.obstacles import make_settings, solve_alspg, solve_slsqp
+
+    settings = make_settings(n_settings, 0)
+    solve_alspg(settings[0], True)  # warm-up, not timed
+    runs = {
+        "alspg_proj": [solve_alspg(s, True) for s in settings],
+        "slsqp_proj": [solve_slsqp(s) for s in settings],
+        "alspg_woproj": [solve_alspg(s, False) for s in settings],
+    }
+    out = {k: {m: float(np.mean([r[m] for r in v])) for m in ("time_ms", "n_f", "n_j", "violation")}
+           for k, v in runs.items()}  # fmt: skip
+    for k, v in runs.items():
+        out[k]["converged"] = sum(r["converged"] for r in v)
+    out["ratio_slsqp"] = out["slsqp_proj"]["time_ms"] / out["alspg_proj"]["time_ms"]
+    out["ratio_woproj"] = out["alspg_woproj"]["time_ms"] / out["alspg_proj"]["time_ms"]
+    return out
 
 
 def bench_reach(horizons: tuple[int, ...], n_goals: int) -> dict:
@@ -72,6 +77,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--goals", type=int, default=3, help="push goals / reaching goals")
     ap.add_argument("--mpc-iters", type=int, default=5)
+    ap.add_argument("--settings", type=int, default=5, help="obstacle settings")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--horizons", type=int, nargs="+", default=[1000, 5000])
     args = ap.parse_args()
@@ -85,13 +91,14 @@ def main() -> None:
               f"steps {p['steps']:5.1f}  reached {p['reached']}/{args.goals}")  # fmt: skip
     print(f"   ratio iLQR/ALSPG = {push['ratio']:.2f}x   (thesis 4.9x, goal >= 5x)")
 
-    obs = bench_obstacles()
-    print("2. obstacles (Table 3.3)")
-    if obs is None:
-        print("   experiments.obstacles is not available in this checkout: skipped")
-    else:
-        for k, v in obs.items():
-            print(f"   {k}: {v}")
+    obs = bench_obstacles(args.settings)
+    print(f"2. obstacles (Table 3.3), mean over {args.settings} settings")
+    for k in ("alspg_proj", "slsqp_proj", "alspg_woproj"):
+        o = obs[k]
+        print(f"   {k:12s} time {o['time_ms']:8.1f} ms  n_f {o['n_f']:7.1f}  n_j {o['n_j']:6.1f}  "
+              f"violation {o['violation']:.1e}  converged {o['converged']}/{args.settings}")  # fmt: skip
+    print(f"   ratio SLSQP-Proj/ALSPG-Proj = {obs['ratio_slsqp']:.2f}x   (thesis 1.7x, goal >= 1.7x)")
+    print(f"   ratio ALSPG-WoProj/ALSPG-Proj = {obs['ratio_woproj']:.2f}x   (thesis 7.1x, goal >= 7x)")
 
     reach = bench_reach(tuple(args.horizons), args.goals)
     print("3. 7-DoF reaching, SPG-OC vs iLQR")
