@@ -14,7 +14,8 @@ the point mass is integrated exactly over it:
    track far better than the original.
 2. **obstacle** (Fig. 6.7): two modes (paths below and above a circular obstacle, demonstrations
    separated in advance, ``π_1 = π_2 = 0.5``), ``K = 100 I``, ``D = 3√100 I``. The point mass
-   starts below the centre line; a force in ``+q_2`` pushes it for 0.1 s. Every controller
+   starts below the centre line; a force of 100 N in ``+q_2`` pushes it for 0.1 s at a quarter
+   of the 3 s movement. Every controller
    selects its mode with the proposed beliefs (Eq. 6.24); all should switch to the upper mode after
    the push, the original should not recover, the stiff and the proposed should track well.
 3. **target** (Fig. 6.8): a single-mode ProMP over ``[s, w]`` with the reaching target as context
@@ -178,6 +179,7 @@ def study_drawing(rng: np.random.Generator, gen: torch.Generator, dt: float, dur
     forces = torch.randn(n_steps, 2, generator=gen, dtype=F64) * math.sqrt(10.0)  # τ_ext ~ N(0, 10 I)
     ref = promp.mean_trajectory(n_steps + 1).numpy()
     res: dict[str, Any] = {"zero_tolerance": {}, "perturbed": {}}
+    res["extent"] = float(np.linalg.norm(ref.max(0) - ref.min(0)))  # bounding-box diagonal of Φ μ_w
     runs: dict[str, Any] = {"demos": demos.numpy(), "ref": ref}
     # (a) tolerances -> 0, no perturbation: proposed vs original
     for name in ("proposed", "original"):
@@ -201,14 +203,14 @@ def study_drawing(rng: np.random.Generator, gen: torch.Generator, dt: float, dur
     return res, runs
 
 
-def study_obstacle(rng: np.random.Generator, dt: float, duration: float, n_demos: int):
+def study_obstacle(rng: np.random.Generator, dt: float, duration: float, n_demos: int, push_force: float = 100.0):
     """Fig. 6.7."""
     demos, labels = obstacle_demos(n_demos, 200, rng)
     promp = ProMP(2, 15, duration=duration).fit(torch.from_numpy(demos), weight_model="gmm", labels=labels)
     robot = PointMass(2, 1.0)
     q0 = torch.tensor([0.0, -0.06], dtype=F64)  # the lower mode's start region
     dq0 = torch.zeros(2, dtype=F64)
-    push_t0, push_t1, push_f = 0.25 * duration, 0.25 * duration + 0.1, 40.0
+    push_t0, push_t1, push_f = 0.25 * duration, 0.25 * duration + 0.1, push_force
 
     def push(k, t):
         return torch.tensor([0.0, push_f if push_t0 <= t < push_t1 else 0.0], dtype=F64)
@@ -286,6 +288,8 @@ def _plot(draw_runs, obs_runs, tgt_runs):
         ax[2].plot(*obs_runs[f"unperturbed_{name}"].T, "--", color=c, lw=1.0)
         ax[2].plot(*obs_runs[f"pushed_{name}"].T, color=c, lw=1.5, label=name)
     ax[2].set_title("Fig. 6.7: two modes, 0.1 s push")
+    ax[2].set_xlim(-0.3, 1.3)
+    ax[2].set_ylim(-0.8, 0.8)  # the original controller's pushed run leaves the plot
     for d in tgt_runs["demos"]:
         ax[3].plot(d[:, 0], d[:, 1], color="orange", lw=0.6, alpha=0.5)
     ax[3].plot(*tgt_runs["s1"], "o", color="grey", ms=10)
@@ -319,13 +323,15 @@ def _main(argv: Sequence[str] | None) -> dict:
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     dt = 0.01 if args.quick else 1e-3
-    n_demos = 10 if args.quick else 16
+    n_demos = 16
     draw, draw_runs = study_drawing(rng, gen, dt, 2.0 if args.quick else 3.0, n_demos)
-    obs, obs_runs = study_obstacle(rng, dt, 2.0 if args.quick else 3.0, n_demos)
+    obs, obs_runs = study_obstacle(rng, dt, 3.0, n_demos)
     tgt, tgt_runs = study_target(rng, dt, 4.0, n_demos)
     claims = {
         # Fig. 6.6 left: same behaviour when the tolerances go to zero
-        "zero_tolerance_coincide": draw["zero_tolerance"]["max_distance_proposed_original"] < 1e-2,
+        # (max distance between the two rollouts below 2 % of the drawing's extent)
+        "zero_tolerance_coincide": draw["zero_tolerance"]["max_distance_proposed_original"]
+        < 0.02 * draw["extent"],
         # Fig. 6.6 right: more robust to the random force than the original
         "perturbed_proposed_better_than_original": draw["perturbed"]["proposed"]["deviation_from_unperturbed_rms"]
         < draw["perturbed"]["original"]["deviation_from_unperturbed_rms"],

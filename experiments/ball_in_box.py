@@ -392,6 +392,7 @@ def _main(argv: Sequence[str] | None) -> dict:
             "mode_sequence": [int(m) for i, m in enumerate(mov["mode"]) if i == 0 or m != mov["mode"][i - 1]],
             "stiffness_ratio_start": float(sr[0]),
             "stiffness_ratio_max": float(sr.max()),
+            "stiffness_ratio_min": float(sr.min()),
             "stiffness_ratio_end": float(sr[-1]),
         }
     finally:
