@@ -242,7 +242,7 @@ def main(argv=None) -> dict:
     th = np.linspace(0, 2 * math.pi, 100)
     rad = 0.1  # the disk is a soft (precision 1e3) target; radius for display only
     for ax in axs:
-        ax.plot(task.c_d[0] + rad * np.cos(th), task.c_d[1] + rad * np.sin(th), color="saddlebrown")
+        ax.plot(float(task.c_d[0]) + rad * np.cos(th), float(task.c_d[1]) + rad * np.sin(th), color="saddlebrown")
         ax.plot(*task.c_s[:2].tolist(), "s", color="gray", ms=9, label="sugar")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
