@@ -414,3 +414,23 @@ def test_bad_input():
     with pytest.raises(TypeError, match="cost must be"):
         isls(_pendulum, torch.zeros(2, dtype=D), torch.zeros(N, 1, dtype=D), cost=3)
     assert math.isfinite(float(Q.sum()))
+
+
+def test_isls_adapt_linear_case_equals_resolve():
+    A, B = double_integrator(1, 0.1)
+    N = 12
+
+    def f(x, u):
+        return x @ A.T + u @ B.T
+
+    def cost_for(target):
+        Q, q = build_precision(N, 2, [Viapoint(N - 1, target, 1e2 * torch.eye(2, dtype=D))])
+        return QuadraticCost(Q=Q, q=q, R=1e-2 * torch.eye(N, dtype=D), r=torch.zeros(N, dtype=D))
+
+    x0 = torch.tensor([0.3, 0.0], dtype=D)
+    res = isls(f, x0, torch.zeros(N, 1, dtype=D), cost_for(torch.tensor([1.0, 0.0], dtype=D)), tol=1e-12)
+    new = cost_for(torch.tensor([-0.5, 0.2], dtype=D))
+    x_ad, u_ad = res.rollout(f, x0, k=res.adapt(new))
+    ref = isls(f, x0, torch.zeros(N, 1, dtype=D), new, tol=1e-12)
+    np.testing.assert_allclose(x_ad.numpy(), ref.x.numpy(), atol=1e-9)
+    np.testing.assert_allclose(u_ad[:-1].numpy(), ref.u[:-1].numpy(), atol=1e-8)
