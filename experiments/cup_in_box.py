@@ -25,8 +25,9 @@ Protocol:
    query (or initial start) whose demonstration would collide is skipped (counted in the JSON).
 5. Report: the fraction of query configurations (and of 200 samples of q) within the joint
    limits, their deviation from upright (angle between the hand z axis and −z), and the success
-   rate (cup within 4 cm of the goal, no collision, tilt < 25° all along) of the policy from fixed
-   random test configurations before and after adding the queried demonstrations.
+   rate (cup within 4 cm of the goal, no collision, tilt < 25° all along) of the BGMM policy and
+   of the PoE policy (BGMM × a joint-space LQT expert, Section 7.2.2) from fixed random test
+   configurations before and after adding the queried demonstrations.
 
 Run: ``python -m experiments.cup_in_box [--quick] [--out DIR] [--seed N] [--gui]``.
 """
@@ -53,6 +54,7 @@ from lfd.active import (
     joint_limit_log_density,
     upright_log_density,
 )
+from lfd.poe import LQTExpert, PoEPolicy
 from lfd.policies import BGMMPolicy
 
 __all__ = ["CupBoxScene", "demonstrate", "rollout", "tilt_angle", "main"]
@@ -276,6 +278,14 @@ def _fit(qs: list[np.ndarray], dqs: list[np.ndarray], seed: int, n_components: i
     return BGMMPolicy.fit(X, U, n_components=n_components, random_state=seed, prune_below=0.01)
 
 
+def _poe(policy: BGMMPolicy, qs: list[np.ndarray], temperature: float = 1.0) -> PoEPolicy:
+    """PoE (Section 7.2.2) with a joint-space stationary LQT expert attracting q to the mean final
+    demonstrated configuration (A = I, B = Δt I, Q = R = I: u ≈ −(q − q_goal), std ≈ 1 rad/s)."""
+    eye = torch.eye(7, dtype=f64)
+    q_goal = torch.from_numpy(np.mean([a[-1] for a in qs], 0))
+    return PoEPolicy(policy, LQTExpert(eye, DT * eye, eye, eye, q_goal, temperature=temperature))
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--n-components", type=int, default=10, help="BGMM components (max)")
@@ -314,6 +324,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         starts = np.asarray(start_list)
         policy = _fit(qs, dqs, args.seed, args.n_components)
         before, res_before = _evaluate(policy, model, cb, test, n_steps, args.seed + 7)
+        before_poe, _ = _evaluate(_poe(policy, qs), model, cb, test, n_steps, args.seed + 7)
 
         # q(x) in joint space: Eq. (7.17) + joint limits + upright orientation (Section 7.3.4)
         lo, hi = model.q_min, model.q_max
@@ -383,6 +394,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 skipped += 1
         policy_after = _fit(qs, dqs, args.seed, args.n_components)
         after, res_after = _evaluate(policy_after, model, cb, test, n_steps, args.seed + 7)
+        after_poe, _ = _evaluate(_poe(policy_after, qs), model, cb, test, n_steps, args.seed + 7)
         start_pos = model.fk(torch.from_numpy(starts)).position.numpy()
         query_pos = model.fk(queries).position.numpy()
         test_trajs = [r["traj"] for r in res_after]
@@ -413,6 +425,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "q_fit_steps": kl.n_steps,
         "before": before,
         "after": after,
+        "before_poe": before_poe,
+        "after_poe": after_poe,
         "n_test": n_test,
         "wall_time_s": time.time() - t0,
     }
@@ -438,8 +452,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         ax.plot(tp[:, 0], tp[:, 1], tp[:, 2], "-", lw=1)
     for z in (BOX_LO[2], BOX_HI[2]):
         ax.plot(xs, ys, [z] * 5, "k-")
-    ax.set_title(f"policy after queries: success {after['success_rate']:.2f} (before {before['success_rate']:.2f})",
-                 fontsize=9)
+    ax.set_title(f"BGMM policy after queries: success {after['success_rate']:.2f} (before "
+                 f"{before['success_rate']:.2f}); PoE {after_poe['success_rate']:.2f} "
+                 f"(before {before_poe['success_rate']:.2f})", fontsize=9)
     save_results(args.out, NAME, metrics, fig)
     return metrics
 

@@ -66,7 +66,7 @@ def test_quick_run(tmp_path):
     m = exp.main(["--quick", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "cup_in_box.json").read_text())
     assert (tmp_path / "cup_in_box.png").stat().st_size > 10_000
-    for key in ("before", "after"):
+    for key in ("before", "after", "before_poe", "after_poe"):
         for v in data[key].values():
             assert v is not None and np.isfinite(v)
         assert 0.0 <= data[key]["success_rate"] <= 1.0
