@@ -68,6 +68,38 @@ def _sub(A: torch.Tensor, rows: list[int], cols: list[int]) -> torch.Tensor:
     return A[..., rows, :][..., :, cols]
 
 
+@dataclass(frozen=True)
+class _BlockCondition:
+    """Conditioning of a (scale or covariance) matrix partitioned into inputs ``i`` and outputs ``o``."""
+
+    chol_in: torch.Tensor  # (*B, Di, Di) Cholesky of S_ii
+    diff: torch.Tensor  # (*S, *B, Di) x_in − m_i
+    loc: torch.Tensor  # (*S, *B, Do) m_o + S_oi S_ii⁻¹ (x_in − m_i)
+    schur: torch.Tensor  # (*B, Do, Do) S_oo − S_oi S_ii⁻¹ S_io
+
+
+def _block_condition(
+    loc: torch.Tensor, S: torch.Tensor, idx_in: Index, x_in: torch.Tensor, name: str
+) -> tuple[list[int], list[int], _BlockCondition]:
+    """Validate ``idx_in``/``x_in`` and compute the shared pieces of Gaussian and t conditioning.
+
+    ``loc`` (*B, D), ``S`` (*B, D, D), ``x_in`` (*S, *B, Di) broadcasting against ``*B``.
+    """
+    D = loc.shape[-1]
+    i = as_index(idx_in, D, "idx_in")
+    o = _complement(i, D, "idx_in")
+    if not torch.is_tensor(x_in) or x_in.shape[-1:] != (len(i),):
+        raise ValueError(f"x_in must have shape (..., {len(i)}), got {getattr(x_in, 'shape', None)}")
+    check_finite(x_in, "x_in")
+    Lii = safe_cholesky(_sub(S, i, i), name=f"{name}[idx_in, idx_in]")
+    Soi = _sub(S, o, i)
+    gain_t = cho_solve(Lii, Soi.transpose(-1, -2))  # (*B, Di, Do) = S_ii⁻¹ S_io
+    diff = x_in - loc[..., i]
+    loc_o = loc[..., o] + (gain_t.transpose(-1, -2) @ diff.unsqueeze(-1)).squeeze(-1)
+    schur = sym(_sub(S, o, o) - Soi @ gain_t)
+    return i, o, _BlockCondition(Lii, diff, loc_o, schur)
+
+
 class Gaussian:
     """Multivariate normal ``N(mean, cov)``, batched and immutable.
 
@@ -217,19 +249,8 @@ class Gaussian:
         ``x_in`` (*S, *B, D_in) broadcasts with the batch; the result has batch (*S, *B).
         Mean ``μ_o + Σ_oi Σ_ii⁻¹ (x_in − μ_i)``, covariance ``Σ_oo − Σ_oi Σ_ii⁻¹ Σ_io``.
         """
-        i = as_index(idx_in, self.dim, "idx_in")
-        o = _complement(i, self.dim, "idx_in")
-        if not torch.is_tensor(x_in) or x_in.shape[-1:] != (len(i),):
-            raise ValueError(f"x_in must have shape (..., {len(i)}), got {getattr(x_in, 'shape', None)}")
-        check_finite(x_in, "x_in")
-        S = self.cov
-        Lii = safe_cholesky(_sub(S, i, i), name="cov[idx_in, idx_in]")
-        Soi = _sub(S, o, i)
-        gain_t = cho_solve(Lii, Soi.transpose(-1, -2))  # (*B, Di, Do) = Σ_ii⁻¹ Σ_io
-        diff = x_in - self._mean[..., i]  # (*S, *B, Di)
-        mean = self._mean[..., o] + (gain_t.transpose(-1, -2) @ diff.unsqueeze(-1)).squeeze(-1)
-        cov = sym(_sub(S, o, o) - Soi @ gain_t)
-        return Gaussian(mean, cov=cov, validate=False)
+        _, _, c = _block_condition(self._mean, self.cov, idx_in, x_in, "cov")
+        return Gaussian(c.loc, cov=c.schur, validate=False)
 
     def product(self, other: Gaussian) -> Gaussian:
         """Normalised product of experts ``N(μ₁, Σ₁)·N(μ₂, Σ₂) ∝ N(μ, Σ)``.
@@ -675,23 +696,15 @@ class StudentTMixture:
         The thesis reuses ``L`` loosely in (7.9)–(7.11); this is the multivariate-t conditional
         with the scale-matrix Schur complement ``S = L^oo − L^oi (L^ii)⁻¹ L^io``.
         """
-        i = as_index(idx_in, self.dim, "idx_in")
-        o = _complement(i, self.dim, "idx_in")
-        if not torch.is_tensor(x_in) or x_in.shape[-1:] != (len(i),):
-            raise ValueError(f"x_in must have shape (..., {len(i)}), got {getattr(x_in, 'shape', None)}")
-        check_finite(x_in, "x_in")
-        S = self.scale
-        Lii = safe_cholesky(_sub(S, i, i), name="scale[idx_in, idx_in]")
-        Soi = _sub(S, o, i)
-        gain_t = cho_solve(Lii, Soi.transpose(-1, -2))  # (*B, K, Di, Do)
-        xk = x_in.unsqueeze(-2)  # (*S, *B, 1, Di)
-        diff = xk - self.loc[..., i]  # (*S, *B, K, Di)
-        delta2 = mahalanobis_sq(Lii, diff)  # (*S, *B, K)
+        if not torch.is_tensor(x_in):
+            raise ValueError(f"x_in must be a tensor of shape (..., D_in), got {type(x_in).__name__}")
+        xk = x_in.unsqueeze(-2)  # (*S, *B, 1, Di) against components (*B, K)
+        i, o, c = _block_condition(self.loc, self.scale, idx_in, xk, "scale")
+        delta2 = mahalanobis_sq(c.chol_in, c.diff)  # (*S, *B, K)
         # Eq. (7.7): responsibilities of the input marginals t(x_in | m^i, L^ii, ν).
-        lp = _t_log_prob(xk, self.loc[..., i], Lii, self._df) + self._log_weights
+        lp = _t_log_prob(xk, self.loc[..., i], c.chol_in, self._df) + self._log_weights
         log_w = lp - torch.logsumexp(lp, -1, keepdim=True)
-        loc = self.loc[..., o] + (gain_t.transpose(-1, -2) @ diff.unsqueeze(-1)).squeeze(-1)  # Eq. (7.9)
-        schur = sym(_sub(S, o, o) - Soi @ gain_t)  # Eq. (7.10)
+        loc, schur = c.loc, c.schur  # Eqs. (7.9), (7.10)
         batch = delta2.shape
         return TConditional(
             log_weights=log_w,
