@@ -336,3 +336,48 @@ def test_bad_input():
         ctl(z * float("nan"), z, 0.1, torch.zeros(1, dtype=F64))
     with pytest.raises(ValueError, match="dt"):
         OriginalProMPController(p, robot, dt=0.0)
+
+
+def test_student_t_weight_model_is_moment_matched():
+    """BGMM ProMP: the controller uses the context-conditioned Student-t mixture moment-matched to
+    a Gaussian mixture (covariance ν/(ν−2)·scale, Section 7.3.2), checked against numpy."""
+    from lfd.bgmm import BayesianGMM
+
+    rng = np.random.default_rng(3)
+    N, T, M = 14, 60, 5
+    z = np.linspace(0, 1, T)
+    s = rng.uniform(-1, 1, size=(N, 1))
+    Y = np.stack([np.sin(2 * z), np.cos(z)], -1)[None] + 0.3 * s[:, :, None] * z[None, :, None]
+    Y = Y + 0.05 * rng.normal(size=(N, 1, 2))
+    p = ProMP(2, M, duration=2.0).fit(
+        torch.from_numpy(Y), contexts=torch.from_numpy(s), weight_model="bgmm", n_components=2, seed=0
+    )
+    robot = PointMass(2, 1.0)
+    sq, sdq = 1e-2, 1e-1
+    ctl = ProbabilisticImpedanceController(p, robot, 100.0, 30.0, sq, sdq)
+    q, dq, sv = np.array([0.2, 0.9]), np.array([0.3, -0.1]), np.array([0.25])
+    out = ctl(torch.from_numpy(q), torch.from_numpy(dq), 0.6, torch.from_numpy(sv))
+    X = torch.from_numpy(np.concatenate([s, p.weights_from_trajectories(torch.from_numpy(Y)).numpy()], 1))
+    cond = BayesianGMM(2, random_state=0).fit(X).condition(torch.from_numpy(sv), [0])
+    nu = cond.df.numpy()
+    covs = (nu / (nu - 2))[:, None, None] * cond.scale.numpy()
+    ref, gam = np_proposed(
+        cond.loc.numpy(),
+        covs,
+        cond.weights.numpy(),
+        q,
+        dq,
+        0.3,
+        M,
+        100 * np.eye(2),
+        30 * np.eye(2),
+        sq,
+        sdq,
+        np.eye(2),
+        np.zeros((2, 2)),
+        np.zeros(2),
+        2.0,
+    )
+    np.testing.assert_allclose(out.beliefs.numpy(), gam, atol=1e-8)
+    for k in range(len(gam)):
+        np.testing.assert_allclose(out.u_modes[k].numpy(), ref[k][0], rtol=1e-5, atol=1e-5)

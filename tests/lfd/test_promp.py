@@ -194,6 +194,11 @@ def test_bgmm_context_conditioning_matches_bayesian_gmm():
     # Student-t samples have the right mean (ν > 1)
     smp = pc.sample(4000, 11, generator=torch.Generator().manual_seed(0))
     assert smp.shape == (4000, 11, 1)
+    # Student-t mixture samples: mean = Σ π_k loc_k (ν > 1), spread ≈ sqrt(ν/(ν−2)) of the scale
+    w = ref.weights.numpy()
+    Phi = np.kron(np_phi(11, 5), np.eye(1))
+    mean = Phi @ (w[:, None] * ref.loc.numpy()).sum(0)
+    np.testing.assert_allclose(smp.mean(0)[:, 0].numpy(), mean, atol=0.05 * np.abs(mean).max() + 0.02)
 
 
 def test_trajectory_distribution_and_velocity():
