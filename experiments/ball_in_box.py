@@ -20,11 +20,11 @@ waypoints — the start pose, a via point, and a release point 12 cm above the b
   variations" in the thesis): the via point lifts the hand 5 cm over the start height above the
   wall.
 
-Human-like variation: via points jittered by N(0, (4 mm)²) per axis, the via time drawn in
-``[0.45, 0.5]`` of the movement, the recording length varies by ±10 % (so the demonstrations have
-different lengths and are aligned by linear interpolation, Section 7.4.2), and a smooth tremor of
-1 mm amplitude. 10 demonstrations in mode 1 and 6 in mode 2 (16 in all, as in the thesis);
-mixture coefficients by demonstration counts.
+Human-like variation: via points jittered by N(0, (4 mm)²) per axis, the via time drawn
+uniformly in ``0.475 ± 0.025`` of the movement (``--timing-jitter``), the recording length varies
+by ±10 % (so the demonstrations have different lengths and are aligned by linear interpolation,
+Section 7.4.2), and a smooth tremor of 1 mm amplitude. 10 demonstrations in mode 1 and 6 in
+mode 2 (16 in all, as in the thesis); mixture coefficients by demonstration counts.
 
 Model and controllers. One Gaussian over ``[s, w]`` per mode (12 RBFs per dimension, 3 position
 dimensions), combined into a 2-component GMM (``ProMP.fit(..., labels=...)``). The ProMP lives in
@@ -48,7 +48,12 @@ Tracking error (Table 6.2): the thesis does not define its unit; reported here a
 ``sum_t ||x_t − x_ref,t||²`` over the 1 kHz control samples in cm² (``tracking_error``), and the RMS
 error in mm; ``x_ref`` is the selected mode's context-conditioned mean ``Φ μ_{w|s}``.
 
-Run: ``python -m experiments.ball_in_box [--quick] [--out DIR] [--seed N] [--gui]``.
+The timing jitter dominates the demonstrations' context-independent variance in the middle of the
+movement; there the proposed controller is compliant along the path (``det K̃ / det K`` drops to a
+few per cent), so under friction it lags the mean reference and the error ratio of Table 6.2
+depends on it (see the report in the JSON: ``ratio_original_over_proposed``).
+
+Run: ``python -m experiments.ball_in_box [--quick] [--out DIR] [--seed N] [--gui] [--timing-jitter F]``.
 """
 
 from __future__ import annotations
@@ -84,9 +89,15 @@ N_MOVABLE = 9  # 7 arm joints + 2 fingers (PyBullet's calculateJacobian wants al
 # demonstrations
 # ---------------------------------------------------------------------------------------------
 def scripted_demonstrations(
-    x0: np.ndarray, rng: np.random.Generator, n_mode1: int = 10, n_mode2: int = 6, n_samples: int = 400
+    x0: np.ndarray,
+    rng: np.random.Generator,
+    n_mode1: int = 10,
+    n_mode2: int = 6,
+    n_samples: int = 400,
+    timing_jitter: float = 0.025,
 ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    """Grasp-frame position demonstrations (see the module docstring).
+    """Grasp-frame position demonstrations (see the module docstring); the via time is
+    ``0.475 ± timing_jitter`` (uniform) of the movement.
 
     Returns:
         a list of ``(T_i, 3)`` trajectories, contexts ``(N, 3)`` (box positions), labels ``(N,)``.
@@ -104,7 +115,7 @@ def scripted_demonstrations(
         else:
             via = np.array([0.5 * (x0[0] + goal[0]), WALL_CENTER[1], x0[2] + 0.05])
         via = via + 0.004 * rng.normal(size=3)
-        t_via = rng.uniform(0.45, 0.5)
+        t_via = 0.475 + rng.uniform(-timing_jitter, timing_jitter)
         T = int(round(n_samples * rng.uniform(0.9, 1.1)))
         z = np.linspace(0.0, 1.0, T)
         spline = CubicSpline([0.0, t_via, 1.0], np.stack([x0, via, goal]), bc_type="clamped")
@@ -336,7 +347,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 def _main(argv: Sequence[str] | None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
+    parser.add_argument(
+        "--timing-jitter", type=float, default=0.025, help="demonstrator's via-time jitter (fraction of T)"
+    )
     args = parser.parse_args(argv)
+    if not (0.0 <= args.timing_jitter < 0.4):
+        parser.error(f"--timing-jitter must be in [0, 0.4), got {args.timing_jitter}")
     use_agg()
     rng = np.random.default_rng(args.seed)
     control_dt = 0.01 if args.quick else 1e-3
@@ -347,7 +363,7 @@ def _main(argv: Sequence[str] | None) -> dict:
         q0 = world.scene.model.q_neutral.numpy().copy()
         world.scene.reset(q0)
         x0 = world.task_state(q0, np.zeros(7))[0]
-        demos, ctx, labels = scripted_demonstrations(x0, rng)
+        demos, ctx, labels = scripted_demonstrations(x0, rng, timing_jitter=args.timing_jitter)
         promp = ProMP(3, 12, duration=duration).fit(
             [torch.from_numpy(d) for d in demos],
             contexts=torch.from_numpy(ctx),
@@ -405,6 +421,7 @@ def _main(argv: Sequence[str] | None) -> dict:
         "control_dt": control_dt,
         "duration": duration,
         "n_demos": len(demos),
+        "timing_jitter": args.timing_jitter,
         "table_6_2": table,
         "thesis_table_6_2": {
             "original_context_1": 319.45,
