@@ -20,8 +20,8 @@ waypoints — the start pose, a via point, and a release point 12 cm above the b
   variations" in the thesis): the via point lifts the hand 5 cm over the start height above the
   wall.
 
-Human-like variation: via points jittered by N(0, (4 mm)²) per axis, the via time drawn
-uniformly in ``0.475 ± 0.025`` of the movement (``--timing-jitter``), the recording length varies
+Human-like variation: via points jittered by N(0, (4 mm)²) per axis, the via time at 0.475 of the
+movement (optionally drawn uniformly in ``0.475 ± j`` with ``--timing-jitter j``), the recording length varies
 by ±10 % (so the demonstrations have different lengths and are aligned by linear interpolation,
 Section 7.4.2), and a smooth tremor of 1 mm amplitude. 10 demonstrations in mode 1 and 6 in
 mode 2 (16 in all, as in the thesis); mixture coefficients by demonstration counts.
@@ -48,10 +48,11 @@ Tracking error (Table 6.2): the thesis does not define its unit; reported here a
 ``sum_t ||x_t − x_ref,t||²`` over the 1 kHz control samples in cm² (``tracking_error``), and the RMS
 error in mm; ``x_ref`` is the selected mode's context-conditioned mean ``Φ μ_{w|s}``.
 
-The timing jitter dominates the demonstrations' context-independent variance in the middle of the
-movement; there the proposed controller is compliant along the path (``det K̃ / det K`` drops to a
-few per cent), so under friction it lags the mean reference and the error ratio of Table 6.2
-depends on it (see the report in the JSON: ``ratio_original_over_proposed``).
+A timing jitter dominates the demonstrations' context-independent variance in the middle of the
+movement; there the proposed controller then becomes compliant along the path (``det K̃ / det K``
+drops to ~1 %), so under friction it lags the mean reference and the error ratio of Table 6.2
+falls: with ``--timing-jitter 0.025`` the ratio original/proposed is ~50 in context 1 (instead of
+~700 without jitter) — see ``ratio_original_over_proposed`` in the JSON.
 
 Run: ``python -m experiments.ball_in_box [--quick] [--out DIR] [--seed N] [--gui] [--timing-jitter F]``.
 """
@@ -94,7 +95,7 @@ def scripted_demonstrations(
     n_mode1: int = 10,
     n_mode2: int = 6,
     n_samples: int = 400,
-    timing_jitter: float = 0.025,
+    timing_jitter: float = 0.0,
 ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """Grasp-frame position demonstrations (see the module docstring); the via time is
     ``0.475 ± timing_jitter`` (uniform) of the movement.
@@ -348,7 +349,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 def _main(argv: Sequence[str] | None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument(
-        "--timing-jitter", type=float, default=0.025, help="demonstrator's via-time jitter (fraction of T)"
+        "--timing-jitter", type=float, default=0.0, help="demonstrator's via-time jitter (fraction of T)"
     )
     args = parser.parse_args(argv)
     if not (0.0 <= args.timing_jitter < 0.4):
