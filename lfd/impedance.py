@@ -33,13 +33,17 @@ Coriolis/centrifugal vector is a quadratic form in ``q̇`` and ``C`` is built fr
 Christoffel symbols): ``C(q, q̇) v = [c(q̇ + v) − c(q̇ − v)] / 4`` with ``c = bias − g``.
 
 Time ``t`` is in seconds; the ProMP phase is ``clamp(t / promp.duration, 0, 1)``.
+
+Reading of Eq. 6.29's action: the thesis writes ``u = A μ_{w|s}^{n*} + b`` for the context case,
+which drops the state feedback of Eqs. 6.19–6.26; implemented is the consistent
+``u = A μ_{w|y,s}^{n*} + b`` (the context-conditioned prior, then Eqs. 6.17–6.18 on ``y``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 
@@ -47,21 +51,12 @@ from lfd.linalg import check_finite, cho_solve, safe_cholesky, sym
 from lfd.promp import ProMP, _innovation
 
 __all__ = [
-    "RobotModel",
     "ControlOutput",
     "ProbabilisticImpedanceController",
     "OriginalProMPController",
     "StiffController",
     "robot_dynamics",
 ]
-
-
-class RobotModel(Protocol):
-    """What the controllers need from a robot model (``control.robot``)."""
-
-    def mass_matrix(self, q: torch.Tensor) -> torch.Tensor: ...  # (*B, n) -> (*B, n, n)
-
-    def bias(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor: ...  # C(q, q̇) q̇ + g(q), (*B, n)
 
 
 @dataclass
@@ -94,9 +89,7 @@ class ControlOutput:
     dq_ref: torch.Tensor
 
 
-def robot_dynamics(
-    robot: Any, q: torch.Tensor, dq: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def robot_dynamics(robot: Any, q: torch.Tensor, dq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(M(q), C(q, q̇), g(q))`` from a robot model, shapes ``(*B, n, n), (*B, n, n), (*B, n)``.
 
     Uses ``robot.coriolis_matrix`` and ``robot.gravity`` when present; otherwise
@@ -185,9 +178,7 @@ class _ProMPControllerBase:
         p = self.promp
         if p.n_context:
             if s is None:
-                raise ValueError(
-                    f"this ProMP has {p.n_context} context dims: pass s of shape (*B, {p.n_context})"
-                )
+                raise ValueError(f"this ProMP has {p.n_context} context dims: pass s of shape (*B, {p.n_context})")
             p = p.condition_on_context(s.to(like))
         elif s is not None:
             raise ValueError("s was given but the ProMP was fitted without contexts")
@@ -228,9 +219,7 @@ class _ProMPControllerBase:
         cov_y = sym(covs - HS.transpose(-1, -2) @ gain_t)
         z = torch.linalg.solve_triangular(L, innov.unsqueeze(-1), upper=False).squeeze(-1)
         log_ev = -0.5 * (
-            2 * n * math.log(2 * math.pi)
-            + 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-            + (z * z).sum(-1)
+            2 * n * math.log(2 * math.pi) + 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1) + (z * z).sum(-1)
         )
         lg = lw + log_ev
         lg = lg - torch.logsumexp(lg, -1, keepdim=True)  # Eq. (6.24)
@@ -239,12 +228,8 @@ class _ProMPControllerBase:
     @staticmethod
     def _select(x: torch.Tensor, mode: torch.Tensor, n_event: int) -> torch.Tensor:
         """``x[..., mode, <event>]`` for x (*B, K, *E) and mode (*B,)."""
-        idx = mode.reshape(*mode.shape, 1, *([1] * n_event)).expand(
-            *mode.shape, 1, *x.shape[x.dim() - n_event :]
-        )
-        return torch.gather(x.expand(*mode.shape, *x.shape[-n_event - 1 :]), -n_event - 1, idx).squeeze(
-            -n_event - 1
-        )
+        idx = mode.reshape(*mode.shape, 1, *([1] * n_event)).expand(*mode.shape, 1, *x.shape[x.dim() - n_event :])
+        return torch.gather(x.expand(*mode.shape, *x.shape[-n_event - 1 :]), -n_event - 1, idx).squeeze(-n_event - 1)
 
     def _output(self, lg, u_k, ucov_k, K_k, D_k, qref_k, dqref_k) -> ControlOutput:
         mode = lg.argmax(-1)
@@ -296,7 +281,9 @@ class ProbabilisticImpedanceController(_ProMPControllerBase):
 
     Call ``controller(q, dq, t, s=None)`` with ``q, dq (*B, n)``, ``t`` seconds (scalar or
     ``(*B,)``), ``s (*B, D_s)`` → :class:`ControlOutput`. Differentiable in the ProMP buffers,
-    the state and the context.
+    the context and — when the robot model's ``mass_matrix``/``bias`` are (e.g.
+    ``control.robot.PointMass``, or ``dynamics=`` given as tensors) — the state. Robot models are
+    any ``control.robot.RobotModel`` (only ``mass_matrix`` and ``bias`` are required).
     """
 
     def __call__(
@@ -336,9 +323,7 @@ class StiffController(_ProMPControllerBase):
         u_k = self._apply(A, means) + b.unsqueeze(-2)  # Eq. (6.14) with w = μ_n
         K_k = Kp.expand(*u_k.shape[:-1], self.n, self.n)
         D_k = Kd.expand_as(K_k)
-        return self._output(
-            lg, u_k, torch.zeros_like(K_k), K_k, D_k, self._apply(phi, means), self._apply(dphi, means)
-        )
+        return self._output(lg, u_k, torch.zeros_like(K_k), K_k, D_k, self._apply(phi, means), self._apply(dphi, means))
 
 
 class OriginalProMPController(_ProMPControllerBase):
@@ -363,9 +348,7 @@ class OriginalProMPController(_ProMPControllerBase):
         by the law itself (kept for the interface), Σ_q/Σ_q̇ only enter the mode beliefs.
     """
 
-    def __init__(
-        self, promp, robot, stiffness=0.0, damping=0.0, sigma_q=1e-5, sigma_dq=1e-3, dt: float = 1e-3
-    ):
+    def __init__(self, promp, robot, stiffness=0.0, damping=0.0, sigma_q=1e-5, sigma_dq=1e-3, dt: float = 1e-3):
         super().__init__(promp, robot, stiffness, damping, sigma_q, sigma_dq)
         if not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive finite float, got {dt!r}")
