@@ -80,27 +80,40 @@ def main() -> None:
     ap.add_argument("--settings", type=int, default=5, help="obstacle settings")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--horizons", type=int, nargs="+", default=[1000, 5000])
+    ap.add_argument(
+        "--parts", nargs="+", choices=["push", "obstacles", "reach"], default=["push", "obstacles", "reach"]
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
-    push = bench_push(args.goals, args.mpc_iters)
+    if "push" in args.parts:
+        _print_push(bench_push(args.goals, args.mpc_iters), args.goals)
+    if "obstacles" in args.parts:
+        _print_obstacles(bench_obstacles(args.settings), args.settings)
+    if "reach" in args.parts:
+        _print_reach(bench_reach(tuple(args.horizons), args.goals))
+
+
+def _print_push(push: dict, n: int) -> None:
     print("1. push MPC (H = 60), mean over goals")
     for s in ("ilqr", "alspg"):
         p = push[s]
         print(f"   {s:6s} time {p['time_s']:7.2f} s  n_f {p['n_f']:7.1f}  n_j {p['n_j']:6.1f}  "
-              f"steps {p['steps']:5.1f}  reached {p['reached']}/{args.goals}")  # fmt: skip
+              f"steps {p['steps']:5.1f}  reached {p['reached']}/{n}")  # fmt: skip
     print(f"   ratio iLQR/ALSPG = {push['ratio']:.2f}x   (thesis 4.9x, goal >= 5x)")
 
-    obs = bench_obstacles(args.settings)
-    print(f"2. obstacles (Table 3.3), mean over {args.settings} settings")
+
+def _print_obstacles(obs: dict, n: int) -> None:
+    print(f"2. obstacles (Table 3.3), mean over {n} settings")
     for k in ("alspg_proj", "slsqp_proj", "alspg_woproj"):
         o = obs[k]
         print(f"   {k:12s} time {o['time_ms']:8.1f} ms  n_f {o['n_f']:7.1f}  n_j {o['n_j']:6.1f}  "
-              f"violation {o['violation']:.1e}  converged {o['converged']}/{args.settings}")  # fmt: skip
+              f"violation {o['violation']:.1e}  converged {o['converged']}/{n}")  # fmt: skip
     print(f"   ratio SLSQP-Proj/ALSPG-Proj = {obs['ratio_slsqp']:.2f}x   (thesis 1.7x, goal >= 1.7x)")
     print(f"   ratio ALSPG-WoProj/ALSPG-Proj = {obs['ratio_woproj']:.2f}x   (thesis 7.1x, goal >= 7x)")
 
-    reach = bench_reach(tuple(args.horizons), args.goals)
+
+def _print_reach(reach: dict) -> None:
     print("3. 7-DoF reaching, SPG-OC vs iLQR")
     for T, r in reach.items():
         print(f"   T = {T:5d}: iLQR {r['ilqr']:7.2f} s  SPG {r['spg']:7.2f} s  ratio {r['ratio']:.2f}x  "
