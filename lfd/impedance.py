@@ -47,8 +47,9 @@ from typing import Any
 
 import torch
 
+from lfd.distributions import condition_linear_gaussian
 from lfd.linalg import check_finite, cho_solve, safe_cholesky, sym
-from lfd.promp import ProMP, _innovation
+from lfd.promp import ProMP
 
 __all__ = [
     "ControlOutput",
@@ -214,16 +215,9 @@ class _ProMPControllerBase:
         Sy = torch.zeros(2 * n, 2 * n, dtype=q.dtype, device=q.device)
         Sy[:n, :n] = self.sigma_q.to(q)
         Sy[n:, n:] = self.sigma_dq.to(q)
-        L, HS, innov, gain_t = _innovation(means, covs, psi, y, Sy)
-        mean_y = means + (gain_t.transpose(-1, -2) @ innov.unsqueeze(-1)).squeeze(-1)
-        cov_y = sym(covs - HS.transpose(-1, -2) @ gain_t)
-        z = torch.linalg.solve_triangular(L, innov.unsqueeze(-1), upper=False).squeeze(-1)
-        log_ev = -0.5 * (
-            2 * n * math.log(2 * math.pi) + 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1) + (z * z).sum(-1)
-        )
-        lg = lw + log_ev
-        lg = lg - torch.logsumexp(lg, -1, keepdim=True)  # Eq. (6.24)
-        return lg, mean_y, cov_y, gain_t.transpose(-1, -2)
+        # Eqs. (6.17)–(6.18) per component, beliefs ∝ π_n N(y | Ψμ_n, ΨΣ_nΨᵀ + Σ_y) (Eq. 6.24)
+        lg, mean_y, cov_y, _, gain = condition_linear_gaussian(lw, means, covs, psi, y, Sy, return_gain=True)
+        return lg, mean_y, cov_y, gain
 
     @staticmethod
     def _select(x: torch.Tensor, mode: torch.Tensor, n_event: int) -> torch.Tensor:

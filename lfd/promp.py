@@ -27,14 +27,18 @@ import torch
 from torch import nn
 
 from lfd.basis import RBFBasis
-from lfd.distributions import Gaussian, GaussianMixture, StudentTMixture
+from lfd.distributions import (
+    Gaussian,
+    GaussianMixture,
+    StudentTMixture,
+    condition_linear_gaussian,
+    condition_linear_student_t,
+)
 from lfd.linalg import check_finite, cho_solve, logdet_chol, safe_cholesky, sym
 
 __all__ = [
     "WeightModel",
     "ProMP",
-    "condition_linear_gaussian",
-    "condition_linear_student_t",
     "resample_trajectory",
 ]
 
@@ -55,99 +59,6 @@ class WeightModel(str, Enum):
         except ValueError:
             valid = ", ".join(repr(v.value) for v in cls)
             raise ValueError(f"weight_model must be one of {valid}, got {value!r}") from None
-
-
-# ---------------------------------------------------------------------------------------------
-# Linear-Gaussian observation updates of a mixture (via-points, the controller's p(w | y))
-# ---------------------------------------------------------------------------------------------
-def _innovation(
-    means: torch.Tensor, covs: torch.Tensor, H: torch.Tensor, y: torch.Tensor, R: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Shared part of the mixture updates for an observation ``y = H z + e``, ``e ~ N(0, R)``.
-
-    Shapes: means (*B, K, Dz), covs (*B, K, Dz, Dz), H (*B, Dy, Dz), y (*B, Dy), R (*B, Dy, Dy),
-    all broadcasting over ``*B``. Returns ``L_S`` (chol of ``S = H Σ Hᵀ + R``, (*B, K, Dy, Dy)),
-    ``HS = H Σ`` (*B, K, Dy, Dz), the innovation ``y − H μ`` (*B, K, Dy) and
-    ``S⁻¹ H Σ`` (*B, K, Dy, Dz).
-    """
-    Hk = H.unsqueeze(-3)  # (*B, 1, Dy, Dz)
-    HS = Hk @ covs  # (*B, K, Dy, Dz)
-    S = HS @ Hk.transpose(-1, -2) + R.unsqueeze(-3)  # (*B, K, Dy, Dy)
-    L = safe_cholesky(S, name="H Σ Hᵀ + R (observation covariance)")
-    innov = y.unsqueeze(-2) - (Hk @ means.unsqueeze(-1)).squeeze(-1)  # (*B, K, Dy)
-    gain_t = cho_solve(L, HS)  # (*B, K, Dy, Dz) = S⁻¹ H Σ
-    return L, HS, innov, gain_t
-
-
-def condition_linear_gaussian(
-    log_weights: torch.Tensor,
-    means: torch.Tensor,
-    covs: torch.Tensor,
-    H: torch.Tensor,
-    y: torch.Tensor,
-    R: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Posterior of a Gaussian mixture over ``z`` after observing ``y = H z + e``, ``e ~ N(0, R)``.
-
-    Per component (Kalman form, no inverse of ``R`` so ``R = 0`` — an exact via-point — works):
-    ``μ' = μ + Σ Hᵀ S⁻¹ (y − H μ)``, ``Σ' = Σ − Σ Hᵀ S⁻¹ H Σ`` with ``S = H Σ Hᵀ + R``; the
-    weights become ``∝ π_k N(y | H μ_k, S_k)`` (Eqs. 6.23–6.25).
-
-    Args:
-        log_weights: (*B, K); means: (*B, K, Dz); covs: (*B, K, Dz, Dz);
-        H: (*B, Dy, Dz); y: (*B, Dy); R: (*B, Dy, Dy) (all broadcast over ``*B``).
-
-    Returns:
-        ``(log_weights', means', covs', log_evidence)`` with log_evidence (*B, K) the per-component
-        ``log N(y | H μ_k, S_k)``.
-    """
-    L, HS, innov, gain_t = _innovation(means, covs, H, y, R)
-    new_means = means + (gain_t.transpose(-1, -2) @ innov.unsqueeze(-1)).squeeze(-1)
-    new_covs = sym(covs - HS.transpose(-1, -2) @ gain_t)
-    z = torch.linalg.solve_triangular(L, innov.unsqueeze(-1), upper=False).squeeze(-1)
-    log_ev = -0.5 * (y.shape[-1] * _LOG_2PI + logdet_chol(L) + (z * z).sum(-1))
-    lw = log_weights + log_ev
-    lw = lw - torch.logsumexp(lw, -1, keepdim=True)
-    return lw, new_means, new_covs, log_ev
-
-
-def condition_linear_student_t(
-    log_weights: torch.Tensor,
-    loc: torch.Tensor,
-    scale: torch.Tensor,
-    df: torch.Tensor,
-    H: torch.Tensor,
-    y: torch.Tensor,
-    R: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Student-t mixture analogue of :func:`condition_linear_gaussian` (Eqs. 7.6–7.11).
-
-    ``[H z + e, z]`` is treated as jointly Student-t with scale ``[[HLHᵀ + R, HL], [LHᵀ, L]]``
-    (the observation noise shares the t's scale-mixing variable — exact for ``R = 0``, the usual
-    approximation otherwise) and conditioned on its first block: loc as in the Gaussian case,
-    scale ``(ν + δ²)/(ν + D_y) · (L − L Hᵀ S⁻¹ H L)``, dof ``ν + D_y``, weights
-    ``∝ π_k t(y | H m_k, S_k, ν_k)``.
-
-    Returns:
-        ``(log_weights', loc', scale', df')``.
-    """
-    L, HS, innov, gain_t = _innovation(loc, scale, H, y, R)
-    dy = y.shape[-1]
-    z = torch.linalg.solve_triangular(L, innov.unsqueeze(-1), upper=False).squeeze(-1)
-    delta2 = (z * z).sum(-1)  # (*B, K)
-    new_loc = loc + (gain_t.transpose(-1, -2) @ innov.unsqueeze(-1)).squeeze(-1)
-    schur = sym(scale - HS.transpose(-1, -2) @ gain_t)
-    new_scale = ((df + delta2) / (df + dy))[..., None, None] * schur
-    log_t = (
-        torch.lgamma(0.5 * (df + dy))
-        - torch.lgamma(0.5 * df)
-        - 0.5 * dy * torch.log(df * math.pi)
-        - 0.5 * logdet_chol(L)
-        - 0.5 * (df + dy) * torch.log1p(delta2 / df)
-    )
-    lw = log_weights + log_t
-    lw = lw - torch.logsumexp(lw, -1, keepdim=True)
-    return lw, new_loc, new_scale, df + dy
 
 
 def resample_trajectory(traj: torch.Tensor, n_steps: int) -> torch.Tensor:
