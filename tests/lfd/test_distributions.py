@@ -361,3 +361,45 @@ def test_bad_input_errors():
         StudentTMixture(
             torch.zeros(2, dtype=DT), _randn(2, 3), torch.tensor([-1.0, 3.0], dtype=DT), scale=_spd(3, (2,))
         )
+
+
+# ---------------------------------------------------------------- linear observations
+def test_condition_linear_gaussian_vs_numpy_kalman():
+    from lfd.distributions import condition_linear_gaussian
+
+    w, ms, Ss = _gmm(K=2, D=4, seed=12)
+    H, y, R = _randn(2, 4, seed=13), _randn(2, seed=14), _spd(2, seed=15, jitter=0.1)
+    lw, m2, S2, log_ev, G = condition_linear_gaussian(w.log(), ms, Ss, H, y, R, return_gain=True)
+    Hn, yn, Rn = H.numpy(), y.numpy(), R.numpy()
+    ev = []
+    for k in range(2):
+        Sk, mk = Ss[k].numpy(), ms[k].numpy()
+        Sy = Hn @ Sk @ Hn.T + Rn
+        gain = Sk @ Hn.T @ np.linalg.inv(Sy)
+        np.testing.assert_allclose(G[k].numpy(), gain, atol=1e-12)
+        np.testing.assert_allclose(m2[k].numpy(), mk + gain @ (yn - Hn @ mk), atol=1e-12)
+        np.testing.assert_allclose(S2[k].numpy(), Sk - gain @ Hn @ Sk, atol=1e-12)
+        ev.append(stats.multivariate_normal(Hn @ mk, Sy).logpdf(yn))
+    np.testing.assert_allclose(log_ev.numpy(), ev, rtol=1e-12)
+    post = w.numpy() * np.exp(ev)
+    np.testing.assert_allclose(lw.exp().numpy(), post / post.sum(), rtol=1e-12)
+
+
+def test_condition_linear_student_t_exact_observation_is_t_conditional():
+    """With R = 0 and H a selection, the update is the multivariate-t conditional (scipy reference)."""
+    from lfd.distributions import condition_linear_student_t
+
+    _, loc, scale, df = _tmm(K=1, D=3, seed=16)
+    H = torch.tensor([[0.0, 1.0, 0.0]], dtype=DT)
+    y = torch.tensor([0.4], dtype=DT)
+    lw, loc2, scale2, df2 = condition_linear_student_t(
+        torch.zeros(1, dtype=DT), loc, scale, df, H, y, torch.zeros(1, 1, dtype=DT)
+    )
+    joint = stats.multivariate_t(loc[0].numpy(), scale[0].numpy(), df=df[0].item())
+    marg = stats.multivariate_t(loc[0].numpy()[[1]], scale[0].numpy()[[1]][:, [1]], df=df[0].item())
+    o = [0, 2]
+    cond = StudentTMixture(lw, loc2[:, o], df2, scale=scale2[:, o][:, :, o])
+    for z in _randn(4, 2, seed=17):
+        x = np.array([z[0].item(), 0.4, z[1].item()])
+        ref = joint.logpdf(x) - marg.logpdf(x[[1]])
+        np.testing.assert_allclose(cond.log_prob(z).item(), ref, rtol=1e-10)
