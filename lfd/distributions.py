@@ -694,6 +694,20 @@ class StudentTMixture:
         lp = _t_log_prob(x.unsqueeze(-2), self.loc, self.scale_tril, self._df)
         return torch.logsumexp(lp + self._log_weights, -1)
 
+    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``n`` samples → (n, *B, D): a component k ~ π, then ``μ_k + L_k ε / sqrt(g/ν_k)`` with
+        ε ~ N(0, I) and g ~ χ²_ν (a scale mixture of Gaussians). Not differentiable in ``df``."""
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        k = _sample_categorical(self._log_weights, n, generator)
+        loc = _gather_component(self.loc, k, 1)
+        L = _gather_component(self.scale_tril, k, 2)
+        nu = _gather_component(self._df.unsqueeze(-1), k, 1).squeeze(-1)  # (n, *B)
+        eps = torch.randn(loc.shape, generator=generator, dtype=loc.dtype, device=loc.device)
+        # χ²_ν = 2·Gamma(ν/2, 1); torch's public Gamma sampler takes no generator, this one does.
+        chi2 = 2.0 * torch._standard_gamma((0.5 * nu.detach()).contiguous(), generator=generator)
+        return loc + (L @ eps.unsqueeze(-1)).squeeze(-1) / torch.sqrt(chi2 / nu).unsqueeze(-1)
+
     def marginal(self, idx: Index) -> StudentTMixture:
         """Marginal over ``idx``: same weights and dof, sub-vector loc and sub-block scale."""
         m = self._dist.marginal(idx)

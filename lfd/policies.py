@@ -13,7 +13,6 @@ from __future__ import annotations
 from enum import Enum
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -21,7 +20,7 @@ from lfd.bgmm import BayesianGMM
 from lfd.distributions import GaussianMixture, StudentTMixture
 from lfd.linalg import check_finite
 
-__all__ = ["ActionMode", "BGMMPolicy", "sample_student_t_mixture", "mixture_mode"]
+__all__ = ["ActionMode", "BGMMPolicy", "mixture_mode"]
 
 
 class ActionMode(str, Enum):
@@ -40,33 +39,6 @@ class ActionMode(str, Enum):
         except ValueError:
             valid = ", ".join(repr(v.value) for v in cls)
             raise ValueError(f"mode must be one of {valid}, got {value!r}") from None
-
-
-def _numpy_rng(generator: torch.Generator | None) -> np.random.Generator:
-    """A numpy generator seeded from ``generator`` (so that one torch generator drives everything)."""
-    seed = torch.randint(0, 2**62, (1,), generator=generator).item()
-    return np.random.default_rng(seed)
-
-
-def sample_student_t_mixture(dist: StudentTMixture, generator: torch.Generator | None = None) -> torch.Tensor:
-    """One draw from each mixture of a batched Student-t mixture → ``(*B, D)``.
-
-    A component k ~ π, then ``x = μ_k + L_k z / sqrt(g)`` with z ~ N(0, I) and g ~ Gamma(ν/2, 2/ν)
-    (so that g ~ χ²_ν / ν). The Gamma draws come from a numpy generator seeded from ``generator``
-    (torch's Gamma sampler takes no generator). Not differentiable.
-    """
-    lw = dist.log_weights.detach()  # (*B, K)
-    batch, K = lw.shape[:-1], lw.shape[-1]
-    probs = torch.softmax(lw, -1).reshape(-1, K)
-    k = torch.multinomial(probs, 1, generator=generator).reshape(batch)  # (*B,)
-    loc = torch.gather(dist.loc.detach(), -2, k[..., None, None].expand(*batch, 1, dist.dim)).squeeze(-2)
-    L = dist.scale_tril.detach()
-    L = torch.gather(L, -3, k[..., None, None, None].expand(*batch, 1, dist.dim, dist.dim)).squeeze(-3)
-    df = torch.gather(dist.df.detach(), -1, k[..., None]).squeeze(-1)  # (*B,)
-    z = torch.randn(*batch, dist.dim, 1, generator=generator, dtype=loc.dtype, device=loc.device)
-    g = _numpy_rng(generator).gamma(shape=0.5 * df.cpu().numpy(), scale=2.0 / df.cpu().numpy())
-    g = torch.as_tensor(g, dtype=loc.dtype, device=loc.device).reshape(batch)
-    return loc + (L @ z).squeeze(-1) / g.sqrt()[..., None]
 
 
 def mixture_mode(dist: StudentTMixture | GaussianMixture) -> torch.Tensor:
@@ -149,7 +121,7 @@ class BGMMPolicy(nn.Module):
 
     def sample(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """One action per state (*S, dim_u) drawn from the Student-t mixture p(u | x)."""
-        return sample_student_t_mixture(self.distribution(x), generator)
+        return self.distribution(x).sample(1, generator)[0]
 
     def most_likely(self, x: torch.Tensor) -> torch.Tensor:
         """The most probable action (*S, dim_u) (see :func:`mixture_mode`)."""

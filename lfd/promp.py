@@ -544,26 +544,12 @@ class ProMP(nn.Module):
         return self.trajectories_from_weights(w, n_steps, order=order)
 
     def _sample_student_t(self, n: int, generator: torch.Generator | None) -> torch.Tensor:
-        """Student-t mixture samples: component ~ π, then ``μ + L ε / sqrt(g/ν)``, g ~ χ²_ν."""
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(f"n must be a positive int, got {n!r}")
+        """Weight samples (n, *B, Dw) from the Student-t mixture's weight marginal."""
         w = slice(self.n_context, None)
-        loc, scale = self.means[..., w], self.covs[..., w, w]
-        shape = (n, *self.log_weights.shape[:-1])
-        probs = torch.softmax(self.log_weights, -1).reshape(-1, self.log_weights.shape[-1])
-        k = torch.multinomial(probs, n, replacement=True, generator=generator).T.reshape(shape)
-        idx = k[..., None, None]
-        locs = torch.gather(loc.expand(*shape, *loc.shape[-2:]), -2, idx.expand(*shape, 1, loc.shape[-1]))[
-            ..., 0, :
-        ]
-        L = safe_cholesky(scale, name="scale")
-        Lk = torch.gather(
-            L.expand(*shape, *L.shape[-3:]), -3, idx[..., None].expand(*shape, 1, *L.shape[-2:])
-        )[..., 0, :, :]
-        nu = torch.gather(self.df.expand(shape + self.df.shape[-1:]), -1, k[..., None])[..., 0]
-        eps = torch.randn(locs.shape, generator=generator, dtype=locs.dtype, device=locs.device)
-        gam = torch._standard_gamma((0.5 * nu).contiguous(), generator=generator) * 2.0  # χ²_ν
-        return locs + (Lk @ eps.unsqueeze(-1)).squeeze(-1) / torch.sqrt(gam / nu).unsqueeze(-1)
+        dist = StudentTMixture(
+            self.log_weights, self.means[..., w], self.df, scale=self.covs[..., w, w], validate=False
+        )
+        return dist.sample(n, generator)
 
     def log_likelihood(self, trajectories: torch.Tensor) -> torch.Tensor:
         """``log p(τ) = log Σ_k π_k N(τ | Φ μ_k, Φ Σ_k Φᵀ + σ² I)`` for trajectories

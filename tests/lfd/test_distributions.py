@@ -403,3 +403,18 @@ def test_condition_linear_student_t_exact_observation_is_t_conditional():
         x = np.array([z[0].item(), 0.4, z[1].item()])
         ref = joint.logpdf(x) - marg.logpdf(x[[1]])
         np.testing.assert_allclose(cond.log_prob(z).item(), ref, rtol=1e-10)
+
+
+def test_t_mixture_sampling_vs_scipy_cdf():
+    """Samples of a 1-D two-component t mixture follow its CDF (KS test against scipy)."""
+    w = torch.tensor([0.3, 0.7], dtype=DT)
+    loc = torch.tensor([[-1.0], [2.0]], dtype=DT)
+    scale = torch.tensor([[[0.25]], [[1.0]]], dtype=DT)
+    df = torch.tensor([3.0, 6.0], dtype=DT)
+    x = StudentTMixture(w.log(), loc, df, scale=scale).sample(20_000, torch.Generator().manual_seed(3))
+    assert x.shape == (20_000, 1)
+
+    def cdf(v):
+        return 0.3 * stats.t(df=3.0, loc=-1.0, scale=0.5).cdf(v) + 0.7 * stats.t(df=6.0, loc=2.0, scale=1.0).cdf(v)
+
+    assert stats.kstest(x[:, 0].numpy(), cdf).pvalue > 1e-3

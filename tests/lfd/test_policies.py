@@ -10,7 +10,7 @@ from sklearn.mixture import BayesianGaussianMixture
 
 from lfd.bgmm import BayesianGMM
 from lfd.distributions import StudentTMixture
-from lfd.policies import ActionMode, BGMMPolicy, mixture_mode, sample_student_t_mixture
+from lfd.policies import ActionMode, BGMMPolicy, mixture_mode
 
 
 def _demos(seed: int = 0):
@@ -103,7 +103,7 @@ def test_student_t_sampler_vs_scipy():
         torch.full((20000, 1), 3.5, dtype=torch.float64),
         scale=torch.full((20000, 1, 1, 1), 4.0, dtype=torch.float64),
     )
-    s = sample_student_t_mixture(dist, torch.Generator().manual_seed(1))[:, 0].numpy()
+    s = dist.sample(1, torch.Generator().manual_seed(1))[0][:, 0].numpy()
     p = stats.kstest(s, stats.t(df=3.5, loc=0.5, scale=2.0).cdf).pvalue
     assert p > 1e-3
 
