@@ -683,6 +683,11 @@ class StudentTMixture:
     def batch_shape(self) -> torch.Size:
         return self._log_weights.shape[:-1]
 
+    @property
+    def mean(self) -> torch.Tensor:
+        """Mixture mean ``Σ_k π_k μ_k`` (*B, D) (each t's mean is its location; needs ν > 1)."""
+        return (self.weights.unsqueeze(-1) * self.loc).sum(-2)
+
     def __repr__(self) -> str:
         return (
             f"StudentTMixture(K={self.n_components}, dim={self.dim}, batch_shape={tuple(self.batch_shape)})"

@@ -20,7 +20,7 @@ from torch import nn
 from control.lqt import stationary_lqt
 from lfd.distributions import Gaussian, GaussianMixture
 from lfd.linalg import check_finite, safe_cholesky, sym
-from lfd.policies import ActionMode, BGMMPolicy, mixture_mode
+from lfd.policies import BGMMPolicy, MixturePolicy
 
 __all__ = ["LQTExpert", "PoEPolicy", "product_of_experts"]
 
@@ -94,7 +94,7 @@ class LQTExpert(nn.Module):
         return Gaussian(m, cov=self.cov.to(m.dtype).expand(*m.shape, m.shape[-1]), validate=False)
 
 
-class PoEPolicy(nn.Module):
+class PoEPolicy(MixturePolicy):
     """``p(u | x) ∝ p_BGMM(u | x) · p_LQT(u | x)`` (Section 7.2.2), with :class:`BGMMPolicy`'s interface.
 
     Args:
@@ -122,32 +122,3 @@ class PoEPolicy(nn.Module):
         return product_of_experts(self.policy.gmm(x), self.expert.distribution(x))
 
     gmm = distribution
-
-    def mean(self, x: torch.Tensor) -> torch.Tensor:
-        """Mean action of the product (*S, dim_u)."""
-        return self.distribution(x).mean
-
-    def sample(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One action per state (*S, dim_u) from the product mixture."""
-        return self.distribution(x).sample(1, generator=generator)[0]
-
-    def most_likely(self, x: torch.Tensor) -> torch.Tensor:
-        """Most probable action (*S, dim_u) (see :func:`lfd.policies.mixture_mode`)."""
-        return mixture_mode(self.distribution(x))
-
-    def act(
-        self,
-        x: torch.Tensor,
-        mode: ActionMode | str = ActionMode.MEAN,
-        generator: torch.Generator | None = None,
-    ) -> torch.Tensor:
-        """Action (*S, dim_u) by ``mode`` (:class:`~lfd.policies.ActionMode`)."""
-        mode = ActionMode.parse(mode)
-        if mode is ActionMode.MEAN:
-            return self.mean(x)
-        if mode is ActionMode.SAMPLE:
-            return self.sample(x, generator)
-        return self.most_likely(x)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.mean(x)

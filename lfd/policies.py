@@ -20,7 +20,7 @@ from lfd.bgmm import BayesianGMM
 from lfd.distributions import GaussianMixture, StudentTMixture
 from lfd.linalg import check_finite
 
-__all__ = ["ActionMode", "BGMMPolicy", "mixture_mode"]
+__all__ = ["ActionMode", "MixturePolicy", "BGMMPolicy", "mixture_mode"]
 
 
 class ActionMode(str, Enum):
@@ -54,7 +54,48 @@ def mixture_mode(dist: StudentTMixture | GaussianMixture) -> torch.Tensor:
     return torch.gather(locs, -2, idx).squeeze(-2)
 
 
-class BGMMPolicy(nn.Module):
+class MixturePolicy(nn.Module):
+    """Common interface of mixture policies p(u | x): subclasses implement :meth:`distribution`.
+
+    ``mean``, ``sample``, ``most_likely`` and ``act`` are then defined for any policy whose
+    ``distribution(x)`` is a :class:`~lfd.distributions.StudentTMixture` or
+    :class:`~lfd.distributions.GaussianMixture` with batch ``*S``.
+    """
+
+    def distribution(self, x: torch.Tensor) -> StudentTMixture | GaussianMixture:
+        raise NotImplementedError
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Mean action (*S, dim_u) = Σ_k π_k(x) m_k(x) (Eqs. 7.7, 7.9)."""
+        return self.distribution(x).mean
+
+    def sample(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One action per state (*S, dim_u) drawn from p(u | x)."""
+        return self.distribution(x).sample(1, generator)[0]
+
+    def most_likely(self, x: torch.Tensor) -> torch.Tensor:
+        """The most probable action (*S, dim_u) (see :func:`mixture_mode`)."""
+        return mixture_mode(self.distribution(x))
+
+    def act(
+        self,
+        x: torch.Tensor,
+        mode: ActionMode | str = ActionMode.MEAN,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Action (*S, dim_u) by ``mode`` (:class:`ActionMode`)."""
+        mode = ActionMode.parse(mode)
+        if mode is ActionMode.MEAN:
+            return self.mean(x)
+        if mode is ActionMode.SAMPLE:
+            return self.sample(x, generator)
+        return self.most_likely(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mean(x)
+
+
+class BGMMPolicy(MixturePolicy):
     """p(u | x) from a Bayesian GMM on the joint ``[x, u]`` (state first).
 
     Args:
@@ -113,33 +154,3 @@ class BGMMPolicy(nn.Module):
         """p(u | x, X) moment-matched to a Gaussian mixture (Section 7.3.2), batch ``*S``."""
         self._check_x(x)
         return self.bgmm.conditional_gmm(x, self.in_idx)
-
-    def mean(self, x: torch.Tensor) -> torch.Tensor:
-        """Conditional mean action (*S, dim_u) = Σ_k π_k(x) m_k(x)."""
-        d = self.distribution(x)
-        return (d.weights[..., None] * d.loc).sum(-2)
-
-    def sample(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One action per state (*S, dim_u) drawn from the Student-t mixture p(u | x)."""
-        return self.distribution(x).sample(1, generator)[0]
-
-    def most_likely(self, x: torch.Tensor) -> torch.Tensor:
-        """The most probable action (*S, dim_u) (see :func:`mixture_mode`)."""
-        return mixture_mode(self.distribution(x))
-
-    def act(
-        self,
-        x: torch.Tensor,
-        mode: ActionMode | str = ActionMode.MEAN,
-        generator: torch.Generator | None = None,
-    ) -> torch.Tensor:
-        """Action (*S, dim_u) by ``mode`` (:class:`ActionMode`)."""
-        mode = ActionMode.parse(mode)
-        if mode is ActionMode.MEAN:
-            return self.mean(x)
-        if mode is ActionMode.SAMPLE:
-            return self.sample(x, generator)
-        return self.most_likely(x)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.mean(x)
