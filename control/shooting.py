@@ -79,11 +79,21 @@ def linear_dynamics(A: Tensor, B: Tensor) -> tuple[Dynamics, Jacobians]:
     if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
         raise ValueError(f"A must be (dx, dx) and B (dx, du), got {tuple(A.shape)}, {tuple(B.shape)}")
 
+    cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor]] = {}
+
+    def mats(x: Tensor) -> tuple[Tensor, Tensor]:
+        key = (x.dtype, x.device)
+        if key not in cache:
+            cache[key] = (A.to(x), B.to(x))
+        return cache[key]
+
     def f(x: Tensor, u: Tensor) -> Tensor:
-        return x @ A.to(x).T + u @ B.to(x).T
+        Ax, Bx = mats(x)
+        return x @ Ax.T + u @ Bx.T
 
     def jac(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        return A.to(x).expand(*x.shape[:-1], *A.shape), B.to(x).expand(*x.shape[:-1], *B.shape)
+        Ax, Bx = mats(x)
+        return Ax.expand(*x.shape[:-1], *A.shape), Bx.expand(*x.shape[:-1], *B.shape)
 
     return f, jac
 
@@ -132,13 +142,12 @@ def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor) -> Tensor:
     T = y.shape[-2]
     if A.shape[-3] != T or B.shape[-3] != T:
         raise ValueError(f"A, B and y must share the horizon T = {T}: {tuple(A.shape)}, {tuple(B.shape)}")
-    zs = [None] * T
-    lam = y[..., T - 1, :]
-    zs[T - 1] = (B[..., T - 1, :, :].transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
+    lams = [y[..., T - 1, :]]
     for t in range(T - 2, -1, -1):
-        lam = y[..., t, :] + (A[..., t + 1, :, :].transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
-        zs[t] = (B[..., t, :, :].transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
-    return torch.stack(zs, -2)
+        # λ_t = y_t + A_{t+1}ᵀ λ_{t+1}, written as the row vector λ_{t+1}ᵀ A_{t+1}
+        lams.append(y[..., t, :] + (lams[-1].unsqueeze(-2) @ A[..., t + 1, :, :]).squeeze(-2))
+    lam = torch.stack(lams[::-1], -2)  # (*B, T, dx)
+    return (lam.unsqueeze(-2) @ B).squeeze(-2)  # z_t = B_tᵀ λ_t, (*B, T, du)
 
 
 @dataclass(frozen=True)
@@ -210,8 +219,12 @@ def solve_shooting(
     def flat(v: Tensor) -> Tensor:
         return v.reshape(*v.shape[:-2], T * du)
 
+    last: list = [None, None]  # rollout cache: f and every hᵢ of one evaluation share one rollout
+
     def states(v: Tensor) -> Tensor:
-        return rollout(dynamics, x0, unflat(v))
+        if last[0] is not v:
+            last[0], last[1] = v, rollout(dynamics, x0, unflat(v))
+        return last[1]
 
     def objective(v: Tensor) -> Tensor:
         return cost(states(v), unflat(v))

@@ -463,6 +463,7 @@ def alspg(
     value_and_vjp: ValueAndVJP | None = None,
     eps: float = 1e-5,
     eps_con: float = 1e-5,
+    eps_delta: float = 1e-10,
     max_outer: int = 50,
     max_inner: int = 500,
     rho0: float = 0.1,
@@ -485,9 +486,12 @@ def alspg(
     derivative carries a spurious factor ½, the gradient of ρ/2‖r‖² is ρ∇gᵀr). Then, per constraint,
     λᵢ ← ρᵢ rᵢ and ρᵢ ← 10ρᵢ unless Vᵢ = ‖gᵢ(x) − Πᵢ(gᵢ(x) + λᵢ/ρᵢ)‖ did not increase. Vᵢ is
     evaluated with the multiplier and penalty that defined the subproblem (λ_k, ρ_k); the printed
-    V(x_{k+1}, λ_{k+1}, ρ_{k+1}) would make ρ_{k+1} depend on itself. The printed outer test
-    "‖ΔL‖ > ε" is read as the projected gradient of L (the inner stopping test) together with
-    feasibility ‖gᵢ(x) − Πᵢ(gᵢ(x))‖_∞ ≤ ``eps_con`` for all i.
+    V(x_{k+1}, λ_{k+1}, ρ_{k+1}) would make ρ_{k+1} depend on itself. The outer loop of Algorithm 3
+    runs "while ‖ΔL‖ > ε"; a problem is declared converged when it is feasible,
+    ‖gᵢ(x) − Πᵢ(gᵢ(x))‖_∞ ≤ ``eps_con`` for all i, and either its subproblem met the projected-
+    gradient test (ε = ``eps``) or the change ΔL of the subproblem's optimal value between two outer
+    iterations is at most ``eps_delta``·(1 + |L|) (the printed test; it also ends problems whose
+    subproblem is nonsmooth, e.g. Theorem 1 constraints, where the gradient test cannot be met).
 
     Args:
         fun: objective ``(*B, n) -> (*B,)``.
@@ -496,7 +500,8 @@ def alspg(
         domain: D (Projection or callable ``(*B, n) -> (*B, n)``), None = ℝⁿ.
         value_and_vjp: optional ``x -> (f(x) (*B,), [gᵢ(x)], pullback)``, where
             ``pullback([cᵢ]) = ∇f(x) + Σᵢ ∇gᵢ(x)ᵀ cᵢ`` (shape ``(*B, n)``); default: autograd.
-        eps: inner SPG tolerance; eps_con: feasibility tolerance; max_outer, max_inner: limits;
+        eps: inner SPG tolerance; eps_con: feasibility tolerance; eps_delta: relative ΔL tolerance;
+        max_outer, max_inner: limits;
         rho0: initial penalty (0.1 in Algorithm 3); rho_factor: its growth (10); rho_max: cap;
         tau: ρ is kept when V_new ≤ τ V_old. Algorithm 3 prints τ = 1 (keep ρ whenever V does not
             increase); with ρ₀ = 0.1 the multiplier iteration then contracts only linearly at a
@@ -545,6 +550,7 @@ def alspg(
     n_f, n_j, outer, inner = zeros + 1, zeros.clone(), zeros.clone(), zeros.clone()
     active = torch.ones(bs, dtype=torch.bool, device=dev)
     converged = torch.zeros_like(active)
+    l_prev = torch.full(bs, float("inf"), dtype=x.dtype, device=dev)
     hist: dict[str, list[Tensor]] = {"f": [], "violation": [], "rho": [], "n_f": [], "n_j": []}
 
     def shifted(gs: list[Tensor]) -> list[Tensor]:
@@ -592,7 +598,9 @@ def alspg(
             viol.append(_flat_norm(g - c.set.project(g), nb, float("inf")))
         violation = torch.stack(viol, -1) if p else x.new_zeros((*bs, 0))
         feasible = (violation <= eps_con).all(-1)
-        newly = active & st.converged & feasible
+        small_dl = (st.f - l_prev).abs() <= eps_delta * (1 + st.f.abs())
+        l_prev = torch.where(active, st.f, l_prev)
+        newly = active & (st.converged | small_dl) & feasible
         converged = converged | newly
         active = active & ~newly
         hist["f"].append(fx)

@@ -1,0 +1,272 @@
+"""Motion planning among rotated, scaled rectangles: projections vs plain constraints (Section 3.5.3).
+
+Reproduces Table 3.3 / Fig. 3.5. A 2D double-integrator point car (``control.dynamics.
+double_integrator(2, dt)``, state ``[p, ṗ]`` (4), control p̈ (2)) goes from rest at ``x_0`` to the
+target state ``x_G`` (position, zero velocity) in ``T`` steps, minimising the cost of Section 3.5.3
+
+    c(x, u) = 1e−1 ‖x_T − x_G‖² + 1e−4 ‖u‖²,
+
+while every position p_t stays outside 4 rotated, scaled rectangles. Three solvers:
+
+- ``alspg_proj``: ALSPG (Algorithm 3) with each rectangle as a projection constraint
+  p_t ∈ C_outᵢ (Eq. 3.13 in the rectangle's frame, Section 3.4.2), gradient by (3.8) with the
+  adjoint recursion (3.11–3.12);
+- ``slsqp_proj``: the same augmented Lagrangian (3.7), the same multiplier/penalty updates, with
+  scipy's SLSQP as the subproblem solver (given the same analytic gradient);
+- ``alspg_woproj``: ALSPG with each rectangle as a plain inequality constraint
+  gᵢ(p_t) = minₖ (wₖ − |yₖ|) ≤ 0 (y the position in the rectangle's frame; g ≤ 0 ⇔ outside),
+  turned into equalities by Theorem 1 (max(0, gᵢ(p_t)) = 0 for every t); its gradient is
+  needed and obtained by autograd.
+
+Five settings (random rectangles between start and goal, seeded). Reported: wall-clock convergence
+time, n_f and n_j per solver (mean ± std over settings), final cost and constraint violation.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from control.dynamics import double_integrator
+from control.projections import rectangle
+from control.shooting import TrajectoryConstraint, linear_dynamics, solve_shooting
+from experiments.common import experiment_parser, save_results, use_agg
+
+__all__ = ["Setting", "make_settings", "solve_alspg", "solve_slsqp", "main"]
+
+NAME = "obstacles"
+D = torch.float64
+THESIS = {  # Table 3.3: time (ms), n_f, n_j (mean, std)
+    "alspg_proj": {"time_ms": (392.0, 66.2), "n_f": (332.0, 60.6), "n_j": (187.8, 34.6)},
+    "slsqp_proj": {"time_ms": (679.0, 260.0), "n_f": (438.4, 200.7), "n_j": (389.2, 164.3)},
+    "alspg_woproj": {"time_ms": (2780.0, 530.9), "n_f": (571.8, 109.9), "n_j": (399.0, 93.9)},
+}
+SOLVERS = tuple(THESIS)
+
+
+class Setting:
+    """One obstacle setting: 4 rectangles (centres ``(4, 2)``, half-lengths ``(4, 2)``, angles ``(4,)``)."""
+
+    def __init__(self, centers: np.ndarray, half: np.ndarray, angles: np.ndarray, T: int = 50, dt: float = 0.1):
+        self.centers, self.half, self.angles = centers, half, angles
+        self.T, self.dt = T, dt
+        self.A, self.B = double_integrator(2, dt)
+        self.f, self.jac = linear_dynamics(self.A, self.B)
+        self.x0 = torch.tensor([0.0, 0.0, 0.0, 0.0], dtype=D)
+        self.xg = torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=D)
+        self.sets = [
+            rectangle(torch.tensor(c), torch.tensor(h), float(a), inside=False)
+            for c, h, a in zip(centers, half, angles)
+        ]
+        R = [np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]) for a in angles]
+        self.rot = torch.tensor(np.stack(R), dtype=D)  # (4, 2, 2)
+
+    def cost(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``x (*B, T, 4)``, ``u (*B, T, 2)`` → ``(*B,)``."""
+        return 1e-1 * ((x[..., -1, :] - self.xg) ** 2).sum(-1) + 1e-4 * (u**2).sum((-1, -2))
+
+    def proj_constraints(self) -> list[TrajectoryConstraint]:
+        return [TrajectoryConstraint(lambda x, u: x[..., :2], s, f"rect{i}") for i, s in enumerate(self.sets)]
+
+    def plain_g(self, i: int):
+        """gᵢ(p) = minₖ (wₖ − |yₖ|), y = Rᵢᵀ(p − cᵢ): ≤ 0 iff p is outside rectangle i. ``(*, 2) -> (*,)``."""
+        c = torch.tensor(self.centers[i], dtype=D)
+        w = torch.tensor(self.half[i], dtype=D)
+        R = self.rot[i]
+
+        def g(p: torch.Tensor) -> torch.Tensor:
+            y = (p - c) @ R  # Rᵀ(p − c) for row vectors
+            return (w - y.abs()).amin(-1)
+
+        return g
+
+    def plain_constraints(self) -> list[TrajectoryConstraint]:
+        from control.projections import ZeroSet
+
+        out = []
+        for i in range(len(self.sets)):
+            g = self.plain_g(i)
+            # Theorem 1, one equality per time step: max(0, gᵢ(p_t)) = 0, t = 1..T
+            out.append(TrajectoryConstraint(lambda x, u, g=g: torch.relu(g(x[..., :2])), ZeroSet(), f"rect{i}"))
+        return out
+
+    def violation(self, x: torch.Tensor) -> float:
+        """Largest penetration depth into any rectangle, over the trajectory ``(T, 4)``."""
+        return max(float(torch.relu(self.plain_g(i)(x[..., :2])).max()) for i in range(len(self.sets)))
+
+
+def make_settings(n: int, seed: int, T: int = 50) -> list[Setting]:
+    """``n`` random settings of 4 rectangles spread along the diagonal from (0, 0) to (1, 1)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        s = np.sort(rng.uniform(0.2, 0.8, 4))
+        centers = np.stack([s, s], -1) + rng.normal(0, 0.08, (4, 2))
+        half = rng.uniform(0.04, 0.12, (4, 2))
+        angles = rng.uniform(-math.pi / 4, math.pi / 4, 4)
+        out.append(Setting(centers, half, angles, T))
+    return out
+
+
+OPTS = dict(eps=1e-5, eps_con=1e-3, eps_delta=1e-6, max_outer=30, max_inner=300)
+
+
+def solve_alspg(setting: Setting, projections: bool) -> dict:
+    cons = setting.proj_constraints() if projections else setting.plain_constraints()
+    u0 = torch.zeros(1, setting.T, 2, dtype=D)
+    t0 = time.perf_counter()
+    res = solve_shooting(setting.f, setting.x0[None], u0, setting.cost, cons, jacobians=setting.jac, **OPTS)
+    dt = time.perf_counter() - t0
+    return {
+        "time_ms": 1e3 * dt, "n_f": int(res.n_f[0]), "n_j": int(res.n_j[0]), "cost": float(res.cost[0]),
+        "converged": bool(res.converged[0]), "violation": setting.violation(res.x[0]),
+        "path": res.x[0, :, :2].numpy(),
+    }  # fmt: skip
+
+
+def solve_slsqp(setting: Setting, max_outer: int = 30, eps_con: float = 1e-3) -> dict:
+    """Augmented Lagrangian (3.7) with the updates of Algorithm 3 and scipy SLSQP subproblems."""
+    from scipy.optimize import minimize
+
+    from control.shooting import adjoint_vjp, rollout
+
+    T = setting.T
+    sets = setting.sets
+    A = setting.A.expand(T, 4, 4)
+    B = setting.B.expand(T, 4, 2)
+    lam = [torch.zeros(T, 2, dtype=D) for _ in sets]
+    rho = np.full(len(sets), 0.1)
+    counters = {"n_f": 0, "n_j": 0}
+
+    def al_terms(u: torch.Tensor):
+        x = rollout(setting.f, setting.x0, u)  # (T, 4)
+        rs = []
+        for i, s in enumerate(sets):
+            v = x[:, :2] + lam[i] / rho[i]
+            rs.append(v - s.project(v))
+        return x, rs
+
+    def fun_and_grad(uf: np.ndarray):
+        u = torch.tensor(uf, dtype=D).reshape(T, 2).requires_grad_(False)
+        counters["n_f"] += 1
+        counters["n_j"] += 1  # SLSQP asks value and gradient together
+        x, rs = al_terms(u)
+        xl = x.clone().requires_grad_(True)
+        ul = u.clone().requires_grad_(True)
+        c = setting.cost(xl, ul)
+        val = float(c.detach()) + sum(0.5 * rho[i] * float((r**2).sum()) for i, r in enumerate(rs))
+        gx, gu = torch.autograd.grad(c, (xl, ul))
+        for i, r in enumerate(rs):  # Eq. (3.8)
+            gx = gx.clone()
+            gx[:, :2] += rho[i] * r
+        grad = adjoint_vjp(A, B, gx) + gu  # Eqs. (3.11–3.12)
+        return val, grad.reshape(-1).numpy()
+
+    uf = np.zeros(T * 2)
+    t0 = time.perf_counter()
+    x_init = rollout(setting.f, setting.x0, torch.zeros(T, 2, dtype=D))
+    v_old = np.array([float((x_init[:, :2] - s.project(x_init[:, :2])).norm()) for s in sets])
+    converged = False
+    for _ in range(max_outer):
+        sol = minimize(fun_and_grad, uf, jac=True, method="SLSQP", options={"maxiter": 500, "ftol": 1e-10})
+        uf = sol.x
+        u = torch.tensor(uf, dtype=D).reshape(T, 2)
+        x = rollout(setting.f, setting.x0, u)
+        counters["n_f"] += 1
+        v_new = np.zeros(len(sets))
+        viol = 0.0
+        for i, s in enumerate(sets):
+            g = x[:, :2]
+            v = g + lam[i] / rho[i]
+            pv = s.project(v)
+            v_new[i] = float((g - pv).norm())
+            lam[i] = rho[i] * (v - pv)
+            viol = max(viol, float((g - s.project(g)).abs().max()))
+        rho = np.where(v_new <= 0.5 * v_old, rho, 10 * rho)  # same τ as alspg's default
+        v_old = v_new
+        if viol <= eps_con and sol.success:
+            converged = True
+            break
+    dt = time.perf_counter() - t0
+    u = torch.tensor(uf, dtype=D).reshape(T, 2)
+    x = rollout(setting.f, setting.x0, u)
+    return {
+        "time_ms": 1e3 * dt, "n_f": counters["n_f"], "n_j": counters["n_j"],
+        "cost": float(setting.cost(x, u)), "converged": converged, "violation": setting.violation(x),
+        "path": x[:, :2].numpy(),
+    }  # fmt: skip
+
+
+def _stats(v: Sequence[float]) -> dict:
+    a = np.asarray(v, dtype=float)
+    return {"mean": float(a.mean()), "std": float(a.std())}
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = experiment_parser(NAME, __doc__.splitlines()[0])
+    parser.add_argument("--settings", type=int, default=5, help="number of obstacle settings")
+    parser.add_argument("--repeats", type=int, default=3, help="timing repeats (minimum time kept)")
+    args = parser.parse_args(argv)
+    n_set, T, repeats = (2, 30, 1) if args.quick else (args.settings, 50, args.repeats)
+    settings = make_settings(n_set, args.seed, T)
+    torch.set_num_threads(1)
+    runs: dict[str, list[dict]] = {s: [] for s in SOLVERS}
+    for st in settings:
+        for name in SOLVERS:
+            best = None
+            for _ in range(repeats):
+                if name == "slsqp_proj":
+                    r = solve_slsqp(st)
+                else:
+                    r = solve_alspg(st, projections=(name == "alspg_proj"))
+                if best is None or r["time_ms"] < best["time_ms"]:
+                    best = r
+            runs[name].append(best)
+    summary = {
+        name: {k: _stats([r[k] for r in runs[name]]) for k in ("time_ms", "n_f", "n_j", "cost", "violation")}
+        for name in SOLVERS
+    }
+    for name in SOLVERS:
+        summary[name]["converged"] = sum(r["converged"] for r in runs[name]) / len(runs[name])
+    ratios = {
+        "slsqp_over_alspg_proj": summary["slsqp_proj"]["time_ms"]["mean"] / summary["alspg_proj"]["time_ms"]["mean"],
+        "woproj_over_alspg_proj": summary["alspg_woproj"]["time_ms"]["mean"]
+        / summary["alspg_proj"]["time_ms"]["mean"],
+    }
+    metrics = {
+        "quick": args.quick, "horizon": T, "settings": n_set, "summary": summary, "time_ratios": ratios,
+        "thesis": THESIS,
+        "runs": {k: [{kk: vv for kk, vv in r.items() if kk != "path"} for r in v] for k, v in runs.items()},
+    }  # fmt: skip
+
+    use_agg()
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle as Patch
+
+    fig, axes = plt.subplots(1, n_set, figsize=(3.2 * n_set, 3.2), squeeze=False)
+    colors = {"alspg_proj": "C0", "slsqp_proj": "C1", "alspg_woproj": "C2"}
+    for ax, st, k in zip(axes[0], settings, range(n_set)):
+        for c, h, a in zip(st.centers, st.half, st.angles):
+            R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+            corner = c + R @ (-h)
+            ax.add_patch(Patch(corner, 2 * h[0], 2 * h[1], angle=math.degrees(a), color="0.6"))
+        for name in SOLVERS:
+            p = runs[name][k]["path"]
+            ax.plot(p[:, 0], p[:, 1], ".-", ms=2, color=colors[name], label=name)
+        ax.plot(*st.x0[:2].numpy(), "ks")
+        ax.plot(*st.xg[:2].numpy(), "r*", ms=10)
+        ax.set_aspect("equal")
+        ax.set_xlim(-0.1, 1.1)
+        ax.set_ylim(-0.1, 1.1)
+        ax.set_title(f"setting {k}")
+    axes[0, 0].legend(fontsize=6)
+    save_results(args.out, NAME, metrics, fig)
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
