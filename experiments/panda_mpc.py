@@ -13,11 +13,15 @@ with ``p(·)`` the Panda's forward kinematics (:class:`control.robot.Panda`), ``
 current position (its future motion is unknown to the controller, as with a tracked marker) and
 the box an axis-aligned :class:`control.projections.BoxInside` handled as a projection. Each solve
 is warm-started with the shifted controls and capped at 3 outer × 15 inner iterations (real-time
-budget); ``ρ₀ = 10`` instead of Algorithm 3's 0.1 so that the box is enforced within the 3 outer
-iterations (with ρ₀ = 0.1 the planned end effector left the box by ~2.4 cm). The first
+budget) and the joint accelerations are kept in ``|q̈| ≤ 3 rad/s²`` (the control domain C_u of
+(3.10), a projection; without it the re-plans after the push commanded accelerations the compliant
+tracking could not follow and the arm went unstable); ``ρ₀ = 10`` instead of Algorithm 3's 0.1
+so that the box is enforced within the 3 outer iterations (with ρ₀ = 0.1 the planned end effector
+left the box by ~2.4 cm). The first
 planned step is tracked by computed torque (Eq. 2.8 inverted) with compliant gains. The target
 moves on a circle that leaves the box, so the constraint is active. Between 20 and 30 s an external
-force on the hand (as ``Jᵀ F``) pushes the robot away (the thesis's human push).
+force of 15 N sideways and 7.5 N down on the hand (as ``Jᵀ F``) pushes the robot away (the
+thesis's human push).
 
 Logged each MPC step (Fig. 3.7): the objective of the solved problem, the squared constraint value
 ``‖p − Π_box(p)‖²`` of the measured end effector, the tracking error and the solve time.
@@ -33,7 +37,7 @@ import numpy as np
 import torch
 
 from control.dynamics import double_integrator
-from control.projections import BoxInside
+from control.projections import Bounds, BoxInside
 from control.shooting import TrajectoryConstraint, linear_dynamics, solve_shooting
 from experiments.common import experiment_parser, save_results, use_agg
 from experiments.scenes.panda import PandaScene, computed_torque
@@ -59,7 +63,8 @@ def run(
     push: tuple[float, float],
     horizon: int = 50,
     dt_mpc: float = 0.2,
-    force: float = 20.0,
+    force: float = 15.0,
+    ddq_max: float = 3.0,
     max_outer: int = 3,
     max_inner: int = 15,
     rho0: float = 10.0,
@@ -79,6 +84,7 @@ def run(
         f, jac = linear_dynamics(A, B)
         n_sub = max(1, round(dt_mpc / scene.dt))
         u = torch.zeros(horizon, 7, dtype=D)
+        u_set = Bounds(-ddq_max, ddq_max)  # joint-acceleration limits as the domain C_u of (3.10)
         steps = int(round(duration / dt_mpc))
         for k in range(steps):
             t_now = k * dt_mpc
@@ -93,8 +99,9 @@ def run(
             con = TrajectoryConstraint(lambda xs, us: model.position(xs[..., :7]), box, "ee_box")
             t0 = time.perf_counter()
             res = solve_shooting(
-                f, x0, u, cost, [con], jacobians=jac, max_outer=max_outer, max_inner=max_inner, rho0=rho0
-            )
+                f, x0, u, cost, [con], control_set=u_set, jacobians=jac, max_outer=max_outer,
+                max_inner=max_inner, rho0=rho0,
+            )  # fmt: skip
             solve_time = time.perf_counter() - t0
             u = res.u
             ee = model.position(q)
