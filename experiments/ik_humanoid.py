@@ -1,0 +1,276 @@
+"""High-dimensional constrained IK of a humanoid: projections vs plain constraints (Section 3.5.1).
+
+The thesis used the 32-DoF TALOS; offline we use the 21-DoF MuJoCo humanoid that pybullet_data
+ships (``mjcf/humanoid.xml``: abdomen 3, hips 3+3, knees 2, ankles 2+2, shoulders 2+2, elbows 2;
+torso fixed in the world). pytorch-kinematics does not load bodies with several joints, so each such
+body is split into a chain of coincident single-joint bodies (kinematically identical; checked
+against MuJoCo's own forward kinematics in the tests). Link masses and centres of mass come from
+MuJoCo's compiled model (``inertiafromgeom``). Problem (3.14):
+
+    min_{q ∈ C_q} ‖q − q₀‖²  s.t.  feet poses = reference (equality, position + rotation),
+                                    CoM ∈ box,  right hand ∈ sphere,
+
+with C_q the joint limits. Two ALSPG formulations are compared from the same random initial
+configurations q₀ (uniform within the limits):
+
+1. ``proj``: feet as a zero set, CoM in a :class:`~control.projections.BoxInside`, hand in a
+   :class:`~control.projections.QuadricShell` ball — three projection constraints;
+2. ``h``: all constraints in h(q) = 0: the feet errors, Σ max(0, |CoM − c| − w) (Theorem 1) and
+   max(0, ‖p_hand − c‖ − r), one equality constraint.
+
+Reported: n_f and n_j (mean ± std over initial configurations), success rate, time. Thesis (TALOS):
+n_f = 897.64 ± 82.84, n_j = 883.44 ± 81.7 (projections) vs 6459.4 ± 3756.8 / 3791.79 ± 1061.05.
+"""
+
+from __future__ import annotations
+
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from control.projections import Bounds, BoxInside, QuadricShell, ZeroSet
+from control.spg import Constraint, alspg
+from experiments.common import experiment_parser, save_results, use_agg
+
+__all__ = ["Humanoid", "split_composite_joints", "solve", "main"]
+
+NAME = "ik_humanoid"
+D = torch.float64
+THESIS = {"proj": {"n_f": (897.64, 82.84), "n_j": (883.44, 81.7)},
+          "h": {"n_f": (6459.4, 3756.8), "n_j": (3791.79, 1061.05)}}  # fmt: skip
+
+
+def humanoid_xml_path() -> Path:
+    import pybullet_data
+
+    return Path(pybullet_data.getDataPath()) / "mjcf" / "humanoid.xml"
+
+
+def split_composite_joints(xml: str) -> tuple[str, dict[str, str]]:
+    """Rewrite an MJCF so that every body has at most one joint, located at its body's origin.
+
+    A body B (pos, quat) with hinge joints j₁ … j_k at positions p₁ … p_k (body frame) becomes
+    B (pos, quat, no joint) → B__j₁ (pos p₁, joint j₁ at 0) → B__j₁__back (pos −p₁) → … and the geoms,
+    sites and child bodies move to the last body: the rotation about an axis through pᵢ is
+    Trans(pᵢ) R Trans(−pᵢ), exactly as MuJoCo composes a body's joints. pytorch-kinematics neither
+    loads bodies with several joints nor applies a joint's position that way, so zero joint
+    positions make both agree. Intermediate bodies get a negligible inertia (1e−9 kg), which MuJoCo
+    requires of moving bodies.
+
+    Returns:
+        the new XML and the map original body name → body that now carries its geoms.
+    """
+    root = ET.fromstring(xml)
+    mapping: dict[str, str] = {}
+    for body in list(root.iter("body")):
+        name = body.get("name")
+        joints = [c for c in body if c.tag == "joint"]
+        if not joints or (len(joints) == 1 and _vec(joints[0].get("pos")) == [0.0, 0.0, 0.0]):
+            mapping[name] = name
+            continue
+        others = [c for c in body if c.tag != "joint"]
+        for c in joints + others:
+            body.remove(c)
+        parent = body
+        for j in joints:
+            p = _vec(j.get("pos"))
+            hinge = ET.SubElement(parent, "body", {"name": f"{name}__{j.get('name')}", "pos": _fmt(p)})
+            _tiny_inertia(parent)
+            j.set("pos", "0 0 0")
+            hinge.append(j)
+            parent = hinge
+            if p != [0.0, 0.0, 0.0]:
+                back = ET.SubElement(parent, "body", {"name": f"{name}__{j.get('name')}__back",
+                                                      "pos": _fmt([-v for v in p])})  # fmt: skip
+                _tiny_inertia(parent)
+                parent = back
+        for c in others:
+            parent.append(c)
+        mapping[name] = parent.get("name")
+    return ET.tostring(root, encoding="unicode"), mapping
+
+
+def _vec(s: str | None) -> list[float]:
+    return [0.0, 0.0, 0.0] if s is None else [float(v) for v in s.split()]
+
+
+def _fmt(v: list[float]) -> str:
+    return " ".join(repr(float(x)) for x in v)
+
+
+def _tiny_inertia(body: ET.Element) -> None:
+    if body.find("inertial") is None and body.find("geom") is None:
+        body.append(ET.Element("inertial", {"pos": "0 0 0", "mass": "1e-9", "diaginertia": "1e-12 1e-12 1e-12"}))
+
+
+class _IntKeyMap(dict):
+    def __getitem__(self, key):
+        return super().__getitem__(int(key))
+
+
+class Humanoid:
+    """Differentiable kinematics of the split humanoid: frames, CoM, feet and hand (torch, batched)."""
+
+    def __init__(self) -> None:
+        import mujoco
+        import pytorch_kinematics as pk
+        import pytorch_kinematics.mjcf as pk_mjcf
+
+        # pytorch-kinematics keys its joint-type map by the mjtJoint enum, which this MuJoCo version
+        # does not compare equal to the int32 it reads back: look the type up by its integer value.
+        pk_mjcf.JOINT_TYPE_MAP = _IntKeyMap({int(k): v for k, v in pk_mjcf.JOINT_TYPE_MAP.items()})
+        xml, self.body_map = split_composite_joints(humanoid_xml_path().read_text())
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.chain = pk.build_chain_from_mjcf(xml).to(dtype=D)
+        self.joint_names = self.chain.get_joint_parameter_names()
+        m = self.model
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(m.nbody)]
+        self.bodies = [(n, float(m.body_mass[i]), torch.tensor(m.body_ipos[i], dtype=D))
+                       for i, n in enumerate(names) if m.body_mass[i] > 0]  # fmt: skip
+        self.mass = sum(b[1] for b in self.bodies)
+        # joint limits (radians) in the chain's joint order
+        jid = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, i): i for i in range(m.njnt)}
+        rng = np.stack([m.jnt_range[jid[n]] for n in self.joint_names])
+        self.lower = torch.tensor(rng[:, 0], dtype=D)
+        self.upper = torch.tensor(rng[:, 1], dtype=D)
+        self.qpos_index = [int(m.jnt_qposadr[jid[n]]) for n in self.joint_names]
+        self.foot_bodies = [self.body_map["right_foot"], self.body_map["left_foot"]]
+        self.hand_body = self.body_map["right_lower_arm"]
+        self.hand_offset = torch.tensor([0.18, 0.18, 0.18], dtype=D)  # the right_hand geom
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_names)
+
+    def frames(self, q: torch.Tensor) -> dict:
+        """Body transforms, each a ``(*B, 4, 4)`` tensor, for ``q (*B, dof)``."""
+        lead = q.shape[:-1]
+        tf = self.chain.forward_kinematics(q.reshape(-1, self.dof))
+        return {k: v.get_matrix().reshape(*lead, 4, 4) for k, v in tf.items()}
+
+    def features(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """CoM ``(*B, 3)``, right-hand position ``(*B, 3)``, feet poses ``(*B, 24)`` (positions and
+        flattened rotations of both feet)."""
+        fr = self.frames(q)
+        com = 0.0
+        for name, mass, ipos in self.bodies:
+            T = fr[name]
+            com = com + mass * (T[..., :3, :3] @ ipos + T[..., :3, 3])
+        com = com / self.mass
+        Th = fr[self.hand_body]
+        hand = Th[..., :3, :3] @ self.hand_offset + Th[..., :3, 3]
+        feet = torch.cat(
+            [torch.cat([fr[b][..., :3, 3], fr[b][..., :3, :3].flatten(-2)], -1) for b in self.foot_bodies], -1
+        )
+        return com, hand, feet
+
+
+def solve(hum: Humanoid, q0: torch.Tensor, mode: str, task: dict, **opts) -> dict:
+    """Solve (3.14) for a batch ``q0 (B, dof)`` with ``mode`` ``"proj"`` or ``"h"``."""
+    feet_ref, com_c, com_w, hand_c, hand_r = (task[k] for k in ("feet", "com_c", "com_w", "hand_c", "hand_r"))
+    cache: dict = {}
+
+    def feats(q: torch.Tensor):
+        if cache.get("q") is not q:
+            cache["q"], cache["v"] = q, hum.features(q)
+        return cache["v"]
+
+    def cost(q: torch.Tensor) -> torch.Tensor:
+        return ((q - q0) ** 2).sum(-1)
+
+    if mode == "proj":
+        cons = [
+            Constraint(lambda q: feats(q)[2] - feet_ref, ZeroSet(), "feet"),
+            Constraint(lambda q: feats(q)[0], BoxInside(com_w, com_c), "com"),
+            Constraint(lambda q: feats(q)[1], QuadricShell.ball(hand_r, hand_c), "hand"),
+        ]
+    elif mode == "h":
+
+        def h(q: torch.Tensor) -> torch.Tensor:
+            com, hand, feet = feats(q)
+            box = torch.relu((com - com_c).abs() - com_w).sum(-1, keepdim=True)  # Theorem 1
+            ball = torch.relu((hand - hand_c).norm(dim=-1, keepdim=True) - hand_r)
+            return torch.cat([feet - feet_ref, box, ball], -1)
+
+        cons = [Constraint(h, ZeroSet(), "h")]
+    else:
+        raise ValueError(f"mode must be one of ['proj', 'h'], got {mode!r}")
+    t0 = time.perf_counter()
+    res = alspg(cost, q0.clone(), cons, Bounds(hum.lower, hum.upper), **opts)
+    dt = time.perf_counter() - t0
+    com, hand, feet = hum.features(res.x)
+    ok = (
+        ((com - com_c).abs() <= com_w + 1e-3).all(-1)
+        & ((hand - hand_c).norm(dim=-1) <= hand_r + 1e-3)
+        & ((feet - feet_ref).abs().amax(-1) <= 1e-3)
+    )
+    return {"res": res, "time_s": dt, "success": ok}
+
+
+def make_task(hum: Humanoid) -> dict:
+    """Feet at their pose for the reference configuration, a CoM box 2 cm ahead of its CoM, and a
+    hand sphere (radius 5 cm) 15 cm ahead of and above its hand."""
+    q_ref = (0.5 * (hum.lower + hum.upper)).clamp(-0.3, 0.3)
+    q_ref = torch.maximum(torch.minimum(q_ref, hum.upper), hum.lower)
+    com, hand, feet = hum.features(q_ref[None])
+    return {
+        "q_ref": q_ref, "feet": feet[0], "com_c": com[0] + torch.tensor([0.02, 0.0, 0.0], dtype=D),
+        "com_w": torch.tensor([0.02, 0.02, 0.05], dtype=D),
+        "hand_c": hand[0] + torch.tensor([0.15, 0.0, 0.15], dtype=D), "hand_r": 0.05,
+    }  # fmt: skip
+
+
+def _stats(x: torch.Tensor) -> dict:
+    a = x.to(D)
+    return {"mean": float(a.mean()), "std": float(a.std()) if a.numel() > 1 else 0.0}
+
+
+OPTS = dict(eps=1e-4, eps_con=1e-4, eps_delta=1e-6, max_outer=30, max_inner=500)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = experiment_parser(NAME, __doc__.splitlines()[0])
+    parser.add_argument("--inits", type=int, default=1000, help="random initial configurations")
+    args = parser.parse_args(argv)
+    n = 2 if args.quick else args.inits
+    torch.set_num_threads(1)
+    hum = Humanoid()
+    task = make_task(hum)
+    gen = torch.Generator().manual_seed(args.seed)
+    q0 = hum.lower + (hum.upper - hum.lower) * torch.rand(n, hum.dof, generator=gen, dtype=D)
+    opts = dict(OPTS, max_inner=100, max_outer=4) if args.quick else OPTS
+    out = {}
+    for mode in ("proj", "h"):
+        r = solve(hum, q0, mode, task, **opts)
+        res = r["res"]
+        out[mode] = {
+            "n_f": _stats(res.n_f), "n_j": _stats(res.n_j), "success_rate": float(r["success"].to(D).mean()),
+            "converged_rate": float(res.converged.to(D).mean()), "time_s": r["time_s"],
+            "outer_iterations": _stats(res.iterations), "x": res.x,
+        }  # fmt: skip
+    metrics = {
+        "quick": args.quick, "robot": "pybullet_data mjcf/humanoid.xml (MuJoCo humanoid)", "dof": hum.dof,
+        "inits": n, "summary": {m: {k: v for k, v in d.items() if k != "x"} for m, d in out.items()},
+        "ratio_h_over_proj": {k: out["h"][k]["mean"] / out["proj"][k]["mean"] for k in ("n_f", "n_j")},
+        "thesis": THESIS,
+    }  # fmt: skip
+
+    use_agg()
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.4))
+    for ax, key in zip(axes, ("n_f", "n_j")):
+        means = [out[m][key]["mean"] for m in ("proj", "h")]
+        stds = [out[m][key]["std"] for m in ("proj", "h")]
+        ax.bar(["projections", "all in h(·)"], means, yerr=stds, color=["C0", "C1"], capsize=4)
+        ax.set_title(f"{key} ({hum.dof}-DoF humanoid, {n} inits)")
+    save_results(args.out, NAME, metrics, fig)
+    return metrics
+
+
+if __name__ == "__main__":
+    main()

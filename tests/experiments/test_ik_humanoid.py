@@ -1,0 +1,52 @@
+"""experiments.ik_humanoid: split-joint kinematics vs MuJoCo, and the --quick run."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from experiments import ik_humanoid as exp
+
+
+@pytest.fixture(scope="module")
+def hum():
+    return exp.Humanoid()
+
+
+def test_kinematics_and_com_match_mujoco(hum):
+    import mujoco
+
+    assert hum.dof >= 20
+    q = hum.lower + (hum.upper - hum.lower) * torch.rand(3, hum.dof, generator=torch.Generator().manual_seed(0),
+                                                          dtype=torch.float64)  # fmt: skip
+    frames = hum.frames(q)
+    com = hum.features(q)[0]
+    data = mujoco.MjData(hum.model)
+    for b in range(3):
+        data.qpos[:] = 0.0
+        data.qpos[hum.qpos_index] = q[b].numpy()
+        mujoco.mj_kinematics(hum.model, data)
+        mujoco.mj_comPos(hum.model, data)
+        for name, _, _ in hum.bodies:
+            i = mujoco.mj_name2id(hum.model, mujoco.mjtObj.mjOBJ_BODY, name)
+            np.testing.assert_allclose(frames[name][b, :3, 3].numpy(), data.xpos[i], atol=1e-6)
+        np.testing.assert_allclose(com[b].numpy(), data.subtree_com[1], atol=1e-6)  # torso subtree = all
+
+
+def test_split_keeps_single_joint_bodies():
+    xml = "<mujoco><worldbody><body name='a'><joint name='j' type='hinge' pos='0 0 0.1'/>" \
+          "<joint name='k' type='hinge'/><geom type='sphere' size='0.1'/></body></worldbody></mujoco>"  # fmt: skip
+    out, mapping = exp.split_composite_joints(xml)
+    assert mapping["a"] == "a__k" and "a__j__back" in out
+
+
+def test_quick_run(tmp_path):
+    exp.main(["--quick", "--out", str(tmp_path)])
+    assert (tmp_path / f"{exp.NAME}.json").exists() and (tmp_path / f"{exp.NAME}.png").exists()
+    data = json.loads((tmp_path / f"{exp.NAME}.json").read_text())
+    assert data["dof"] >= 20
+    for mode in ("proj", "h"):
+        s = data["summary"][mode]
+        assert s["n_f"]["mean"] >= s["n_j"]["mean"] / 2 > 0
+        assert 0.0 <= s["success_rate"] <= 1.0
