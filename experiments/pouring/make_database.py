@@ -106,12 +106,13 @@ def build_database(path: str | Path, contexts: np.ndarray, *, scene: dict | None
             pass
     jobs = [(s, dims, scene_kw, demo_kw, seed, n_samples) for s in contexts]
     t0 = time.perf_counter()
+    from tqdm import tqdm
+
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
-            results = list(ex.map(_one, jobs, chunksize=1))
+            results = list(tqdm(ex.map(_one, jobs, chunksize=1), total=len(jobs), disable=not progress,
+                                desc=path.name))
     else:
-        from tqdm import tqdm
-
         results = [_one(j) for j in tqdm(jobs, disable=not progress, desc=path.name)]
     wall = time.perf_counter() - t0
     names = np.array(["pitcher_fill", "mug_fill"][:dims])
