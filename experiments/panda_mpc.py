@@ -7,7 +7,8 @@ Plant: the torque-controlled PyBullet Panda of :mod:`experiments.scenes.panda` (
 (:func:`control.dynamics.double_integrator`, control = joint accelerations) over a horizon of
 ``H = 50`` steps::
 
-    min_u  Σ_t w_p ‖p(q_t) − p*‖² + w_v ‖q̇_t‖² + r ‖u_t‖²   s.t.  p(q_t) ∈ box  ∀t
+    min_u  Σ_t w_p ‖p(q_t) − p*‖² + w_v ‖q̇_t‖² + r ‖u_t‖² + w_q ‖q_t − q_n‖²
+    s.t.   p(q_t) ∈ box,  q_min + 0.1 ≤ q_t ≤ q_max − 0.1  ∀t,   |u_t| ≤ 3
 
 with ``p(·)`` the Panda's forward kinematics (:class:`control.robot.Panda`), ``p*`` the target's
 current position (its future motion is unknown to the controller, as with a tracked marker) and
@@ -17,10 +18,12 @@ budget) and the joint accelerations are kept in ``|q̈| ≤ 3 rad/s²`` (the con
 (3.10), a projection; without it the re-plans after the push commanded accelerations the compliant
 tracking could not follow and the arm went unstable); ``ρ₀ = 10`` instead of Algorithm 3's 0.1
 so that the box is enforced within the 3 outer iterations (with ρ₀ = 0.1 the planned end effector
-left the box by ~2.4 cm). The first
+left the box by ~2.4 cm). The joint limits (0.1 rad margin) are a second projection constraint on
+the planned states and a small posture cost ``w_q ‖q − q_neutral‖²`` fixes the redundancy: without
+them the push drove the arm into its limits, where the plan and the plant parted ways. The first
 planned step is tracked by computed torque (Eq. 2.8 inverted) with compliant gains. The target
 moves on a circle that leaves the box, so the constraint is active. Between 20 and 30 s an external
-force of 15 N sideways and 7.5 N down on the hand (as ``Jᵀ F``) pushes the robot away (the
+force of 10 N sideways and 5 N down on the hand (as ``Jᵀ F``) pushes the robot away (the
 thesis's human push).
 
 Logged each MPC step (Fig. 3.7): the objective of the solved problem, the squared constraint value
@@ -63,7 +66,7 @@ def run(
     push: tuple[float, float],
     horizon: int = 50,
     dt_mpc: float = 0.2,
-    force: float = 15.0,
+    force: float = 10.0,
     ddq_max: float = 3.0,
     max_outer: int = 3,
     max_inner: int = 15,
@@ -73,6 +76,7 @@ def run(
     w_p: float = 10.0,
     w_v: float = 1e-2,
     r: float = 1e-3,
+    w_q: float = 1e-3,
 ) -> dict:
     """Run the MPC loop for ``duration`` seconds; ``push = (start, end)`` of the disturbance."""
     box = BoxInside(half_width=torch.tensor(BOX_HALF, dtype=D), center=torch.tensor(BOX_CENTER, dtype=D))
@@ -85,6 +89,8 @@ def run(
         n_sub = max(1, round(dt_mpc / scene.dt))
         u = torch.zeros(horizon, 7, dtype=D)
         u_set = Bounds(-ddq_max, ddq_max)  # joint-acceleration limits as the domain C_u of (3.10)
+        q_box = Bounds(model.q_min.to(D) + 0.1, model.q_max.to(D) - 0.1)  # joint limits, a projection
+        q_rest = model.q_neutral.to(D)
         steps = int(round(duration / dt_mpc))
         for k in range(steps):
             t_now = k * dt_mpc
@@ -94,12 +100,18 @@ def run(
 
             def cost(xs, us, p_star=p_star):
                 e = model.position(xs[..., :7]) - p_star  # (T, 3)
-                return w_p * (e**2).sum((-1, -2)) + w_v * (xs[..., 7:] ** 2).sum((-1, -2)) + r * (us**2).sum((-1, -2))
+                return (
+                    w_p * (e**2).sum((-1, -2))
+                    + w_v * (xs[..., 7:] ** 2).sum((-1, -2))
+                    + r * (us**2).sum((-1, -2))
+                    + w_q * ((xs[..., :7] - q_rest) ** 2).sum((-1, -2))  # posture in the nullspace
+                )
 
             con = TrajectoryConstraint(lambda xs, us: model.position(xs[..., :7]), box, "ee_box")
+            lim = TrajectoryConstraint(lambda xs, us: xs[..., :7], q_box, "joint_limits")
             t0 = time.perf_counter()
             res = solve_shooting(
-                f, x0, u, cost, [con], control_set=u_set, jacobians=jac, max_outer=max_outer,
+                f, x0, u, cost, [con, lim], control_set=u_set, jacobians=jac, max_outer=max_outer,
                 max_inner=max_inner, rho0=rho0,
             )  # fmt: skip
             solve_time = time.perf_counter() - t0
