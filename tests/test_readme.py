@@ -17,3 +17,13 @@ def test_readme_has_two_setup_commands():
     text = README.read_text()
     assert '    pip install -e ".[dev]"' in text
     assert "\n    pytest\n" in text
+
+
+def test_package_exports_resolve():
+    import control
+    import lfd
+
+    for pkg in (lfd, control):
+        assert set(pkg.__all__) == set(pkg._EXPORTS)
+        for name in pkg.__all__:
+            assert getattr(pkg, name) is not None

@@ -1,1 +1,3 @@
+"""PyBullet scenes (DIRECT mode by default): the Panda, pouring."""
+
 __all__: list[str] = []
