@@ -22,10 +22,23 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from control.planar_arm import end_effector, forward_kinematics
+from control.dynamics import planar_arm_fk
 from control.projections import AffineSlab, Bounds, BoxInside, Projection, QuadricShell, ZeroSet
 from control.spg import Constraint, alspg
 from experiments.common import experiment_parser, save_results, use_agg
+
+ARM_LENGTHS = (2.0, 2.0, 1.0)  # the 3-link arm of Figs. 3.1 and 3.3
+
+
+def end_effector(q: torch.Tensor) -> torch.Tensor:
+    """End-effector position (*B, 2) of the 3-link arm for joint angles q (*B, 3)."""
+    return planar_arm_fk(q, ARM_LENGTHS)
+
+
+def forward_kinematics(q: torch.Tensor) -> torch.Tensor:
+    """Base, joint and end-effector positions (*B, 4, 2) of the 3-link arm."""
+    return planar_arm_fk(q, ARM_LENGTHS, all_links=True)
+
 
 __all__ = ["TASKS", "target_set", "reactive_ik", "main"]
 

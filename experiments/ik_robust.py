@@ -26,10 +26,10 @@ from statistics import NormalDist
 import numpy as np
 import torch
 
-from control.planar_arm import end_effector, forward_kinematics
 from control.projections import Bounds, SecondOrderCone
 from control.spg import Constraint, alspg
 from experiments.common import experiment_parser, save_results, use_agg
+from experiments.ik_planar import end_effector, forward_kinematics
 
 __all__ = ["MU", "SIGMA", "solve_robust_ik", "satisfaction", "main"]
 
