@@ -34,10 +34,10 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from enum import Enum
 
 import torch
 
+from control.options import Option
 from control.sls import feedback_from_responses, sls_feedback, trailing_solve
 
 __all__ = [
@@ -801,19 +801,14 @@ def _set_block(P: torch.Tensor, r0: int, c0: int, width: int, block: torch.Tenso
 # ----------------------------------------------------------------------------------------------
 
 
-class Merit(str, Enum):
+class Merit(Option):
     """Violation term of the line-search merit of :func:`bilevel_hierarchical_ilqr`."""
+
+    __option__ = "merit"
 
     KKT_L1 = "kkt_l1"  # μ ‖∇g_1ᵀ g_1‖_1, Section 5.5
     PENALTY = "penalty"  # μ ‖g_1‖², the quadratic penalty of Section 5.1
 
-    @classmethod
-    def parse(cls, value: Merit | str) -> Merit:
-        try:
-            return cls(value)
-        except ValueError:
-            valid = ", ".join(repr(m.value) for m in cls)
-            raise ValueError(f"merit must be one of {valid}, got {value!r}") from None
 
 
 @dataclass

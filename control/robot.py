@@ -10,7 +10,7 @@ Public API
     pybullet_data's ``franka_panda/panda.urdf`` (the single source of kinematics and inertias).
 ``PANDA_ARM_JOINTS: tuple[str, ...]``
     the 7 arm joint names ``panda_joint1 .. panda_joint7`` (the fingers are fixed).
-``class EEFrame(str, Enum)``: ``HAND = "panda_hand"``, ``GRASP = "panda_grasptarget"``
+``class EEFrame(Option)``: ``HAND = "panda_hand"``, ``GRASP = "panda_grasptarget"``
     (the URDF's grasp frame, 0.105 m along the hand's z axis, between the finger tips).
 ``@dataclass(frozen=True) class Pose(position, rotation)``
     ``position (*B, 3)``, ``rotation (*B, 3, 3)``; properties ``quaternion (*B, 4)`` (lazy) in
@@ -89,7 +89,6 @@ import threading
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -98,6 +97,8 @@ import numpy as np
 import pybullet_data
 import pytorch_kinematics as pk
 import torch
+
+from control.options import Option
 
 __all__ = [
     "PANDA_URDF",
@@ -113,19 +114,14 @@ PANDA_URDF: Path = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.u
 PANDA_ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 
 
-class EEFrame(str, Enum):
+class EEFrame(Option):
     """End-effector frame of :class:`Panda` (URDF link names)."""
+
+    __option__ = "ee_frame"
 
     HAND = "panda_hand"
     GRASP = "panda_grasptarget"
 
-    @classmethod
-    def parse(cls, value: EEFrame | str) -> EEFrame:
-        try:
-            return cls(value)
-        except ValueError:
-            valid = ", ".join(repr(m.value) for m in cls)
-            raise ValueError(f"ee_frame must be one of {valid}, got {value!r}") from None
 
 
 @dataclass(frozen=True)

@@ -38,11 +38,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from enum import Enum
 
 import torch
 from torch import Tensor
 
+from control.options import Option
 from control.projections import Projection, ZeroSet
 
 __all__ = [
@@ -62,20 +62,14 @@ ProjectFn = Callable[[Tensor], Tensor]
 ValueAndVJP = Callable[[Tensor], tuple[Tensor, list[Tensor], Callable[[list[Tensor]], Tensor]]]
 
 
-class InequalityMode(str, Enum):
+class InequalityMode(Option):
     """How Theorem 1 turns inequalities gᵢ(x) ≤ 0 into equalities (Section 3.3.3)."""
+
+    __option__ = "mode"
 
     COMBINED = "combined"  # one equality h(x) = Σᵢ max(0, gᵢ(x)) = 0
     SEPARATE = "separate"  # M equalities hᵢ(x) = max(0, gᵢ(x)) = 0
 
-    @classmethod
-    def parse(cls, value: InequalityMode | str) -> InequalityMode:
-        try:
-            return cls(value)
-        except ValueError as exc:
-            raise ValueError(
-                f"mode must be one of {[m.value for m in cls]}, got {value!r}"
-            ) from exc
 
 
 @dataclass(frozen=True)

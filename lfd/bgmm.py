@@ -21,13 +21,13 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from control.options import Option
 from lfd.linalg import check_finite, safe_cholesky, sym
 
 __all__ = ["WeightPrior", "BGMMFitInfo", "BayesianGMM", "effective_components"]
@@ -35,23 +35,16 @@ __all__ = ["WeightPrior", "BGMMFitInfo", "BayesianGMM", "effective_components"]
 _BUFFERS = ("alpha", "beta", "m", "W", "nu", "log_weights")
 
 
-class WeightPrior(str, Enum):
+class WeightPrior(Option):
     """Prior on the mixing weights (scikit-learn's ``weight_concentration_prior_type``)."""
+
+    __option__ = "weight_prior"
 
     #: Dirichlet process, truncated stick-breaking (scikit-learn's default).
     DIRICHLET_PROCESS = "dirichlet_process"
     #: Finite Dirichlet distribution Dir(π | α_0), π_k = α_k / Σ_j α_j (Eq. 7.2).
     DIRICHLET_DISTRIBUTION = "dirichlet_distribution"
 
-    @classmethod
-    def parse(cls, value: WeightPrior | str) -> WeightPrior:
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(value)
-        except ValueError:
-            valid = ", ".join(repr(v.value) for v in cls)
-            raise ValueError(f"weight_prior must be one of {valid}, got {value!r}") from None
 
 
 @dataclass(frozen=True)

@@ -36,12 +36,13 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from enum import Enum
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+
+from control.options import Option
 
 __all__ = [
     "Strategy",
@@ -62,19 +63,9 @@ __all__ = [
 ]
 
 
-class _ParseEnum(str, Enum):
-    @classmethod
-    def parse(cls, value: Any, name: str = "value"):
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(str(value).lower())
-        except ValueError:
-            valid = ", ".join(repr(v.value) for v in cls)
-            raise ValueError(f"{name} must be one of {valid}, got {value!r}") from None
 
 
-class Strategy(_ParseEnum):
+class Strategy(Option):
     """Which context to ask for next (Section 7.4.1)."""
 
     OURS = "ours"  #: max epistemic entropy of the BGMM-ProMP (Eqs. 7.19–7.21)
@@ -83,7 +74,7 @@ class Strategy(_ParseEnum):
     CONKEY19 = "conkey19"  #: max Mahalanobis distance to the GMM components (adaptation of [19])
 
 
-class Search(_ParseEnum):
+class Search(Option):
     """How the score is maximised over the context space."""
 
     GRID = "grid"  #: exhaustive over the finite candidate set

@@ -10,12 +10,12 @@ its conditional predictive p(u | x, X), a Student-t mixture (Eqs. 7.6–7.11). T
 
 from __future__ import annotations
 
-from enum import Enum
 from typing import Any
 
 import torch
 from torch import nn
 
+from control.options import Option
 from lfd.bgmm import BayesianGMM
 from lfd.distributions import GaussianMixture, StudentTMixture
 from lfd.linalg import check_finite
@@ -23,22 +23,15 @@ from lfd.linalg import check_finite
 __all__ = ["ActionMode", "MixturePolicy", "BGMMPolicy", "mixture_mode"]
 
 
-class ActionMode(str, Enum):
+class ActionMode(Option):
     """How :meth:`BGMMPolicy.act` turns p(u | x) into an action."""
+
+    __option__ = "mode"
 
     MEAN = "mean"
     SAMPLE = "sample"
     MOST_LIKELY = "most_likely"
 
-    @classmethod
-    def parse(cls, value: ActionMode | str) -> ActionMode:
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(value)
-        except ValueError:
-            valid = ", ".join(repr(v.value) for v in cls)
-            raise ValueError(f"mode must be one of {valid}, got {value!r}") from None
 
 
 def mixture_mode(dist: StudentTMixture | GaussianMixture) -> torch.Tensor:

@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from enum import Enum
 from typing import Any
 
 import torch
 from torch import nn
 
+from control.options import Option
 from lfd.basis import RBFBasis
 from lfd.distributions import (
     Gaussian,
@@ -45,20 +45,15 @@ __all__ = [
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-class WeightModel(str, Enum):
+class WeightModel(Option):
     """Distribution over the (context, weight) vectors."""
+
+    __option__ = "weight_model"
 
     GAUSSIAN = "gaussian"
     GMM = "gmm"
     BGMM = "bgmm"
 
-    @classmethod
-    def parse(cls, value: WeightModel | str) -> WeightModel:
-        try:
-            return cls(value)
-        except ValueError:
-            valid = ", ".join(repr(v.value) for v in cls)
-            raise ValueError(f"weight_model must be one of {valid}, got {value!r}") from None
 
 
 def resample_trajectory(traj: torch.Tensor, n_steps: int) -> torch.Tensor:
