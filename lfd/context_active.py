@@ -32,7 +32,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -43,6 +42,7 @@ import numpy as np
 import torch
 
 from control.options import Option
+from lfd.io import atomic_write_bytes, to_jsonable
 
 __all__ = [
     "Strategy",
@@ -458,35 +458,6 @@ _STATE = "state.npz"
 _MODEL = "model.pt"
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    return x
-
-
 @dataclass
 class ActiveLearningSession:
     """State of an active-learning run: demonstrations, history and the random generator.
@@ -553,13 +524,13 @@ class ActiveLearningSession:
                 "sources": self.sources, "version": 1}
         buf = io.BytesIO()
         np.savez(buf, contexts=self.contexts, trajectories=self.trajectories,
-                 meta=np.array(json.dumps(_jsonable(meta))))
+                 meta=np.array(json.dumps(to_jsonable(meta))))
         model = getattr(self, "_model", None)
         if isinstance(model, BGMMContextModel) and model.promp is not None:
             mbuf = io.BytesIO()
             torch.save({"n_demos": int(self.n_demos), **model.state_dict()}, mbuf)
-            _atomic_write(self.directory / _MODEL, mbuf.getvalue())
-        _atomic_write(self.directory / _STATE, buf.getvalue())  # the commit point
+            atomic_write_bytes(self.directory / _MODEL, mbuf.getvalue())
+        atomic_write_bytes(self.directory / _STATE, buf.getvalue())  # the commit point
 
     # -------------------------------------------------------------- the loop
     @property
