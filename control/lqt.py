@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import torch
 
+from control.validation import check_tensor
+
 __all__ = [
     "transfer_matrices",
     "block_diag_stack",
@@ -43,16 +45,7 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # validation helpers
 # --------------------------------------------------------------------------------------------
-def _check_tensor(name: str, t: object, min_ndim: int) -> torch.Tensor:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.ndim < min_ndim:
-        raise ValueError(f"{name} must have at least {min_ndim} dimensions, got shape {tuple(t.shape)}")
-    if not t.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} contains NaN or Inf")
-    return t
+_check_tensor = check_tensor
 
 
 def check_psd(name: str, M: torch.Tensor, strict: bool = False, rtol: float = 1e-9) -> None:

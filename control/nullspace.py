@@ -39,6 +39,7 @@ import torch
 
 from control.options import Option
 from control.sls import feedback_from_responses, sls_feedback, trailing_solve
+from control.validation import check_tensor
 
 __all__ = [
     "pinv",
@@ -62,16 +63,9 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 
 
+
 def _check_tensor(x: object, name: str, min_ndim: int = 0) -> torch.Tensor:
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if not (x.is_floating_point() or x.is_complex()):
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
-    if x.ndim < min_ndim:
-        raise ValueError(f"{name} must have at least {min_ndim} dimensions, got shape {tuple(x.shape)}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} must be finite (no NaN/inf)")
-    return x
+    return check_tensor(name, x, min_ndim)
 
 
 def _check_nonneg(value: float, name: str) -> float:

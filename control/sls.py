@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import torch
 
 from control.lqt import check_psd, riccati_lqt
+from control.validation import check_tensor
 
 __all__ = [
     "stacked_transfer_matrices",
@@ -66,16 +67,7 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # validation
 # --------------------------------------------------------------------------------------------
-def _check_tensor(name: str, t: object, min_ndim: int = 0) -> torch.Tensor:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.ndim < min_ndim:
-        raise ValueError(f"{name} must have at least {min_ndim} dimensions, got shape {tuple(t.shape)}")
-    if not t.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} contains NaN or Inf")
-    return t
+_check_tensor = check_tensor
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

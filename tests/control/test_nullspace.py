@@ -207,7 +207,7 @@ def test_pinv_gradcheck():
 def test_pinv_bad_input():
     with pytest.raises(ValueError, match="J must have at least 2"):
         pinv(torch.ones(3, dtype=DT))
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match="J contains NaN or Inf"):
         pinv(torch.full((2, 2), float("nan"), dtype=DT))
     with pytest.raises(ValueError, match="damping"):
         pinv(torch.ones(2, 2, dtype=DT), damping=-1.0)
