@@ -36,19 +36,21 @@ def _compact(t: torch.Tensor, n_event: int) -> torch.Tensor:
 
 
 def _chunked(fn, *tensors_and_event_dims: tuple[torch.Tensor, int], n_pairs: int, d: int) -> torch.Tensor:
-    """Apply ``fn`` over chunks of the flattened common batch to bound the pairwise memory."""
+    """Apply ``fn`` over chunks of the leading batch dimension to bound the pairwise memory.
+
+    Chunks are views (``expand`` + ``narrow``), so broadcast (stride-0) dimensions stay broadcast
+    and :func:`_compact` still avoids repeated factorisations inside each chunk.
+    """
     batch = torch.broadcast_shapes(*(t.shape[: t.dim() - e] for t, e in tensors_and_event_dims))
     numel = math.prod(batch) if batch else 1
     per = max(1, n_pairs * d * d)
     if numel * per <= _MAX_PAIRWISE_ELEMENTS or len(batch) == 0:
         return fn(*(t for t, _ in tensors_and_event_dims))
-    flat = [
-        t.expand(*batch, *t.shape[t.dim() - e :]).reshape(numel, *t.shape[t.dim() - e :])
-        for t, e in tensors_and_event_dims
-    ]
-    step = max(1, _MAX_PAIRWISE_ELEMENTS // per)
-    outs = [fn(*(f[s : s + step] for f in flat)) for s in range(0, numel, step)]
-    return torch.cat(outs, 0).reshape(*batch)
+    views = [t.expand(*batch, *t.shape[t.dim() - e :]) for t, e in tensors_and_event_dims]
+    row = per * (math.prod(batch[1:]) if len(batch) > 1 else 1)
+    step = max(1, _MAX_PAIRWISE_ELEMENTS // row)
+    outs = [fn(*(v.narrow(0, s, min(step, batch[0] - s)) for v in views)) for s in range(0, batch[0], step)]
+    return torch.cat(outs, 0)
 
 
 def _renyi2_core(log_w: torch.Tensor, means: torch.Tensor, covs: torch.Tensor) -> torch.Tensor:
