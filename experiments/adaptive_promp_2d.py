@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from control.robot import PointMass
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from lfd.impedance import OriginalProMPController, ProbabilisticImpedanceController, StiffController
 from lfd.promp import ProMP
 
@@ -305,18 +305,8 @@ def _plot(draw_runs, obs_runs, tgt_runs):
     return fig
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
-    # The control loops use tiny matrices: intra-op threads only add overhead (about 10x slower on
-    # a loaded 2-core machine), so run single-threaded and restore the caller's setting.
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _main(argv)
-    finally:
-        torch.set_num_threads(n_threads)
-
-
-def _main(argv: Sequence[str] | None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     args = parser.parse_args(argv)
     use_agg()

@@ -68,7 +68,7 @@ import pybullet as p
 import torch
 from scipy.interpolate import CubicSpline
 
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.scenes.panda import PandaScene
 from lfd.impedance import OriginalProMPController, ProbabilisticImpedanceController
 from lfd.promp import ProMP
@@ -335,18 +335,8 @@ def _tracking(res: dict, duration: float, control_dt: float) -> dict[str, float]
     }
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
-    # The control loops use tiny matrices: intra-op threads only add overhead (about 10x slower on
-    # a loaded 2-core machine), so run single-threaded and restore the caller's setting.
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _main(argv)
-    finally:
-        torch.set_num_threads(n_threads)
-
-
-def _main(argv: Sequence[str] | None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument(
         "--timing-jitter", type=float, default=0.0, help="demonstrator's via-time jitter (fraction of T)"

@@ -9,6 +9,7 @@ Every experiment module ``experiments/NAME.py`` exposes ``main(argv=None) -> dic
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 from collections.abc import Sequence
@@ -27,6 +28,7 @@ __all__ = [
     "to_jsonable",
     "use_agg",
     "seeds",
+    "single_threaded",
 ]
 
 
@@ -83,3 +85,22 @@ def use_agg() -> None:
 def seeds(base: int, n: int) -> Sequence[int]:
     """``n`` distinct, reproducible seeds derived from ``base``."""
     return [int(s) for s in np.random.SeedSequence(base).generate_state(n)]
+
+
+def single_threaded(fn):
+    """Decorate an experiment's ``main`` to run with one torch intra-op thread, restoring the
+    caller's setting afterwards: the control loops use tiny matrices, for which intra-op threads
+    only add overhead (about 10x slower on a loaded 2-core machine)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        import torch
+
+        n_threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(n_threads)
+
+    return wrapper

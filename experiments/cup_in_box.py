@@ -44,7 +44,7 @@ import torch
 from tqdm import tqdm
 
 from control.robot import EEFrame, Panda
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.scenes.panda import PandaScene
 from lfd.active import (
     InformationDensity,
@@ -286,6 +286,7 @@ def _poe(policy: BGMMPolicy, qs: list[np.ndarray], temperature: float = 1.0) -> 
     return PoEPolicy(policy, LQTExpert(eye, DT * eye, eye, eye, q_goal, temperature=temperature))
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--n-components", type=int, default=10, help="BGMM components (max)")
@@ -302,8 +303,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     n_steps = 100 if quick else 250
     q_steps = 30 if quick else 300
     t0 = time.time()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     cb = CupBoxScene(gui=args.gui, seed=args.seed)
     try:
         model = cb.model
@@ -402,7 +401,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
         demo_pos = [model.fk(torch.from_numpy(a)).position.numpy() for a in qs]
     finally:
         cb.close()
-        torch.set_num_threads(threads)
 
     metrics = {
         "quick": quick,

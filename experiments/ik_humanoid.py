@@ -34,7 +34,7 @@ import torch
 
 from control.projections import Bounds, BoxInside, QuadricShell, ZeroSet
 from control.spg import Constraint, alspg
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
 __all__ = ["Humanoid", "split_composite_joints", "solve", "main"]
 
@@ -232,12 +232,12 @@ def _stats(x: torch.Tensor) -> dict:
 OPTS = dict(eps=1e-4, eps_con=1e-4, eps_delta=1e-6, max_outer=30, max_inner=500)
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--inits", type=int, default=1000, help="random initial configurations")
     args = parser.parse_args(argv)
     n = 2 if args.quick else args.inits
-    torch.set_num_threads(1)
     hum = Humanoid()
     task = make_task(hum)
     gen = torch.Generator().manual_seed(args.seed)

@@ -25,7 +25,7 @@ import torch
 from control.dynamics import planar_arm_fk
 from control.projections import AffineSlab, Bounds, BoxInside, Projection, QuadricShell, ZeroSet
 from control.spg import Constraint, alspg
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
 ARM_LENGTHS = (2.0, 2.0, 1.0)  # the 3-link arm of Figs. 3.1 and 3.3
 
@@ -115,12 +115,12 @@ def _draw_set(ax, task: str, center: np.ndarray) -> None:
         ax.add_patch(mp.Rectangle(center - [0.6, 0.3], 1.2, 0.6, color="r", alpha=0.2))
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=200, help="control steps per task")
     args = parser.parse_args(argv)
     steps = 12 if args.quick else args.steps
-    torch.set_num_threads(1)
     q_init = torch.tensor([0.3, 0.6, 0.4], dtype=D)
     runs = {task: reactive_ik(task, steps, q_init) for task in TASKS}
     summary = {}

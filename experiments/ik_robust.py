@@ -28,7 +28,7 @@ import torch
 
 from control.projections import Bounds, SecondOrderCone
 from control.spg import Constraint, alspg
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.ik_planar import end_effector, forward_kinematics
 
 __all__ = ["MU", "SIGMA", "solve_robust_ik", "satisfaction", "main"]
@@ -80,6 +80,7 @@ def _starts(n: int, gen: torch.Generator) -> torch.Tensor:
     return torch.stack(out[:n])
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--starts", type=int, default=20, help="random initial configurations")
@@ -88,7 +89,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     n_starts, n_samples = (4, 1000) if args.quick else (args.starts, args.samples)
     gen = torch.Generator().manual_seed(args.seed)
     q0 = _starts(n_starts, gen)
-    torch.set_num_threads(1)
     etas = torch.tensor(ETAS, dtype=D)
     # one batch over (η, start): independent problems with their own multipliers and penalties
     q0_b = q0.repeat(len(ETAS), 1)

@@ -34,7 +34,7 @@ import torch
 from control.dynamics import double_integrator
 from control.projections import rectangle
 from control.shooting import TrajectoryConstraint, linear_dynamics, solve_shooting
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
 __all__ = ["Setting", "make_settings", "solve_alspg", "solve_slsqp", "main"]
 
@@ -206,6 +206,7 @@ def _stats(v: Sequence[float]) -> dict:
     return {"mean": float(a.mean()), "std": float(a.std())}
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--settings", type=int, default=5, help="number of obstacle settings")
@@ -213,7 +214,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     n_set, T, repeats = (2, 30, 1) if args.quick else (args.settings, 50, args.repeats)
     settings = make_settings(n_set, args.seed, T)
-    torch.set_num_threads(1)
     runs: dict[str, list[dict]] = {s: [] for s in SOLVERS}
     for st in settings:
         for name in SOLVERS:

@@ -42,7 +42,7 @@ import torch
 from control.dynamics import double_integrator
 from control.projections import Bounds, BoxInside
 from control.shooting import TrajectoryConstraint, linear_dynamics, solve_shooting
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.scenes.panda import PandaScene, computed_torque
 
 __all__ = ["target_position", "run", "main"]
@@ -166,11 +166,11 @@ def _plot(log: dict, push: tuple[float, float]):
     return fig
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=None, help="seconds (default 60, quick 2)")
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
     duration = args.duration or (2.0 if args.quick else 60.0)
     push = (0.8, 1.3) if args.quick else (20.0, 30.0)
     horizon = 10 if args.quick else 50

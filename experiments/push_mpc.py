@@ -34,7 +34,7 @@ import torch
 from control.dynamics import PusherSliderParams, pusher_slider_mode, pusher_slider_step
 from control.ilqr import ilqr
 from control.shooting import solve_shooting
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
 __all__ = ["PushTask", "make_goals", "plan", "run_mpc", "main"]
 
@@ -221,13 +221,13 @@ def _plot(goals, results, params):
     return fig
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--goals", type=int, default=None, help="number of goals (default 10, quick 2)")
     parser.add_argument("--plan-horizon", type=int, default=None, help="planning horizon (default 60)")
     parser.add_argument("--mpc-iters", type=int, default=5, help="iteration cap per MPC solve")
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
     n_goals = args.goals or (2 if args.quick else 10)
     T_plan = args.plan_horizon or (15 if args.quick else 60)
     horizon = 10 if args.quick else 60

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from lfd.active import (
     InformationDensity,
     VariationalGMM,
@@ -393,6 +393,7 @@ def _plot(scene, demos0, learner, rollouts0, rollouts1, queries, hist, rand, map
     return fig
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=None, help="active-learning iterations (10)")
@@ -408,81 +409,76 @@ def main(argv: Sequence[str] | None = None) -> dict:
     q_steps = 40 if quick else 300
     scene = SCENE
     t0 = time.time()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # many tiny ops: intra-op threading only adds overhead
-    try:
-        rng = np.random.default_rng(args.seed)
-        gen = torch.Generator().manual_seed(args.seed)
-        init_starts = np.array([[1.0, 2.0], [1.0, 8.5], [5.2, 1.0], [9.0, 1.5]])
-        test_starts = torch.from_numpy(_random_feasible(n_test, np.random.default_rng(args.seed + 1000)))
-        fig_starts = test_starts[:5]
-        demos = [demonstrate(s, rng, scene) for s in init_starts]
+    rng = np.random.default_rng(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+    init_starts = np.array([[1.0, 2.0], [1.0, 8.5], [5.2, 1.0], [9.0, 1.5]])
+    test_starts = torch.from_numpy(_random_feasible(n_test, np.random.default_rng(args.seed + 1000)))
+    fig_starts = test_starts[:5]
+    demos = [demonstrate(s, rng, scene) for s in init_starts]
 
-        def new_learner(seed):
-            ln = Learner(scene, args.n_components, seed, args.q_components, args.beta)
-            for x, u in demos:
-                ln.X.append(x)
-                ln.U.append(u)
-            ln.fit()
-            return ln
+    def new_learner(seed):
+        ln = Learner(scene, args.n_components, seed, args.q_components, args.beta)
+        for x, u in demos:
+            ln.X.append(x)
+            ln.U.append(u)
+        ln.fit()
+        return ln
 
-        learner = new_learner(args.seed)
-        rollouts0 = {  # refits replace the policy objects, so these stay the initial ones
-            k: rollout(p, fig_starts, n_steps, torch.Generator().manual_seed(args.seed), scene)["traj"]
-            for k, p in (("bgmm", learner.policy), ("poe", learner.poe))
-        }
-        hist: dict[str, list] = {k: [] for k in ("entropy_q", "entropy_px", "success_bgmm", "success_poe",
-                                                 "collided_bgmm", "collided_poe", "diverged_bgmm",
-                                                 "diverged_poe", "unstable_bgmm", "unstable_poe",
-                                                 "n_components", "query")}
-        for it in tqdm(range(n_iter + 1), desc="active learning", disable=quick):
-            hist["entropy_q"].append(learner.fit_q(q_steps, gen))
-            hist["entropy_px"].append(learner.marginal_entropy())
-            hist["n_components"].append(learner.bgmm.n_fitted_components)
-            for k, v in _evaluate(learner, test_starts, n_steps, args.seed + 7).items():
-                hist[k].append(v)
-            if it == 0:
-                with torch.no_grad():
-                    ax = torch.linspace(scene.low, scene.high, 60, dtype=f64)
-                    grid = torch.stack(torch.meshgrid(ax, ax, indexing="xy"), -1)
-                    m = uncertainty_maps(learner.bgmm, grid, [0, 1])
-                    maps = {"total": m.total.numpy(), "aleatoric": m.aleatoric.numpy(),
-                            "epistemic": m.epistemic.numpy(), "density": learner.target()(grid).numpy()}
-                    q_gmm0 = learner.q.copy().distribution()
-            if it == n_iter:
+    learner = new_learner(args.seed)
+    rollouts0 = {  # refits replace the policy objects, so these stay the initial ones
+        k: rollout(p, fig_starts, n_steps, torch.Generator().manual_seed(args.seed), scene)["traj"]
+        for k, p in (("bgmm", learner.policy), ("poe", learner.poe))
+    }
+    hist: dict[str, list] = {k: [] for k in ("entropy_q", "entropy_px", "success_bgmm", "success_poe",
+                                             "collided_bgmm", "collided_poe", "diverged_bgmm",
+                                             "diverged_poe", "unstable_bgmm", "unstable_poe",
+                                             "n_components", "query")}
+    for it in tqdm(range(n_iter + 1), desc="active learning", disable=quick):
+        hist["entropy_q"].append(learner.fit_q(q_steps, gen))
+        hist["entropy_px"].append(learner.marginal_entropy())
+        hist["n_components"].append(learner.bgmm.n_fitted_components)
+        for k, v in _evaluate(learner, test_starts, n_steps, args.seed + 7).items():
+            hist[k].append(v)
+        if it == 0:
+            with torch.no_grad():
+                ax = torch.linspace(scene.low, scene.high, 60, dtype=f64)
+                grid = torch.stack(torch.meshgrid(ax, ax, indexing="xy"), -1)
+                m = uncertainty_maps(learner.bgmm, grid, [0, 1])
+                maps = {"total": m.total.numpy(), "aleatoric": m.aleatoric.numpy(),
+                        "epistemic": m.epistemic.numpy(), "density": learner.target()(grid).numpy()}
+                q_gmm0 = learner.q.copy().distribution()
+        if it == n_iter:
+            break
+        qpt = learner.query()
+        hist["query"].append(qpt.tolist())
+        learner.add(*demonstrate(qpt, rng, scene))
+    rollouts1 = {
+        k: rollout(p, fig_starts, n_steps, torch.Generator().manual_seed(args.seed), scene)["traj"]
+        for k, p in (("bgmm", learner.policy), ("poe", learner.poe))
+    }
+    # random exploration baseline
+    rq = np.zeros((n_rand_reps, n_rand_iter + 1))
+    rp = np.zeros_like(rq)
+    rs = {"bgmm": [], "poe": []}
+    for rep in tqdm(range(n_rand_reps), desc="random baseline", disable=quick):
+        rl = new_learner(args.seed)
+        rrng = np.random.default_rng(args.seed + 100 + rep)
+        rgen = torch.Generator().manual_seed(args.seed + 100 + rep)
+        for it in range(n_rand_iter + 1):
+            rq[rep, it] = rl.fit_q(q_steps, rgen)
+            rp[rep, it] = rl.marginal_entropy()
+            if it == n_rand_iter:
                 break
-            qpt = learner.query()
-            hist["query"].append(qpt.tolist())
-            learner.add(*demonstrate(qpt, rng, scene))
-        rollouts1 = {
-            k: rollout(p, fig_starts, n_steps, torch.Generator().manual_seed(args.seed), scene)["traj"]
-            for k, p in (("bgmm", learner.policy), ("poe", learner.poe))
-        }
-        # random exploration baseline
-        rq = np.zeros((n_rand_reps, n_rand_iter + 1))
-        rp = np.zeros_like(rq)
-        rs = {"bgmm": [], "poe": []}
-        for rep in tqdm(range(n_rand_reps), desc="random baseline", disable=quick):
-            rl = new_learner(args.seed)
-            rrng = np.random.default_rng(args.seed + 100 + rep)
-            rgen = torch.Generator().manual_seed(args.seed + 100 + rep)
-            for it in range(n_rand_iter + 1):
-                rq[rep, it] = rl.fit_q(q_steps, rgen)
-                rp[rep, it] = rl.marginal_entropy()
-                if it == n_rand_iter:
-                    break
-                rl.add(*demonstrate(_random_feasible(1, rrng, scene)[0], rrng, scene))
-            ev = _evaluate(rl, test_starts, n_steps, args.seed + 7)
-            rs["bgmm"].append(ev["success_bgmm"])
-            rs["poe"].append(ev["success_poe"])
-        rand = {
-            "entropy_q_mean": rq.mean(0).tolist(), "entropy_q_std": rq.std(0).tolist(),
-            "entropy_px_mean": rp.mean(0).tolist(), "entropy_px_std": rp.std(0).tolist(),
-            "entropy_q": rq.tolist(), "entropy_px": rp.tolist(),
-            "final_success_bgmm": rs["bgmm"], "final_success_poe": rs["poe"],
-        }
-    finally:
-        torch.set_num_threads(threads)
+            rl.add(*demonstrate(_random_feasible(1, rrng, scene)[0], rrng, scene))
+        ev = _evaluate(rl, test_starts, n_steps, args.seed + 7)
+        rs["bgmm"].append(ev["success_bgmm"])
+        rs["poe"].append(ev["success_poe"])
+    rand = {
+        "entropy_q_mean": rq.mean(0).tolist(), "entropy_q_std": rq.std(0).tolist(),
+        "entropy_px_mean": rp.mean(0).tolist(), "entropy_px_std": rp.std(0).tolist(),
+        "entropy_q": rq.tolist(), "entropy_px": rp.tolist(),
+        "final_success_bgmm": rs["bgmm"], "final_success_poe": rs["poe"],
+    }
 
     eq = np.asarray(hist["entropy_q"])
     k_drop = min(3, n_iter)

@@ -27,7 +27,7 @@ from control.dynamics import double_integrator
 from control.ilqr import ilqr
 from control.robot import Panda
 from control.shooting import linear_dynamics, solve_shooting
-from experiments.common import experiment_parser, save_results, use_agg
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
 __all__ = ["ReachTask", "make_goals", "solve_reach", "main"]
 
@@ -106,12 +106,12 @@ def _plot(res: dict):
     return fig
 
 
+@single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--horizons", type=int, nargs="+", default=None)
     parser.add_argument("--goals", type=int, default=None)
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
     horizons = tuple(args.horizons or ((30, 60) if args.quick else HORIZONS))
     n_goals = args.goals or (2 if args.quick else 5)
     max_iter = 30 if args.quick else 5000

@@ -18,16 +18,6 @@ from control.nullspace import (
     task_priority_step,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small matrices: one intra-op thread is faster, and far faster on a shared, loaded machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 DT = torch.float64
 
 

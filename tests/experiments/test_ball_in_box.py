@@ -4,19 +4,8 @@ import json
 import math
 
 import numpy as np
-import pytest
-import torch
 
 from experiments import ball_in_box as exp
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Tiny matrices: intra-op threads only add overhead (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_scripted_demonstrations():

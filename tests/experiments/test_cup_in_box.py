@@ -13,15 +13,6 @@ from scipy.spatial.transform import Rotation
 from experiments import cup_in_box as exp
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Differential IK and rollouts are many tiny ops: intra-op threads only add contention."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def scene():
     cb = exp.CupBoxScene()

@@ -2,19 +2,7 @@
 
 import json
 
-import pytest
-import torch
-
 from experiments.nullspace_agents import main
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small matrices: one intra-op thread is faster, and far faster on a shared, loaded machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_nullspace_agents_quick(tmp_path):

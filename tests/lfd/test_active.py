@@ -112,12 +112,14 @@ def test_information_density_terms(fitted):
     p_sim = box_gaussian(low, high)
     torch.testing.assert_close(p_sim.mean, torch.tensor([0.0, 1.0], dtype=f64))
     torch.testing.assert_close(p_sim.cov.diagonal(), torch.tensor([36.0, 36.0], dtype=f64) / 12)
-    extra = lambda x: -x[..., 0] ** 2  # noqa: E731
+    extra = lambda x: -(x[..., 0] ** 2)  # noqa: E731
     f = InformationDensity(model, [0, 1], p_sim, beta=2.0, extra=[extra])
     x = torch.tensor([[0.5, 0.2], [2.0, -1.0]], dtype=f64)
-    ref = epistemic_entropy(model, x, [0, 1]) + 2.0 * torch.from_numpy(
-        multivariate_normal([0, 1], np.diag([3.0, 3.0])).logpdf(x.numpy())
-    ) - x[:, 0] ** 2
+    ref = (
+        epistemic_entropy(model, x, [0, 1])
+        + 2.0 * torch.from_numpy(multivariate_normal([0, 1], np.diag([3.0, 3.0])).logpdf(x.numpy()))
+        - x[:, 0] ** 2
+    )
     torch.testing.assert_close(f(x), ref)
     torch.testing.assert_close(f.cost(x), -ref)
     with pytest.raises(ValueError, match="beta"):
@@ -135,16 +137,7 @@ def _two_gaussians():
     return GaussianMixture.from_params(m, S, weights=w)
 
 
-@pytest.fixture
-def one_thread():
-    """Hundreds of tiny optimiser steps: intra-op threads only add contention on a shared machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def test_reverse_kl_recovers_two_gaussians(one_thread):
+def test_reverse_kl_recovers_two_gaussians():
     target = _two_gaussians()
     g = torch.Generator().manual_seed(0)
     q = VariationalGMM(torch.tensor([[-1.5, 1.0], [1.0, -0.5]], dtype=f64), std=1.0)

@@ -7,15 +7,6 @@ import torch
 from lfd.basis import RBFBasis, block_basis, width_from_steps
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Tiny matrices: intra-op threads only add overhead (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def np_basis(z, n, h, normalized=True):
     c = np.linspace(0, 1, n)
     b = np.exp(-((z[:, None] - c[None]) ** 2) / (2 * h))
@@ -43,11 +34,7 @@ def test_time_derivatives_vs_finite_differences(normalized, duration):
     # d/dt = (1/duration) d/dz; central differences of the numpy reference
     d1 = (np_basis(z + eps, n, h, normalized) - np_basis(z - eps, n, h, normalized)) / (2 * eps) / duration
     d2 = (
-        (
-            np_basis(z + eps, n, h, normalized)
-            - 2 * np_basis(z, n, h, normalized)
-            + np_basis(z - eps, n, h, normalized)
-        )
+        (np_basis(z + eps, n, h, normalized) - 2 * np_basis(z, n, h, normalized) + np_basis(z - eps, n, h, normalized))
         / eps**2
         / duration**2
     )

@@ -9,16 +9,6 @@ from scipy.stats import multivariate_normal
 
 from lfd.promp import ProMP, WeightModel
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Tiny matrices: intra-op threads only add overhead (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 F64 = torch.float64
 
 
