@@ -48,6 +48,16 @@ __all__ = [
 _check_tensor = check_tensor
 
 
+def _control_reference(u_d: torch.Tensor | None, x_d: torch.Tensor, T: int, nu: int) -> torch.Tensor:
+    """The control reference ``u_d`` (..., T, nu), zeros when not given; validated."""
+    if u_d is None:
+        return x_d.new_zeros(*x_d.shape[:-2], T, nu)
+    _check_tensor("u_d", u_d, 2)
+    if u_d.shape[-2:] != (T, nu):
+        raise ValueError(f"u_d must have shape (..., {T}, {nu}), got {tuple(u_d.shape)}")
+    return u_d
+
+
 def check_psd(name: str, M: torch.Tensor, strict: bool = False, rtol: float = 1e-9) -> None:
     """Raise ``ValueError`` unless ``M`` ``(*B, n, n)`` is symmetric PSD (PD if ``strict``).
 
@@ -234,12 +244,7 @@ def batch_lqt(
         raise ValueError(
             f"R must have shape (..., {T * nu}, {T * nu}) (stacked u_0..u_(T-1)), got {tuple(R.shape)}"
         )
-    if u_d is None:
-        u_d = x_d.new_zeros(*x_d.shape[:-2], T, nu)
-    else:
-        _check_tensor("u_d", u_d, 2)
-        if u_d.shape[-2:] != (T, nu):
-            raise ValueError(f"u_d must have shape (..., {T}, {nu}), got {tuple(u_d.shape)}")
+    u_d = _control_reference(u_d, x_d, T, nu)
     if validate:
         check_psd("Q", Q)
         check_psd("R", R, strict=True)
@@ -366,12 +371,7 @@ def riccati_lqt(
         )
     if x_d.shape[-2:] != (T, nx):
         raise ValueError(f"x_d must have shape (..., {T}, {nx}), got {tuple(x_d.shape)}")
-    if u_d is None:
-        u_d = x_d.new_zeros(*x_d.shape[:-2], T, nu)
-    else:
-        _check_tensor("u_d", u_d, 2)
-        if u_d.shape[-2:] != (T, nu):
-            raise ValueError(f"u_d must have shape (..., {T}, {nu}), got {tuple(u_d.shape)}")
+    u_d = _control_reference(u_d, x_d, T, nu)
     if validate:
         check_psd("Q", Q)
         check_psd("R", R, strict=True)
