@@ -1,0 +1,264 @@
+"""Context models of Section 7.4.1: the BGMM-ProMP (Ours, Random) and the GP and Conkey19 baselines.
+
+Each model fits ``p(w | s)`` (or a regression context → trajectory) on demonstrations, predicts
+the mean trajectory the robot executes for a context and scores contexts for the next query
+(larger = ask there first). :mod:`lfd.context_active` runs the active-learning loop over them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from control.options import Option
+
+__all__ = [
+    "Strategy",
+    "ContextModel",
+    "BGMMContextModel",
+    "GPContextModel",
+    "Conkey19Model",
+    "make_model",
+    "epistemic_entropy",
+]
+
+class Strategy(Option):
+    """Which context to ask for next (Section 7.4.1)."""
+
+    OURS = "ours"  #: max epistemic entropy of the BGMM-ProMP (Eqs. 7.19–7.21)
+    RANDOM = "random"  #: uniform, same BGMM-ProMP
+    GP = "gp"  #: max GP predictive variance (adaptation of [18])
+    CONKEY19 = "conkey19"  #: max Mahalanobis distance to the GMM components (adaptation of [19])
+
+
+
+# ------------------------------------------------------------------------------------ models
+def _as_t(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+    if torch.is_tensor(x):
+        return x.to(torch.float64)
+    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+def _check_data(S: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    S = np.asarray(S, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    if S.ndim != 2 or Y.ndim != 3 or S.shape[0] != Y.shape[0]:
+        raise ValueError(f"contexts must be (N, D_s) and trajectories (N, T, D), got {S.shape} and {Y.shape}")
+    if S.shape[0] < 2:
+        raise ValueError(f"at least 2 demonstrations are needed, got {S.shape[0]}")
+    if not (np.all(np.isfinite(S)) and np.all(np.isfinite(Y))):
+        raise ValueError("contexts and trajectories must be finite")
+    return S, Y
+
+
+class ContextModel:
+    """Interface of the four strategies' models: fit on demonstrations, predict, score contexts.
+
+    ``fit(S (N, D_s), Y (N, T, D), seed)``; ``trajectory(s (M, D_s)) -> (M, T, D)`` (the mean
+    trajectory the robot executes); ``score(s (M, D_s)) -> (M,)`` (larger = ask there first).
+    """
+
+    strategy: Strategy
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> ContextModel:  # pragma: no cover
+        raise NotImplementedError
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+    def score(self, s: np.ndarray) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+
+def epistemic_entropy(bgmm, s: torch.Tensor, n_context: int, alpha: float = 0.5) -> torch.Tensor:
+    """Entropy lower bound of the epistemic part of ``p(w | s)``, Eqs. (7.19)–(7.21).
+
+    Args:
+        bgmm: a fitted :class:`lfd.bgmm.BayesianGMM` over ``[s, w]`` (contexts first).
+        s: (*S, D_s) contexts; differentiable.
+        n_context: ``D_s``.
+        alpha: Chernoff α (1/2: Bhattacharyya, as in the thesis).
+
+    Returns:
+        (*S,) ``H_lower(p^ep(w | s))``.
+    """
+    from lfd.entropy import chernoff_entropy_lower_bound
+
+    _, epistemic = bgmm.decompose(s, list(range(n_context)))  # Eq. (7.19): moment-matched GMM
+    return chernoff_entropy_lower_bound(epistemic, alpha=alpha)  # Eqs. (7.20)-(7.21)
+
+
+class BGMMContextModel(ContextModel):
+    """BGMM-ProMP of Section 7.4.1; ``score`` is the epistemic entropy (Ours; Random ignores it)."""
+
+    def __init__(self, strategy: Strategy = Strategy.OURS, n_basis: int = 20, n_components: int = 5,
+                 context_std: float = 0.1, weight_std: float = 1.0) -> None:
+        self.strategy = Strategy.parse(strategy, "strategy")
+        self.n_basis, self.n_components = int(n_basis), int(n_components)
+        self.context_std, self.weight_std = float(context_std), float(weight_std)
+        self.promp = None
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> BGMMContextModel:
+        from lfd.promp import ProMP
+
+        S, Y = _check_data(S, Y)
+        self.T, D = Y.shape[1], Y.shape[2]
+        self.n_context = S.shape[1]
+        # Width h = ((T-1)/M)^2 time steps is ProMP's default (1/M^2 in phase units).
+        promp = ProMP(n_dims=D, n_basis=self.n_basis)
+        prior_std = [self.context_std] * self.n_context + [self.weight_std] * promp.n_weights
+        promp.fit(
+            _as_t(Y), contexts=_as_t(S), weight_model="bgmm", n_components=self.n_components, seed=int(seed),
+            prior_std=prior_std,
+        )
+        self.promp = promp
+        self.bgmm = promp.bgmm_model
+        return self
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:
+        parts = self.bgmm.conditional_parts(_as_t(s).reshape(-1, self.n_context), list(range(self.n_context)))
+        w = (torch.softmax(parts.log_weights, -1).unsqueeze(-1) * parts.loc).sum(-2)  # GMR mean, Eq. (7.9)
+        return self.promp.trajectories_from_weights(w, self.T).detach().numpy()
+
+    def score(self, s: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return epistemic_entropy(self.bgmm, _as_t(s).reshape(-1, self.n_context), self.n_context).numpy()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Tensors of the fitted model (ProMP predictive and BGMM posterior) for ``torch.save``."""
+        return {"promp": self.promp.state_dict(), "bgmm": self.bgmm.state_dict()}
+
+
+class GPContextModel(ContextModel):
+    """GP regression context → trajectory (the GP baseline, adaptation of [18], Section 7.4.1).
+
+    Squared-exponential kernel with length scale 1 and output variance 0.1² (the thesis's optimised
+    values, kept fixed), one GP per output with a shared kernel (scikit-learn multi-output), zero
+    prior mean after removing the demonstrations' mean trajectory, a small observation noise
+    ``noise`` (variance) for numerical stability. ``score`` is the predictive variance.
+    """
+
+    strategy = Strategy.GP
+
+    def __init__(self, length_scale: float = 1.0, variance: float = 0.1**2, noise: float = 1e-4) -> None:
+        self.length_scale, self.variance, self.noise = float(length_scale), float(variance), float(noise)
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> GPContextModel:
+        from sklearn.gaussian_process import GaussianProcessRegressor
+        from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+        S, Y = _check_data(S, Y)
+        self.shape = Y.shape[1:]
+        flat = Y.reshape(Y.shape[0], -1)
+        self.mean = flat.mean(0)
+        kernel = ConstantKernel(self.variance, "fixed") * RBF(self.length_scale, "fixed")
+        self.gp = GaussianProcessRegressor(kernel, alpha=self.noise, optimizer=None, normalize_y=False)
+        self.gp.fit(S, flat - self.mean)
+        return self
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1, self.gp.X_train_.shape[1])
+        return (self.gp.predict(s) + self.mean).reshape(-1, *self.shape)
+
+    def score(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1, self.gp.X_train_.shape[1])
+        _, std = self.gp.predict(s, return_std=True)
+        std = np.asarray(std)
+        return (std if std.ndim == 1 else std[:, 0]) ** 2
+
+
+class Conkey19Model(ContextModel):
+    """Adaptation of Conkey & Hermans (2019) to external contexts (the Conkey19 baseline).
+
+    A GMM over ``[s, w]`` grown one demonstration at a time. Each component keeps its own
+    demonstrations; its mean is their mean and its covariance the convex combination
+    ``δ Σ_prior + (1 − δ) Σ_MLE`` with ``δ = exp(−n_k)`` (the reference implementation's estimate),
+    ``Σ_prior`` the diagonal prior of our model (std 0.1 for contexts, 1 for weights). A new
+    demonstration joins the nearest component (Mahalanobis distance) if it lies within that
+    component's threshold, else it starts a new component. The threshold (Eq. 7 of [19]) is the
+    largest Mahalanobis distance of ``n_threshold`` samples of the component once outliers, samples
+    farther than β standard deviations from the samples' mean distance, are discarded (β = 3).
+    Query score: the Mahalanobis distance in the context space to the nearest component's context
+    marginal. Trajectory: GMR with weights proportional to the component sizes.
+    """
+
+    strategy = Strategy.CONKEY19
+
+    def __init__(self, n_basis: int = 20, beta: float = 3.0, context_std: float = 0.1, weight_std: float = 1.0,
+                 n_threshold: int = 200) -> None:
+        self.n_basis, self.beta = int(n_basis), float(beta)
+        self.context_std, self.weight_std, self.n_threshold = float(context_std), float(weight_std), int(n_threshold)
+
+    def _component(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = Z.shape[0]
+        mean = Z.mean(0)
+        mle = (Z - mean).T @ (Z - mean) / n
+        delta = math.exp(-n)
+        return mean, delta * self.prior + (1.0 - delta) * mle
+
+    @staticmethod
+    def _maha(z: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        import scipy.linalg as sla
+
+        L = np.linalg.cholesky(cov)  # PD: the prior term δ Σ_prior keeps it so
+        d = sla.solve_triangular(L, (np.atleast_2d(z) - mean).T, lower=True)
+        return np.sqrt(np.sum(d**2, axis=0))
+
+    def _threshold(self, mean: np.ndarray, cov: np.ndarray, rng: np.random.Generator) -> float:
+        x = rng.multivariate_normal(mean, cov, size=self.n_threshold, method="cholesky")
+        d = self._maha(x, mean, cov)
+        keep = np.abs(d - d.mean()) < self.beta * d.std()  # outlier rejection with beta
+        return float(d[keep].max()) if keep.any() else float(d.max())
+
+    def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> Conkey19Model:
+        from lfd.promp import ProMP
+
+        S, Y = _check_data(S, Y)
+        self.T, self.n_context = Y.shape[1], S.shape[1]
+        self.promp = ProMP(n_dims=Y.shape[2], n_basis=self.n_basis)
+        W = self.promp.weights_from_trajectories(_as_t(Y)).numpy()
+        Z = np.concatenate([S, W], 1)
+        self.prior = np.diag([self.context_std**2] * self.n_context + [self.weight_std**2] * W.shape[1])
+        rng = np.random.default_rng(seed)
+        members: list[list[int]] = [[0]]
+        for i in range(1, Z.shape[0]):  # incremental, in demonstration order
+            params = [self._component(Z[m]) for m in members]
+            dist = np.array([self._maha(Z[i], mu, cov)[0] for mu, cov in params])
+            k = int(np.argmin(dist))
+            if dist[k] <= self._threshold(*params[k], rng):
+                members[k].append(i)
+            else:
+                members.append([i])
+        self.members = members
+        params = [self._component(Z[m]) for m in members]
+        self.means = np.stack([p[0] for p in params])
+        self.covs = np.stack([p[1] for p in params])
+        self.log_weights = np.log(np.array([len(m) for m in members], dtype=np.float64) / Z.shape[0])
+        return self
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:
+        from lfd.distributions import Gaussian, GaussianMixture
+
+        gmm = GaussianMixture(_as_t(self.log_weights), Gaussian(_as_t(self.means), cov=_as_t(self.covs)))
+        cond = gmm.condition(list(range(self.n_context)), _as_t(s).reshape(-1, self.n_context))
+        w = (cond.weights.unsqueeze(-1) * cond.means).sum(-2)  # GMR mean
+        return self.promp.trajectories_from_weights(w, self.T).numpy()
+
+    def score(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64).reshape(-1, self.n_context)
+        c = slice(0, self.n_context)
+        d = np.stack([self._maha(s, m[c], S[c, c]) for m, S in zip(self.means, self.covs)])  # (K, M)
+        return d.min(0)
+
+
+def make_model(strategy: Strategy | str, n_basis: int = 20, n_components: int = 5) -> ContextModel:
+    """The model of a strategy (``ours`` and ``random`` share the BGMM-ProMP)."""
+    st = Strategy.parse(strategy, "strategy")
+    if st in (Strategy.OURS, Strategy.RANDOM):
+        return BGMMContextModel(st, n_basis=n_basis, n_components=n_components)
+    if st is Strategy.GP:
+        return GPContextModel()
+    return Conkey19Model(n_basis=n_basis)
