@@ -1,4 +1,5 @@
-"""Command-line tools: ``lfd-active`` (active learning over contexts, Section 7.4) and ``lfd-train``.
+"""Command-line tool ``lfd-active`` (active learning over contexts, Section 7.4); ``lfd-train`` is in
+:mod:`lfd.train_cli`.
 
 ``lfd-active`` keeps a session in a folder::
 
@@ -21,10 +22,6 @@ point), ``model.pt`` (state dicts of the last fitted ProMP and BGMM). Killing ``
 and running it again continues from the last completed demonstration with the same result as an
 uninterrupted run.
 
-``lfd-train promp --data FILE.npz --out MODEL.pt`` fits a ProMP (Gaussian, GMM or BGMM weights, with
-contexts if the file has them) to ``trajectories`` (N, T, D) [``contexts`` (N, D_s)] and saves its
-state dict (load with ``torch.load(..., weights_only=True)`` into ``ProMP(D, n_basis)``).
-
 Errors in the input (bad files, bad arguments) print ``error: ...`` and exit with status 2 without
 changing the session.
 """
@@ -41,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["main_active", "main_train", "main"]
+__all__ = ["main_active", "main"]
 
 _SESSION = "session.json"
 
@@ -314,83 +311,17 @@ def main_active(argv: Sequence[str] | None = None) -> int:
     return code
 
 
-# ------------------------------------------------------------------------------ lfd-train
-def _cmd_train_promp(args) -> int:
-    import torch
-
-    from experiments.common import atomic_write_bytes
-    from lfd.promp import ProMP
-
-    path = Path(args.data)
-    if not path.exists():
-        raise CLIError(f"data file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if "trajectories" not in z.files:
-                raise CLIError(f"{path}: expected a key 'trajectories' (N, T, D), found {sorted(z.files)}")
-            Y = np.asarray(z["trajectories"], dtype=np.float64)
-            use_ctx = "contexts" in z.files and not args.no_contexts
-            S = np.asarray(z["contexts"], dtype=np.float64) if use_ctx else None
-    except CLIError:
-        raise
-    except Exception as exc:
-        raise CLIError(f"{path} is not a readable .npz file: {exc}") from exc
-    if Y.ndim != 3 or Y.shape[0] < 2:
-        raise CLIError(f"{path}: 'trajectories' must be (N, T, D) with N >= 2, got {Y.shape}")
-    if not np.all(np.isfinite(Y)) or (S is not None and not np.all(np.isfinite(S))):
-        raise CLIError(f"{path}: trajectories and contexts must be finite")
-    promp = ProMP(n_dims=Y.shape[2], n_basis=args.n_basis)
-    kw: dict[str, Any] = {}
-    if args.weight_model == "bgmm":
-        ds = 0 if S is None else S.reshape(S.shape[0], -1).shape[1]
-        kw["prior_std"] = [args.context_std] * ds + [args.weight_std] * promp.n_weights
-    try:
-        promp.fit(torch.as_tensor(Y), contexts=None if S is None else torch.as_tensor(S.reshape(S.shape[0], -1)),
-                  weight_model=args.weight_model, n_components=args.n_components, seed=args.seed, **kw)
-    except (TypeError, ValueError) as exc:
-        raise CLIError(f"cannot fit the ProMP: {exc}") from exc
-    buf = io.BytesIO()
-    torch.save(promp.state_dict(), buf)
-    atomic_write_bytes(Path(args.out), buf.getvalue())
-    print(json.dumps({"out": str(args.out), "n_demos": int(Y.shape[0]), "T": int(Y.shape[1]), "D": int(Y.shape[2]),
-                      "n_basis": args.n_basis, "weight_model": args.weight_model,
-                      "n_components": int(promp.n_components), "n_context": int(promp.n_context)}))
-    return 0
-
-
-def _train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lfd-train", description="Train movement models from demonstration files.")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    q = sub.add_parser("promp", help="fit a ProMP / BGMM-ProMP")
-    q.add_argument("--data", required=True, help=".npz with 'trajectories' (N, T, D) [and 'contexts' (N, D_s)]")
-    q.add_argument("--out", required=True, help="output state dict (.pt)")
-    q.add_argument("--weight-model", default="bgmm", choices=["gaussian", "gmm", "bgmm"])
-    q.add_argument("--n-basis", type=int, default=20)
-    q.add_argument("--n-components", type=int, default=5)
-    q.add_argument("--context-std", type=float, default=0.1)
-    q.add_argument("--weight-std", type=float, default=1.0)
-    q.add_argument("--no-contexts", action="store_true", help="ignore 'contexts' in the file")
-    q.add_argument("--seed", type=int, default=0)
-    q.set_defaults(func=_cmd_train_promp)
-    return p
-
-
-def main_train(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``lfd-train``."""
-    code = _dispatch(_train_parser(), argv)
-    if argv is None:
-        sys.exit(code)
-    return code
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m lfd.cli active|train ...``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in ("active", "train"):
         print("usage: python -m lfd.cli active|train ...", file=sys.stderr)
         return 2
-    fn = main_active if argv[0] == "active" else main_train
-    return fn(argv[1:])
+    if argv[0] == "active":
+        return main_active(argv[1:])
+    from lfd.train_cli import main_train
+
+    return main_train(argv[1:])
 
 
 if __name__ == "__main__":

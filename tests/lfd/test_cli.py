@@ -1,4 +1,4 @@
-"""lfd-active / lfd-train end to end: init, query, run, kill and resume, status, add, bad files."""
+"""lfd-active end to end: init, query, run, kill and resume, status, add, bad files (lfd-train: test_train_cli)."""
 
 import json
 import os
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.cli import main_active, main_train
+from lfd.cli import main_active
 
 ROOT = Path(__file__).resolve().parents[2]
 TASK = "experiments.pouring.task:SyntheticTiltTask"
@@ -125,32 +125,6 @@ def test_add_demo_and_malformed_files(tmp_path, capsys):
     assert main_active(["init", str(tmp_path / "x"), "--task", "no.such.module:Task"]) == 2
     assert main_active(["init", str(tmp_path / "y"), "--task", TASK, "--strategy", "magic"]) == 2
     assert "strategy must be one of" in capsys.readouterr().err
-
-
-def test_lfd_train_promp(tmp_path, capsys):
-    from lfd.promp import ProMP
-
-    rng = np.random.default_rng(0)
-    z = np.linspace(0, 1, 40)
-    S = rng.uniform(0, 1, (12, 1))
-    Y = np.stack([(1 + s) * np.sin(np.pi * z)[:, None] + 0.01 * rng.normal(size=(40, 1)) for s in S[:, 0]])
-    data = tmp_path / "demos.npz"
-    np.savez(data, trajectories=Y, contexts=S)
-    out = tmp_path / "model.pt"
-    assert main_train(["promp", "--data", str(data), "--out", str(out), "--weight-model", "gaussian"]) == 0
-    info = json.loads(capsys.readouterr().out)
-    assert info["n_demos"] == 12 and info["n_context"] == 1
-    promp = ProMP(1, 20)
-    promp.load_state_dict(torch.load(out, weights_only=True))
-    # The joint Gaussian's context-conditioned mean reproduces the data's linear trend in s.
-    traj = promp.condition_on_context(torch.tensor([[0.5]], dtype=torch.float64)).mean_trajectory(40)
-    np.testing.assert_allclose(traj[0, :, 0].numpy(), 1.5 * np.sin(np.pi * z), atol=0.05)
-    assert main_train(["promp", "--data", str(data), "--out", str(tmp_path / "b.pt")]) == 0  # BGMM default
-    bad = tmp_path / "bad.npz"
-    np.savez(bad, trajectories=np.zeros((1, 5, 1)))
-    assert main_train(["promp", "--data", str(bad), "--out", str(tmp_path / "c.pt")]) == 2
-    assert "N >= 2" in capsys.readouterr().err
-    assert not (tmp_path / "c.pt").exists()
 
 
 @pytest.mark.parametrize("argv", [["frobnicate"], []])
