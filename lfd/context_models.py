@@ -18,6 +18,7 @@ from control.options import Option
 __all__ = [
     "Strategy",
     "ContextModel",
+    "ModelSetup",
     "BGMMContextModel",
     "GPContextModel",
     "Conkey19Model",
@@ -91,17 +92,99 @@ def epistemic_entropy(bgmm, s: torch.Tensor, n_context: int, alpha: float = 0.5)
     return chernoff_entropy_lower_bound(epistemic, alpha=alpha)  # Eqs. (7.20)-(7.21)
 
 
+class ModelSetup(Option):
+    """How the BGMM-ProMP of Section 7.4.1 is set up (see :class:`BGMMContextModel`)."""
+
+    __option__ = "setup"
+
+    THESIS = "thesis"  #: scikit-learn's defaults on the raw [s, w] (the thesis read literally)
+    STANDARDIZED = "standardized"  #: affine-invariant coordinates and a vague mean prior (default)
+
+
+def _affine_bgmm(bgmm, scale: torch.Tensor, shift: torch.Tensor):
+    """The posterior of ``x = scale · z + shift`` given a BayesianGMM over ``z`` (scale (D,) > 0).
+
+    A Normal-Wishart posterior is equivariant under an affine change of variables: ``m ↦ A m + b``,
+    ``W ↦ A⁻ᵀ W A⁻¹``, with α, β, ν and the mixing weights unchanged (Bishop, PRML 10.2). Every
+    quantity downstream (the predictive (7.1)–(7.5), conditioning (7.6)–(7.11) and the split
+    (7.12)–(7.14)) is then the one of the model fitted in the original coordinates.
+    """
+    from lfd.bgmm import BayesianGMM
+
+    out = BayesianGMM(bgmm.n_components, weight_prior=bgmm.weight_prior)
+    state = {k: v.clone() for k, v in bgmm.state_dict().items()}
+    state["m"] = bgmm.m * scale + shift  # (K, D)
+    state["W"] = bgmm.W / (scale[:, None] * scale[None, :])  # (K, D, D): A⁻ᵀ W A⁻¹, A = diag(scale)
+    out.load_state_dict(state)
+    out.fit_info = bgmm.fit_info
+    return out
+
+
 class BGMMContextModel(ContextModel):
-    """BGMM-ProMP of Section 7.4.1; ``score`` is the epistemic entropy (Ours; Random ignores it)."""
+    """BGMM-ProMP of Section 7.4.1; ``score`` is the epistemic entropy (Ours; Random ignores it).
+
+    ``setup="thesis"`` fits scikit-learn's ``BayesianGaussianMixture`` with its defaults on the raw
+    ``w̃ = [s, w]`` and the diagonal covariance prior of std ``context_std`` (contexts) and
+    ``weight_std`` (weights), as Section 7.4.1 reads. Two of its consequences contradict what the
+    section asks of the epistemic uncertainty ("it must be low where demonstrations are"):
+
+    * the mean prior ``N(m | m₀, (β₀ Λ)⁻¹)`` with β₀ = 1 and m₀ = the data mean counts as one
+      pseudo-demonstration at the data mean, so a component that holds one demonstration has its
+      mean half-way between that demonstration and the data mean: at a demonstrated context near
+      the edge of the context space δ² (Eq. 7.14) is then larger than between demonstrations, and
+      the learner asks for the same edge again and again;
+    * the priors are in the data's units, so the behaviour depends on the scale of the contexts
+      and trajectories (radians or degrees, metres or millimetres).
+
+    ``setup="standardized"`` (the default) refines the section's "default hyperparameters" reading:
+    the fit runs in affine-invariant coordinates, contexts mapped to the unit box (``context_bounds``,
+    the task's context space, else the data range) and weights centred and divided by their pooled
+    standard deviation (one scalar, so correlations and relative scales between weights are kept),
+    the covariance prior of std 0.1 / 1 then being relative to those scales; the mean precision prior
+    is vague (``mean_precision_prior`` β₀ = 1e-3, the non-informative limit of the same conjugate
+    prior), so components sit on their demonstrations. The posterior is mapped back exactly
+    (:func:`_affine_bgmm`), so predictions and entropies are in the task's units.
+    """
 
     def __init__(self, strategy: Strategy = Strategy.OURS, n_basis: int = 20, n_components: int = 5,
-                 context_std: float = 0.1, weight_std: float = 1.0) -> None:
+                 context_std: float = 0.1, weight_std: float = 1.0,
+                 setup: ModelSetup | str = ModelSetup.STANDARDIZED, mean_precision_prior: float | None = None,
+                 context_bounds: np.ndarray | None = None) -> None:
         self.strategy = Strategy.parse(strategy, "strategy")
+        self.setup = ModelSetup.parse(setup, "setup")
         self.n_basis, self.n_components = int(n_basis), int(n_components)
         self.context_std, self.weight_std = float(context_std), float(weight_std)
+        if mean_precision_prior is None:
+            mean_precision_prior = 1e-3 if self.setup is ModelSetup.STANDARDIZED else None
+        if mean_precision_prior is not None and not (mean_precision_prior > 0 and math.isfinite(mean_precision_prior)):
+            raise ValueError(f"mean_precision_prior must be a positive float, got {mean_precision_prior!r}")
+        self.mean_precision_prior = mean_precision_prior
+        if context_bounds is not None:
+            b = np.asarray(context_bounds, dtype=np.float64)
+            if b.ndim != 2 or b.shape[1] != 2 or not np.all(b[:, 1] > b[:, 0]):
+                raise ValueError(f"context_bounds must be a (D_s, 2) array with low < high, got {b.tolist()}")
+            context_bounds = b
+        self.context_bounds = context_bounds
         self.promp = None
 
+    def _standardizer(self, S: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(scale (D,), shift (D,)) with ``[s, w] = scale · z + shift``."""
+        if self.setup is ModelSetup.THESIS:
+            return np.ones(S.shape[1] + W.shape[1]), np.zeros(S.shape[1] + W.shape[1])
+        if self.context_bounds is not None and self.context_bounds.shape[0] == S.shape[1]:
+            lo, width = self.context_bounds[:, 0], self.context_bounds[:, 1] - self.context_bounds[:, 0]
+        else:
+            lo, width = S.min(0), S.max(0) - S.min(0)
+            width = np.where(width > 0, width, 1.0)
+        w_mean = W.mean(0)
+        w_std = float(np.sqrt(((W - w_mean) ** 2).mean()))  # pooled over demonstrations and weights
+        w_std = w_std if w_std > 1e-12 * max(1.0, float(np.abs(W).max())) else 1.0
+        scale = np.concatenate([width, np.full(W.shape[1], w_std)])
+        shift = np.concatenate([lo, w_mean])
+        return scale, shift
+
     def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> BGMMContextModel:
+        from lfd.bgmm import BayesianGMM
         from lfd.promp import ProMP
 
         S, Y = _check_data(S, Y)
@@ -109,13 +192,20 @@ class BGMMContextModel(ContextModel):
         self.n_context = S.shape[1]
         # Width h = ((T-1)/M)^2 time steps is ProMP's default (1/M^2 in phase units).
         promp = ProMP(n_dims=D, n_basis=self.n_basis)
+        W = promp.weights_from_trajectories(_as_t(Y)).numpy()  # Eq. (6.12), (N, M·D)
+        scale, shift = self._standardizer(S, W)
+        Z = (np.concatenate([S, W], 1) - shift) / scale  # (N, D_s + M·D)
         prior_std = [self.context_std] * self.n_context + [self.weight_std] * promp.n_weights
-        promp.fit(
-            _as_t(Y), contexts=_as_t(S), weight_model="bgmm", n_components=self.n_components, seed=int(seed),
-            prior_std=prior_std,
-        )
-        self.promp = promp
-        self.bgmm = promp.bgmm_model
+        # Every BGMM setting pinned here, so that the library's BayesianGMM defaults never change
+        # this model (the thesis: scikit-learn's defaults, Section 7.4.1).
+        bg = BayesianGMM(self.n_components, weight_prior="dirichlet_process",
+                         mean_precision_prior=self.mean_precision_prior, prior_std=prior_std, max_iter=100, tol=1e-3,
+                         reg_covar=1e-6, n_init=1, init_params="kmeans", random_state=int(seed))
+        bg.fit(_as_t(Z), n_demos=Z.shape[0])
+        if self.setup is not ModelSetup.THESIS:
+            bg = _affine_bgmm(bg, _as_t(scale), _as_t(shift))
+        self.promp = promp.adopt_bgmm(bg, self.n_context)
+        self.bgmm = bg
         return self
 
     def trajectory(self, s: np.ndarray) -> np.ndarray:
@@ -254,11 +344,17 @@ class Conkey19Model(ContextModel):
         return d.min(0)
 
 
-def make_model(strategy: Strategy | str, n_basis: int = 20, n_components: int = 5) -> ContextModel:
-    """The model of a strategy (``ours`` and ``random`` share the BGMM-ProMP)."""
+def make_model(strategy: Strategy | str, n_basis: int = 20, n_components: int = 5,
+               setup: ModelSetup | str = ModelSetup.STANDARDIZED,
+               context_bounds: np.ndarray | None = None) -> ContextModel:
+    """The model of a strategy (``ours`` and ``random`` share the BGMM-ProMP, set up as ``setup``).
+
+    The GP and Conkey19 baselines keep the thesis's settings in the task's units (Section 7.4.1).
+    """
     st = Strategy.parse(strategy, "strategy")
     if st in (Strategy.OURS, Strategy.RANDOM):
-        return BGMMContextModel(st, n_basis=n_basis, n_components=n_components)
+        return BGMMContextModel(st, n_basis=n_basis, n_components=n_components, setup=setup,
+                                context_bounds=context_bounds)
     if st is Strategy.GP:
         return GPContextModel()
     return Conkey19Model(n_basis=n_basis)

@@ -411,13 +411,25 @@ class ProMP(nn.Module):
             except ImportError as exc:  # pragma: no cover - lfd.bgmm is part of the package
                 raise ImportError("weight_model='bgmm' needs lfd.bgmm.BayesianGMM") from exc
             bg = BayesianGMM(n_components, random_state=seed, **bgmm_kwargs).fit(X)
-            lw, means, covs, df = bg.predictive_params()
-            lw, means, covs, df = (a.to(X) for a in (lw, means, covs, df))
-            object.__setattr__(self, "bgmm_model", bg)  # kept out of the state dict
+            return self.adopt_bgmm(bg, n_ctx)
         self.weight_model = model
         self.n_context = n_ctx
         self.log_weights, self.means, self.covs = lw, means, covs
         self.df = df if df is not None else X.new_empty(0)
+        return self
+
+    def adopt_bgmm(self, bgmm: Any, n_context: int = 0) -> ProMP:
+        """Use a fitted :class:`lfd.bgmm.BayesianGMM` over ``[s, w]`` (``n_context`` contexts first,
+        then the ``M·D`` weights) as the weight model: its posterior predictive Student-t mixture
+        (Eqs. 7.1–7.5) becomes this ProMP's weight distribution. Returns ``self``."""
+        if not getattr(bgmm, "is_fitted", False):
+            raise ValueError("bgmm must be a fitted lfd.bgmm.BayesianGMM")
+        if bgmm.dim != int(n_context) + self.n_weights:
+            raise ValueError(f"bgmm must be over {int(n_context)} + {self.n_weights} dims, got {bgmm.dim}")
+        self.weight_model = WeightModel.BGMM
+        self.n_context = int(n_context)
+        self.log_weights, self.means, self.covs, self.df = bgmm.predictive_params()
+        object.__setattr__(self, "bgmm_model", bgmm)  # kept out of the state dict
         return self
 
     @staticmethod

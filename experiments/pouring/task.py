@@ -22,7 +22,7 @@ import numpy as np
 
 from lfd.context_active import ContextSpace
 
-__all__ = ["PouringTask", "SyntheticTiltTask", "context_seed", "DEFAULT_DATABASES"]
+__all__ = ["PouringTask", "PouringDatabaseTask", "SyntheticTiltTask", "context_seed", "DEFAULT_DATABASES"]
 
 _DATA = Path(__file__).resolve().parents[2] / "data"
 DEFAULT_DATABASES = {1: _DATA / "pouring_1d.npz", 2: _DATA / "pouring_2d.npz"}
@@ -94,6 +94,12 @@ class SyntheticTiltTask:
         cand = self.context_space.candidates
         return cand if cand is not None else _grid(self.dims, 10)
 
+    def reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """Held-out reference for the proxy metric: the candidates (or a grid) and their noisy
+        demonstrations, ``((M, D_s), (M, T, 1))``."""
+        S = self.entropy_contexts()
+        return S, np.stack([self.demonstrate(s) for s in S])
+
 
 class PouringTask:
     """The PyBullet pouring task of Section 7.4.2 (see the module docstring).
@@ -114,7 +120,7 @@ class PouringTask:
 
     def __init__(self, dims: int = 1, database: str | Path | None = None, n_test: int = 5, n_entropy: int = 10,
                  quick: bool = False, seed: int = 0, with_robot: bool = False, gui: bool = False,
-                 test: list | None = None) -> None:
+                 test: list | None = None, physics: bool = True) -> None:
         from experiments.pouring.demonstrator import TiltDemonstrator
         from experiments.scenes.pouring import PouringConfig, PouringScene
 
@@ -138,8 +144,12 @@ class PouringTask:
             cfg = PouringConfig(n_full=30, mug_full=15, duration=3.0, tail=0.5, with_robot=False)
         else:
             cfg = PouringConfig(with_robot=with_robot)
-        self.scene = PouringScene(cfg, gui=gui)
-        self.demonstrator = TiltDemonstrator(self.scene, n_samples=self.n_samples)
+        if not physics and self.db is None:
+            raise ValueError("physics=False needs a database (its demonstrations are the reference)")
+        self.physics = bool(physics)
+        self.config = cfg
+        self.scene = PouringScene(cfg, gui=gui) if self.physics else None
+        self.demonstrator = TiltDemonstrator(self.scene, n_samples=self.n_samples) if self.physics else None
         names = ("pitcher_fill", "mug_fill", "grasp")[:dims]
         bounds = np.array([[_LO, 1.0], [_LO, 1.0], [0.0, 1.0]][:dims])
         cand = self.db["contexts"] if self.db is not None else None
@@ -149,11 +159,11 @@ class PouringTask:
     # -------------------------------------------------------------- context -> physical quantities
     def n_spheres(self, s: np.ndarray) -> int:
         """Spheres in the pitcher for context ``s`` (pitcher fill x n_full)."""
-        return int(round(float(s[0]) * self.scene.config.n_full))
+        return int(round(float(s[0]) * self.config.n_full))
 
     def desired(self, s: np.ndarray) -> int:
         """Desired spheres in the mug: a full mug in 1D (Section 7.4.2), mug fill x mug_full else."""
-        full = self.scene.config.mug_full
+        full = self.config.mug_full
         return full if self.dims == 1 else int(round(float(s[1]) * full))
 
     def grasp(self, s: np.ndarray) -> float:
@@ -163,23 +173,33 @@ class PouringTask:
     def demonstrate(self, s: np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=np.float64).reshape(-1)
         if self.db is not None:
-            d = np.abs(self.db["contexts"] - s).max(1)
-            i = int(np.argmin(d))
-            if d[i] > 1e-9:
-                raise ValueError(f"context {s.tolist()} is not in the database")
-            return self.db["trajectories"][i].copy()
+            return self.db["trajectories"][self._lookup(s)].copy()
         demo = self.demonstrator.demonstrate(self.n_spheres(s), self.desired(s), grasp=self.grasp(s),
                                              seed=context_seed(self.seed, s))
         return demo.ee if self.dims == 3 else demo.tilt[:, None]
 
+    def _lookup(self, s: np.ndarray) -> int:
+        d = np.abs(self.db["contexts"] - np.asarray(s, dtype=np.float64).reshape(-1)).max(1)
+        i = int(np.argmin(d))
+        if d[i] > 1e-9:
+            raise ValueError(f"context {np.ravel(s).tolist()} is not in the database")
+        return i
+
     def execute(self, trajectory: np.ndarray, s: np.ndarray):
         s = np.asarray(s, dtype=np.float64).reshape(-1)
+        if not self.physics:
+            return np.asarray(trajectory, dtype=np.float64)
         seed = context_seed(self.seed + 1, s)
         if self.dims == 3:
             return self.scene.rollout_pose(trajectory, self.n_spheres(s), self.grasp(s), seed=seed)
         return self.scene.rollout_tilt(np.asarray(trajectory)[:, 0], self.n_spheres(s), seed=seed)
 
     def cost(self, s: np.ndarray, outcome) -> float:
+        """|spheres in the mug − desired| (physics), or without physics the RMS tilt error in degrees
+        to the database demonstration of ``s`` (which must then be a database context)."""
+        if not self.physics:
+            ref = self.db["trajectories"][self._lookup(s)]
+            return float(np.degrees(np.sqrt(np.mean((np.asarray(outcome) - ref) ** 2))))
         return float(abs(outcome.in_mug - self.desired(s)))
 
     def test_contexts(self) -> np.ndarray:
@@ -198,5 +218,38 @@ class PouringTask:
             g[:, 2] = (g[:, 2] - _LO) / (1 - _LO)
         return g
 
+    def reference(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The database, ``((M, D_s), (M, T, D))``: the held-out demonstrations of the proxy metric
+        (:func:`lfd.context_active.held_out_error`)."""
+        if self.db is None:
+            return None  # online demonstrations: no reference, no proxy
+        return self.db["contexts"], self.db["trajectories"]
+
     def close(self) -> None:
-        self.scene.close()
+        if self.scene is not None:
+            self.scene.close()
+
+
+class PouringDatabaseTask(PouringTask):
+    """The pouring task answered from a committed database without physics (the library's default
+    demo and the fast proxy of the studies).
+
+    ``demonstrate`` looks the context up in the database; ``execute`` returns the trajectory;
+    ``cost`` is the RMS tilt error in degrees to the database's demonstration of that context; the
+    test contexts are an ``n_test``-per-dimension subset of the database grid. ``physics=True``
+    runs the PyBullet scene instead, exactly as :class:`PouringTask`.
+    """
+
+    def __init__(self, dims: int = 1, database: str | Path | None = None, n_test: int = 10, seed: int = 0,
+                 physics: bool = False) -> None:
+        if dims not in (1, 2):
+            raise ValueError(f"dims must be 1 or 2 (the committed databases), got {dims!r}")
+        db = DEFAULT_DATABASES[dims] if database is None else database
+        super().__init__(dims=dims, database=db, n_test=n_test, seed=seed, physics=physics)
+        if not physics:
+            C = self.db["contexts"]
+            axes = [np.unique(C[:, j]) for j in range(dims)]
+            picks = [a[np.unique(np.linspace(0, len(a) - 1, min(int(n_test), len(a))).round().astype(int))]
+                     for a in axes]
+            grid = np.stack(np.meshgrid(*picks, indexing="ij"), -1).reshape(-1, dims)
+            self._test = grid
