@@ -93,3 +93,20 @@ def test_setup_validation():
     with pytest.raises(ValueError, match="context_bounds"):
         BGMMContextModel(context_bounds=np.array([[1.0, 0.0]]))
     assert BGMMContextModel().setup is ModelSetup.STANDARDIZED
+
+
+def test_epistemic_ratio_and_stopping_point():
+    """ρ(s) (the aleatoric/epistemic split of Eqs. 7.12–7.14 as a ratio) is lower at demonstrations
+    than in the gaps; the stopping rule fires at the first of ``patience`` models below the threshold."""
+    from lfd.context_active import stopping_point
+
+    model = BGMMContextModel(n_basis=8, context_bounds=np.array([[0.05, 1.0]])).fit(DEMO, _demos(DEMO), seed=0)
+    assert model.epistemic_ratio(DEMO).max() < model.epistemic_ratio(BETWEEN).min()
+    hist = [{"n_requested": i, "epistemic_ratio_max": r} for i, r in enumerate([3.0, 0.4, 0.6, 0.3, 0.2, 0.1])]
+    assert stopping_point(hist, 0.5, patience=2) == 3
+    assert stopping_point(hist, 0.5, patience=1) == 1
+    assert stopping_point(hist, 0.05) is None
+    with pytest.raises(ValueError, match="threshold"):
+        stopping_point(hist, 0.0)
+    with pytest.raises(ValueError, match="patience"):
+        stopping_point(hist, 0.5, patience=0)
