@@ -21,6 +21,14 @@ the arm shows the motion and exposes its joint trajectory, the physics of the li
 pitcher). Everything is deterministic given the seed: every episode starts from
 ``resetSimulation`` and rebuilds the bodies in the same order. DIRECT mode unless ``gui=True``.
 
+Speed (not in the thesis; issue 10): ``PouringConfig.fast`` (the default) keeps the physical model and
+its parameters and changes how it is run: the spheres, the table and the mug are maximal-coordinate
+rigid bodies (``btRigidBody`` instead of one-link ``btMultiBody``), no visual shapes in DIRECT mode,
+and an open-loop episode stops early once its commanded pose stays constant for the rest of the
+episode and no sphere can change its class any more (:meth:`PouringScene._all_decided`); the counts
+are those of the full-length episode. ``PouringConfig.reference()`` / ``config.as_reference()`` is the
+scene as first committed; ``benchmarks/bench_pouring.py`` compares the two on the same contexts.
+
 Coordinates (metres, world frame): the table is the plane ``z = 0``; the mug's inner floor centre is
 at ``(0, 0, wall)``; the pitcher pours towards ``+x``.
 """
@@ -74,6 +82,15 @@ class PouringConfig:
     solver_iterations: int = 20
     max_force: float = 400.0
     with_robot: bool = True
+    # Speed settings (not in the thesis; see "Speed" in the module docstring). ``fast=False`` is the
+    # scene as first committed (PouringConfig.reference()); the databases' meta['scene'] predates
+    # these fields, so loading a database gets the defaults, i.e. the fast scene with its geometry.
+    fast: bool = True
+    fast_solver_iterations: int = 20
+    maximal_coordinates: bool = True
+    early_stop: bool = True
+    freeze_settled: bool = False
+    rest_speed: float = 0.02  # m/s: a sphere slower than this is at rest
 
     def __post_init__(self) -> None:
         for name in ("radius", "dt", "duration", "pitcher_half", "pitcher_height", "mug_half", "mug_height"):
@@ -83,6 +100,15 @@ class PouringConfig:
             raise ValueError("PouringConfig.n_full and mug_full must be >= 1")
         if 2 * self.radius >= self.pitcher_half:
             raise ValueError("PouringConfig.radius too large for the pitcher")
+
+    @classmethod
+    def reference(cls, **changes) -> PouringConfig:
+        """Today's (first committed) scene: no speed settings, ``changes`` applied on top."""
+        return cls(**{**changes, "fast": False})
+
+    def as_reference(self) -> PouringConfig:
+        """This geometry with the reference (``fast=False``) simulation."""
+        return replace(self, fast=False)
 
     @property
     def lip_height(self) -> float:
@@ -103,7 +129,8 @@ class PouringOutcome:
     elsewhere (on the table). ``poured_curve`` (T_sim,) counts spheres that left the pitcher, per physics step
     of the trajectory phase (refreshed at the control rate in closed loop, else only at the end).
     ``joint_trajectory`` (T, 7) is the Panda's IK solution at
-    the control samples when the robot is on, else ``None``.
+    the control samples when the robot is on, else ``None``. ``sim_steps`` counts the physics steps
+    run (an early stop of the fast scene runs fewer than ``(settle + duration + tail) / dt``).
     """
 
     n_spheres: int
@@ -112,6 +139,7 @@ class PouringOutcome:
     spilled: int
     poured_curve: np.ndarray = field(repr=False)
     joint_trajectory: np.ndarray | None = field(default=None, repr=False)
+    sim_steps: int = 0  # physics steps simulated (settle + trajectory + tail, less what an early stop saved)
 
 
 def _ry(theta: float) -> np.ndarray:
@@ -208,6 +236,8 @@ class PouringScene:
         self._pitcher = -1
         self._constraint = -1
         self._robot = -1
+        self._visuals = True
+        self._frozen = np.zeros(0, dtype=bool)
 
     # ----------------------------------------------------------------- lifecycle
     def close(self) -> None:
@@ -231,7 +261,8 @@ class PouringScene:
             pass
 
     # ----------------------------------------------------------------- building
-    def _box_container(self, half: float, height: float, mass: float, base_pos, handle: bool) -> int:
+    def _box_container(self, half: float, height: float, mass: float, base_pos, handle: bool,
+                       maximal: bool = False) -> int:
         """Open-top box: floor + 4 walls (+ an optional handle bar), frame at the inner floor centre."""
         p, c, w = self._p, self._cid, self.config.wall
         halves, offsets = [], []
@@ -253,18 +284,21 @@ class PouringScene:
         col = p.createCollisionShapeArray(
             [p.GEOM_BOX] * n, halfExtents=halves, collisionFramePositions=offsets, physicsClientId=c
         )
-        vis = p.createVisualShapeArray(
-            [p.GEOM_BOX] * n,
-            halfExtents=halves,
-            visualFramePositions=offsets,
-            rgbaColors=[[0.8, 0.8, 0.9, 0.6]] * n,
-            physicsClientId=c,
-        )
+        vis = -1
+        if self._visuals:
+            vis = p.createVisualShapeArray(
+                [p.GEOM_BOX] * n,
+                halfExtents=halves,
+                visualFramePositions=offsets,
+                rgbaColors=[[0.8, 0.8, 0.9, 0.6]] * n,
+                physicsClientId=c,
+            )
         body = p.createMultiBody(
             baseMass=mass,
             baseCollisionShapeIndex=col,
             baseVisualShapeIndex=vis,
             basePosition=list(base_pos),
+            useMaximalCoordinates=maximal,
             physicsClientId=c,
         )
         p.changeDynamics(body, -1, lateralFriction=0.4, restitution=0.0, physicsClientId=c)
@@ -272,18 +306,22 @@ class PouringScene:
 
     def _build(self, n_spheres: int, pitcher_pos: np.ndarray, pitcher_R: np.ndarray, seed: int) -> None:
         p, c, cfg = self._p, self._cid, self.config
+        fast = cfg.fast
+        maximal = fast and cfg.maximal_coordinates
+        # The reference scene builds visual shapes even in DIRECT mode; they do not touch the physics.
+        self._visuals = self.gui or not fast
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.dt,
-            numSolverIterations=cfg.solver_iterations,
+            numSolverIterations=cfg.fast_solver_iterations if fast else cfg.solver_iterations,
             deterministicOverlappingPairs=1,
             physicsClientId=c,
         )
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
-        ground = p.createMultiBody(0, plane, physicsClientId=c)
+        ground = p.createMultiBody(0, plane, useMaximalCoordinates=maximal, physicsClientId=c)
         p.changeDynamics(ground, -1, lateralFriction=0.6, restitution=0.0, physicsClientId=c)
-        self._box_container(cfg.mug_half, cfg.mug_height, 0.0, [0.0, 0.0, cfg.wall], handle=False)
+        self._box_container(cfg.mug_half, cfg.mug_height, 0.0, [0.0, 0.0, cfg.wall], handle=False, maximal=maximal)
         q = _mat_to_quat(pitcher_R)
         self._pitcher = self._box_container(cfg.pitcher_half, cfg.pitcher_height, 0.5, pitcher_pos, handle=True)
         p.resetBasePositionAndOrientation(self._pitcher, list(pitcher_pos), list(q), physicsClientId=c)
@@ -300,11 +338,18 @@ class PouringScene:
         rng = np.random.default_rng(seed)
         r = cfg.radius
         sphere_col = p.createCollisionShape(p.GEOM_SPHERE, radius=r, physicsClientId=c)
-        sphere_vis = p.createVisualShape(p.GEOM_SPHERE, radius=r, rgbaColor=[0.2, 0.4, 1.0, 1], physicsClientId=c)
+        sphere_vis = -1
+        if self._visuals:
+            sphere_vis = p.createVisualShape(
+                p.GEOM_SPHERE, radius=r, rgbaColor=[0.2, 0.4, 1.0, 1], physicsClientId=c
+            )
         self._spheres = []
         for local in _random_packing(n_spheres, cfg, rng):
             pos = pitcher_pos + pitcher_R @ local
-            b = p.createMultiBody(cfg.sphere_mass, sphere_col, sphere_vis, basePosition=list(pos), physicsClientId=c)
+            b = p.createMultiBody(
+                cfg.sphere_mass, sphere_col, sphere_vis, basePosition=list(pos), useMaximalCoordinates=maximal,
+                physicsClientId=c,
+            )
             p.changeDynamics(
                 b, -1, lateralFriction=cfg.sphere_friction, restitution=0.0, rollingFriction=cfg.rolling_friction,
                 linearDamping=cfg.sphere_damping, angularDamping=cfg.sphere_damping,
@@ -383,11 +428,17 @@ class PouringScene:
             p.resetJointState(self._robot, j, q[j], physicsClientId=c)
         return np.asarray(q[:7])
 
-    def _episode(self, n_spheres: int, seed: int, pose_at, grasp: float, controller=None) -> PouringOutcome:
+    def _episode(
+        self, n_spheres: int, seed: int, pose_at, grasp: float, controller=None, t_const: float | None = None
+    ) -> PouringOutcome:
         """Run an episode; ``pose_at(t_s) -> (pos, R)`` gives the pitcher pose at time ``t_s``.
 
         ``controller`` (optional) is called as ``controller(t_s, scene)`` once per control step
-        before the pose is read, so a closed-loop demonstrator can observe the scene.
+        before the pose is read, so a closed-loop demonstrator can observe the scene. ``t_const``
+        (open loop): the time from which ``pose_at`` is constant; with ``config.early_stop`` (fast
+        scene) the episode ends at the first control step from then on at which every sphere's
+        class is decided (:meth:`_all_decided`), and the counts are taken there. A closed-loop
+        episode can only stop early in the tail.
         """
         cfg = self.config
         if not (isinstance(n_spheres, (int, np.integer)) and n_spheres >= 0):
@@ -396,16 +447,25 @@ class PouringScene:
         self._build(int(n_spheres), pos0, R0, seed)
         p, c = self._p, self._cid
         g_local = _grasp_local(grasp, cfg)
+        early = cfg.fast and cfg.early_stop
+        freeze = cfg.fast and cfg.freeze_settled and cfg.maximal_coordinates
+        self._frozen = np.zeros(len(self._spheres), dtype=bool)
 
         def hand_of(pos, R):
             return np.concatenate([pos + R @ g_local, (R @ _R_GRASP).reshape(-1)])
 
-        for _ in range(int(round(cfg.settle / cfg.dt))):
+        n_settle = int(round(cfg.settle / cfg.dt))
+        for _ in range(n_settle):
             p.stepSimulation(physicsClientId=c)
         n_steps = int(round(cfg.duration / cfg.dt))
+        n_tail = int(round(cfg.tail / cfg.dt))
         every = max(1, int(round(1.0 / (cfg.control_hz * cfg.dt))))
         poured = np.zeros(n_steps, dtype=np.int64)
         joints = []
+        t_stop = cfg.duration if (controller is not None or t_const is None) else float(t_const)
+        decided_run = 0  # consecutive control steps at which every sphere was decided
+        stopped = False
+        k = 0
         for k in range(n_steps):
             t_s = k * cfg.dt
             if k % every == 0:
@@ -415,18 +475,102 @@ class PouringScene:
                 qj = self._command(pos, R, hand_of(pos, R))
                 if qj is not None:
                     joints.append(qj)
+                if freeze:
+                    self._freeze_settled()
+                if early and t_s >= t_stop + 1e-12:
+                    decided_run = decided_run + 1 if self._all_decided(pos, R) else 0
+                    if decided_run >= 2:
+                        stopped = True
+                        break
             p.stepSimulation(physicsClientId=c)
             if (controller is not None and k % every == 0) or k == n_steps - 1:
                 poured[k] = n_spheres - self.count()[1]
             elif k > 0:
                 poured[k] = poured[k - 1]
-        for _ in range(int(round(cfg.tail / cfg.dt))):
-            p.stepSimulation(physicsClientId=c)
+        steps = n_settle + (k if stopped else n_steps)
+        if stopped:
+            # The pose is constant from here on and every sphere's class is final.
+            poured[k:] = n_spheres - self.count()[1]
+        else:
+            pos, R = pose_at(cfg.duration)
+            for j in range(n_tail):
+                if j % every == 0:
+                    if freeze:
+                        self._freeze_settled()
+                    if early:
+                        decided_run = decided_run + 1 if self._all_decided(pos, R) else 0
+                        if decided_run >= 2:
+                            break
+                p.stepSimulation(physicsClientId=c)
+                steps += 1
         in_mug, in_pit, other = self.count()
         return PouringOutcome(
             n_spheres=int(n_spheres), in_mug=in_mug, in_pitcher=in_pit, spilled=other, poured_curve=poured,
-            joint_trajectory=np.asarray(joints) if joints else None,
+            joint_trajectory=np.asarray(joints) if joints else None, sim_steps=steps,
         )
+
+    def _sphere_states(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (n, 3) and linear speeds (n,) of the spheres (frozen ones at speed 0)."""
+        p, c = self._p, self._cid
+        pos = self.sphere_positions()
+        speed = np.zeros(len(self._spheres))
+        for i, b in enumerate(self._spheres):
+            if not self._frozen[i]:
+                speed[i] = math.sqrt(sum(v * v for v in p.getBaseVelocity(b, physicsClientId=c)[0]))
+        return pos, speed
+
+    def _all_decided(self, pos_cmd: np.ndarray, R_cmd: np.ndarray) -> bool:
+        """Whether no sphere can change its class (mug / pitcher / elsewhere) any more.
+
+        Called only while the commanded pitcher pose stays constant for the rest of the episode.
+        A sphere is decided when it is at rest (speed < ``rest_speed``), or inside the mug with its
+        centre below the rim less one radius (the mug walls keep it there), or on the table outside the
+        mug, or, the pitcher being upright and at its commanded pose, inside the pitcher below its rim
+        less one radius. In flight (between pitcher and mug) it is undecided.
+        """
+        cfg = self.config
+        r = cfg.radius
+        p, c = self._p, self._cid
+        lin, ang = p.getBaseVelocity(self._pitcher, physicsClientId=c)
+        if max(abs(v) for v in lin) > cfg.rest_speed or max(abs(w) for w in ang) > 0.1:
+            return False  # the pitcher is still swinging towards its commanded pose
+        x, speed = self._sphere_states()
+        decided = speed < cfg.rest_speed
+        inner = (np.abs(x[:, 0]) < cfg.mug_half) & (np.abs(x[:, 1]) < cfg.mug_half)
+        decided |= inner & (x[:, 2] > cfg.wall) & (x[:, 2] < cfg.wall + cfg.mug_height - r)
+        outer = (np.abs(x[:, 0]) > cfg.mug_half + cfg.wall + r) | (np.abs(x[:, 1]) > cfg.mug_half + cfg.wall + r)
+        decided |= outer & (x[:, 2] < 1.5 * r)
+        if R_cmd[2, 2] > 0.95:  # upright within ~18 degrees
+            ppos, pR = self._pitcher_pose()
+            loc = (x - ppos) @ pR
+            h = cfg.pitcher_half
+            decided |= (
+                (np.abs(loc[:, 0]) < h) & (np.abs(loc[:, 1]) < h) & (loc[:, 2] < cfg.pitcher_height - r)
+            )
+        return bool(np.all(decided))
+
+    def _freeze_settled(self) -> None:
+        """Make spheres at rest inside the mug or on the table static (mass 0); they stay obstacles."""
+        cfg = self.config
+        p, c = self._p, self._cid
+        x, speed = self._sphere_states()
+        r = cfg.radius
+        inner = (np.abs(x[:, 0]) < cfg.mug_half) & (np.abs(x[:, 1]) < cfg.mug_half)
+        in_mug = inner & (x[:, 2] > cfg.wall) & (x[:, 2] < cfg.wall + cfg.mug_height - r)
+        outer = (np.abs(x[:, 0]) > cfg.mug_half + cfg.wall + r) | (np.abs(x[:, 1]) > cfg.mug_half + cfg.wall + r)
+        on_table = outer & (x[:, 2] < 1.5 * r)
+        new = (in_mug | on_table) & (speed < 0.25 * cfg.rest_speed) & ~self._frozen
+        for i in np.flatnonzero(new):
+            p.changeDynamics(self._spheres[i], -1, mass=0.0, physicsClientId=c)
+            p.resetBaseVelocity(self._spheres[i], [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        self._frozen |= new
+
+    def _constant_from(self, traj: np.ndarray) -> float:
+        """Time (s) from which the linear interpolation of ``traj`` (T, D) over ``duration`` is constant."""
+        T = traj.shape[0]
+        moving = np.flatnonzero(np.any(traj != traj[-1], axis=1))
+        last = int(moving[-1]) + 1 if moving.size else 0
+        return self.config.duration * last / (T - 1)
 
     def _interp(self, traj: np.ndarray):
         """Linear interpolation of a (T, D) trajectory over ``[0, duration]``."""
@@ -442,13 +586,19 @@ class PouringScene:
         """Pour with the tilt trajectory ``theta`` (T,) in radians, spread evenly over ``duration``."""
         theta = _check_traj(theta, "theta", 1)
         at = self._interp(theta)
-        return self._episode(n_spheres, seed, lambda t: pitcher_pose_from_tilt(float(at(t)[0]), self.config), 0.5)
+        return self._episode(
+            n_spheres, seed, lambda t: pitcher_pose_from_tilt(float(at(t)[0]), self.config), 0.5,
+            t_const=self._constant_from(theta),
+        )
 
     def rollout_pose(self, ee: np.ndarray, n_spheres: int, grasp: float, *, seed: int = 0) -> PouringOutcome:
         """Pour with the 6-D hand trajectory ``ee`` (T, 6) (see :func:`ee_pose_from_tilt`)."""
         ee = _check_traj(ee, "ee", 6)
         at = self._interp(ee)
-        return self._episode(n_spheres, seed, lambda t: pitcher_pose_from_ee(at(t), grasp, self.config), grasp)
+        return self._episode(
+            n_spheres, seed, lambda t: pitcher_pose_from_ee(at(t), grasp, self.config), grasp,
+            t_const=self._constant_from(ee),
+        )
 
     def rollout_controller(
         self, controller, n_spheres: int, *, grasp: float = 0.5, seed: int = 0

@@ -1,6 +1,7 @@
 """Pouring scene, scripted demonstrator and database builder (thesis Section 7.4.2)."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -164,3 +165,61 @@ def test_database_cache_and_bad_file(tmp_path):
     np.savez(tmp_path / "wrong.npz", contexts=ctx)
     with pytest.raises(ValueError, match="missing keys"):
         load_database(tmp_path / "wrong.npz")
+
+
+# ------------------------------------------------------------------ fast scene (issue 10, item 3)
+def test_database_config_gets_the_fast_scene_with_its_geometry():
+    meta = load_database("data/pouring_test.npz")["meta"]["scene"]
+    assert "fast" not in meta  # the committed databases predate the speed settings
+    cfg = PouringConfig(**meta)
+    assert cfg.fast and cfg.early_stop
+    ref = cfg.as_reference()
+    assert not ref.fast and ref == PouringConfig.reference(**meta)
+    for name, value in meta.items():  # geometry and physics parameters are the database's
+        assert getattr(cfg, name) == value and getattr(ref, name) == value
+
+
+def test_fast_scene_matches_the_reference_on_database_trajectories():
+    from experiments.pouring.task import context_seed
+
+    db = load_database("data/pouring_test.npz")
+    cfg = PouringConfig(**db["meta"]["scene"])
+    with PouringScene(cfg) as fast, PouringScene(cfg.as_reference()) as ref:
+        for i in (3, 5):  # partial pours: 19 and 30 spheres, some stay in the pitcher
+            s, n, theta = db["contexts"][i], int(db["n_spheres"][i]), db["trajectories"][i][:, 0]
+            seed = context_seed(1, s)  # PouringTask.execute's seed for task seed 0
+            a = ref.rollout_tilt(theta, n, seed=seed)
+            b = fast.rollout_tilt(theta, n, seed=seed)
+            assert a.in_mug + a.in_pitcher + a.spilled == n
+            assert b.in_mug + b.in_pitcher + b.spilled == n
+            assert abs(a.in_mug - b.in_mug) <= 2, (i, a, b)
+            full = int(round((cfg.settle + cfg.duration + cfg.tail) / cfg.dt))
+            assert a.sim_steps == full and b.sim_steps < full
+
+
+def _pour_and_return(t_return: float, T: int = 31, up: float = 1.8) -> np.ndarray:
+    """Tilt to ``up`` rad in 1 s, back to upright by ``t_return`` s, then upright (duration 3 s)."""
+    t = np.linspace(0.0, 3.0, T)
+    return np.interp(t, [0.0, 1.0, 1.3, t_return, 3.0], [0.0, up, up, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("n, theta", [(20, _pour_and_return(1.8)),
+                                      (12, np.interp(np.linspace(0, 3, 31), [0, 1.2, 3], [0, 2.3, 2.3]))])
+def test_early_stop_counts_like_the_full_episode(n, theta):
+    full_cfg = replace(SMALL, early_stop=False)
+    with PouringScene(SMALL) as early, PouringScene(full_cfg) as full:
+        a = early.rollout_tilt(theta, n, seed=2)
+        b = full.rollout_tilt(theta, n, seed=2)
+    assert a.in_mug + a.in_pitcher + a.spilled == n
+    assert (a.in_mug, a.in_pitcher, a.spilled) == (b.in_mug, b.in_pitcher, b.spilled)
+    assert b.sim_steps == int(round((SMALL.settle + SMALL.duration + SMALL.tail) / SMALL.dt))
+    assert a.sim_steps < b.sim_steps
+    assert a.poured_curve.shape == b.poured_curve.shape
+    assert a.poured_curve[-1] == n - a.in_pitcher
+
+
+def test_constant_from():
+    with PouringScene(TINY) as sc:
+        assert sc._constant_from(np.array([[0.0], [1.0], [0.5], [0.5], [0.5]])) == pytest.approx(0.5 * TINY.duration)
+        assert sc._constant_from(np.zeros((4, 1))) == 0.0
+        assert sc._constant_from(np.array([[0.0], [1.0]])) == pytest.approx(TINY.duration)
