@@ -58,14 +58,18 @@ def study_settings(dims: int, quick: bool, proxy: bool = False) -> dict[str, Any
         kw = {"dims": dims, "quick": True, "test": test, "n_entropy": 4 if dims == 2 else 3}
         loop = {"eval_at": (0, 1, 2)} if dims == 2 else {"eval_at": (0, 1, 2), "search": "tpe", "tpe_evals": 8}
         return {"task": task, "task_kwargs": kw, "reps": 1, "iterations": 2, "loop": loop}
+    # Test grids and evaluation points are sized for a 2-core machine (the thesis gives neither):
+    # the physics task cost at 6 (1D, 2D) or 5 (3D) request counts on 5 (1D), 3 x 3 (2D) or
+    # 2 x 2 x 2 (3D) test contexts; the epistemic entropy and the proxy are recorded after every
+    # request.
     if dims == 1:
-        kw = {"dims": 1, "database": str(_DATA / "pouring_1d.npz"), "n_test": 10}
-        loop = {"eval_at": (0, 1, 2, 3, 4, 5, 7, 10, 15, 20)}
+        kw = {"dims": 1, "database": str(_DATA / "pouring_1d.npz"), "n_test": 5}
+        loop = {"eval_at": (0, 2, 5, 10, 15, 20)}
     elif dims == 2:
-        kw = {"dims": 2, "database": str(_DATA / "pouring_2d.npz"), "n_test": 4}
+        kw = {"dims": 2, "database": str(_DATA / "pouring_2d.npz"), "n_test": 3}
         loop = {"eval_at": (0, 2, 5, 10, 15, 20)}
     else:
-        kw = {"dims": 3, "n_test": 3, "n_entropy": 6}
+        kw = {"dims": 3, "n_test": 2, "n_entropy": 6}
         loop = {"eval_at": (0, 5, 10, 15, 20), "search": "tpe", "tpe_evals": 60}
     return {"task": task, "task_kwargs": kw, "reps": 20, "iterations": 20, "loop": loop}
 
@@ -239,7 +243,7 @@ def main(argv=None) -> dict:
                         help="physics-free study on the committed database (task cost = RMS tilt error, deg)")
     parser.add_argument("--setup", default="standardized", choices=["standardized", "thesis"],
                         help="BGMM-ProMP set-up (lfd.context_models.ModelSetup)")
-    parser.add_argument("--stop-threshold", type=float, default=0.5,
+    parser.add_argument("--stop-threshold", type=float, default=1.0,
                         help="epistemic/aleatoric ratio of the stopping rule (lfd.context_active.stopping_point)")
     parser.add_argument("--n-test", type=int, default=None, help="override test contexts per dimension")
     parser.add_argument("--eval-at", type=int, nargs="+", default=None,

@@ -39,3 +39,13 @@ def test_bad_specs():
         load_task("experiments.pouring.task:Nope")
     with pytest.raises(ValueError, match="backend must be one of"):
         run_sweep([], "threads")
+
+
+@pytest.mark.slow
+def test_ray_local_equals_process_pool(tmp_path):
+    """``--ray local`` gives exactly the process pool's results (needs the ``cluster`` extra)."""
+    pytest.importorskip("ray")
+    from experiments.sweep_backends import main
+
+    m = main(["--quick", "--out", str(tmp_path)])
+    assert m["identical"] and m["jobs"] == 4
