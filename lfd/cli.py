@@ -3,34 +3,52 @@
 
 ``lfd-active`` keeps a session in a folder::
 
-    lfd-active init DIR --task MODULE:CLASS [--task-arg KEY=VALUE ...] [--seed N] [--strategy ours]
-                        [--search grid|tpe] [--n-init 2] [--manual]
-    lfd-active query DIR            # next context and its epistemic entropy (+ DIR/query.png, Fig. 7.11)
-    lfd-active add DIR --demo FILE.npz [--context V ...]   # a demonstration a person recorded
+    lfd-active demo DIR [--dims 2] [--iterations 10]   # the main job: pouring database, no physics,
+                                                       # ends with DIR/learning_curve.png + DIR/uncertainty.png
+    lfd-active tasks                                   # the installed tasks (entry-point group anticipatory.tasks)
+    lfd-active init DIR --task NAME [--task-arg KEY=VALUE ...] [--seed N] [--strategy ours]
+                        [--search grid|tpe] [--n-init 2] [--manual] [--force]
+    lfd-active query DIR [--template FILE.npz] [--png PATH | --no-png]
+                                    # next context + what to record there; uncertainty plot (Fig. 7.11)
+    lfd-active add DIR --demo FILE.npz [--context V ...] [--resample] [--allow-duplicate]
     lfd-active run DIR --iterations N   # automatic loop with the task's demonstrator until N requests
-    lfd-active status DIR           # history table + DIR/status.png (entropy and cost curves)
+    lfd-active status DIR [--png PATH | --no-png]      # history table + entropy/cost curves
 
-The task is any class implementing :class:`lfd.context_active.Task`, loaded by import path; its
-constructor gets the ``--task-arg`` values (parsed as JSON when possible, else strings). A
-demonstration file for ``add`` is an ``.npz`` with ``trajectory`` (T, D) and, unless ``--context``
-is given, ``context`` (D_s,). ``--manual`` skips the task's automatic initial demonstrations (add at
-least two yourself before ``query``).
+Tasks are resolved by :mod:`lfd.tasks`: an installed ``anticipatory.tasks`` entry point (``tasks``
+lists them) or an import path ``MODULE:CLASS`` given with ``--trust MODULE:CLASS`` on every
+command. A session folder never makes the CLI import anything else (README "Security"). The
+constructor gets the ``--task-arg`` values (JSON when they parse, else strings).
 
-Session files (all written atomically, temporary file then rename): ``session.json`` (task spec and
-arguments), ``state.npz`` (demonstrations, history, loop settings, random-generator state: the commit
-point), ``model.pt`` (state dicts of the last fitted ProMP and BGMM). Killing ``run`` at any moment
-and running it again continues from the last completed demonstration with the same result as an
-uninterrupted run.
+Demonstration files (``add``, ``query --template``) follow the one schema of ``data/README.md``
+(:func:`lfd.io.load_demonstrations`): ``trajectories`` (T, D) or (N, T, D), ``contexts`` (D_s,) or
+(N, D_s), optional ``dt``, ``dim_names``, ``context_names``, ``lengths``. ``--manual`` skips the
+task's automatic initial demonstrations (add at least two yourself before ``query``).
 
-Errors in the input (bad files, bad arguments) print ``error: ...`` and exit with status 2 without
-changing the session.
+Session files, all written atomically (temporary file, fsync, rename, the umask's permissions):
+``state.npz`` (demonstrations, history, loop settings, random-generator state, task name, arguments
+and fingerprint: the commit point), ``session.json`` (a readable copy of the task name and arguments,
+written after the commit), ``model.pt`` (state dicts of the last fitted ProMP and BGMM, with the
+``state_sha256`` of the state it belongs to, renamed into place after the commit). Every
+read-modify-write holds the folder's advisory lock ``.lock`` and re-reads the state under it, so
+concurrent ``add``/``run`` never lose a demonstration; ``run`` re-reads and continues when another
+writer committed meanwhile. Killing any command at any moment leaves the last committed state;
+running ``run`` again continues from it with the same result as an uninterrupted run.
+
+Every error (bad files or arguments, a corrupt or foreign session, an untrusted task, a full or
+read-only disk) prints one line ``error: ...`` on stderr and exits with status 2; nothing is
+written by the failing command (``run`` keeps the demonstrations it committed before the error).
+``query`` and ``status`` only read the session: on a read-only folder they print a note instead of
+the figure (or write it where ``--png`` says).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import io
 import json
+import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,13 +56,22 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["main_active", "main"]
+__all__ = ["main_active", "main", "CLIError"]
 
 _SESSION = "session.json"
+_STATE = "state.npz"
+_MAX_RETRIES = 100
 
 
 class CLIError(ValueError):
     """A user error: printed as ``error: ...``, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are CLIErrors (one ``error:`` line, exit 2)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise CLIError(f"{self.prog}: {message}")
 
 
 def _parse_task_args(items: Sequence[str] | None) -> dict[str, Any]:
@@ -54,78 +81,139 @@ def _parse_task_args(items: Sequence[str] | None) -> dict[str, Any]:
             raise CLIError(f"--task-arg expects KEY=VALUE, got {it!r}")
         k, v = it.split("=", 1)
         try:
-            out[k] = json.loads(v)
+            val = json.loads(v)
         except json.JSONDecodeError:
-            out[k] = v
+            val = v
+        if isinstance(val, float) and not math.isfinite(val):
+            raise CLIError(f"--task-arg {k}: non-finite numbers are not allowed")
+        out[k] = val
     return out
 
 
-def _load_session(directory: Path):
-    from experiments.sweep import load_task  # the CLI is allowed to load tasks by import path
-    from lfd.context_active import ActiveLearningSession
-
-    spec_path = directory / _SESSION
-    if not spec_path.exists():
-        raise CLIError(f"{directory} is not an lfd-active session (no {_SESSION}); run `lfd-active init` first")
-    spec = json.loads(spec_path.read_text())
-    task = load_task(spec["task"], spec.get("task_kwargs", {}))
-    if not (directory / "state.npz").exists():
-        raise CLIError(f"{directory} has no state.npz; re-run `lfd-active init`")
-    return ActiveLearningSession.load(task, directory), spec
-
-
-# ------------------------------------------------------------------------------ subcommands
-def _cmd_init(args) -> int:
-    from experiments.common import atomic_write_json
-    from experiments.sweep import load_task
-    from lfd.context_active import ActiveLearningSession, LoopConfig
-
-    directory = Path(args.dir)
-    if (directory / "state.npz").exists() and not args.force:
-        raise CLIError(f"{directory} already holds a session (use --force to overwrite)")
-    kwargs = _parse_task_args(args.task_arg)
+# ------------------------------------------------------------------------------ session access
+def _read_session_json(directory: Path) -> dict | None:
+    path = directory / _SESSION
+    if not path.exists():
+        return None
     try:
-        task = load_task(args.task, kwargs)
-        cfg = LoopConfig(strategy=args.strategy, n_init=args.n_init, search=args.search, seed=args.seed,
-                         eval_at=() if args.no_cost else None, tpe_evals=args.tpe_evals)
-    except (TypeError, ValueError) as exc:
-        raise CLIError(str(exc)) from exc
-    atomic_write_json(directory / _SESSION, {"task": args.task, "task_kwargs": kwargs, "version": 1})
-    sess = ActiveLearningSession.create(task, cfg, directory, initial=not args.manual)
-    sess.save()
-    print(f"initialised {directory}: {sess.n_demos} demonstrations, strategy {cfg.strategy}")
-    return 0
+        spec = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CLIError(f"{path} is not valid JSON: {exc}") from exc
+    if not isinstance(spec, dict) or not isinstance(spec.get("task"), str) \
+            or not isinstance(spec.get("task_kwargs", {}), dict):
+        raise CLIError(f"{path} must be an object with 'task' (a string) and 'task_kwargs' (an object)")
+    return {"task": spec["task"], "task_kwargs": spec.get("task_kwargs", {})}
 
 
-def _plot_query(sess, model, s_next: np.ndarray, path: Path) -> None:
-    from experiments.common import use_agg
+def _same(a: dict | None, b: dict | None) -> bool:
+    return a is not None and b is not None and a.get("task") == b.get("task") \
+        and a.get("task_kwargs", {}) == b.get("task_kwargs", {})
 
-    use_agg()
+
+def _open(directory: Path, trust: Sequence[str]):
+    """Read the session in ``directory``: parse files (no code runs), resolve the task, load."""
+    from lfd.context_active import ActiveLearningSession, read_state
+    from lfd.tasks import make_task
+
+    if not directory.is_dir() or not (directory / _STATE).exists():
+        hint = " (an older session? re-run `lfd-active init`)" if (directory / _SESSION).exists() else ""
+        raise CLIError(f"{directory} is not an lfd-active session (no {_STATE}){hint}; run `lfd-active init` first")
+    st = read_state(directory)
+    mirror = _read_session_json(directory)
+    spec = st.meta.get("task")
+    if not isinstance(spec, dict):  # a version-1 state: the task lived in session.json only
+        if mirror is None:
+            raise CLIError(f"{directory} has neither a task in {_STATE} nor a {_SESSION}")
+        spec = mirror
+    elif mirror is not None and not _same(mirror, spec) and not _same(mirror, spec.get("replaces")):
+        raise CLIError(f"{directory / _SESSION} names task {mirror['task']} {mirror['task_kwargs']} but {_STATE} "
+                       f"was recorded under {spec.get('task')} {spec.get('task_kwargs')}; the folder mixes two "
+                       f"sessions (restore the matching file or re-run `lfd-active init --force`)")
+    if not isinstance(spec.get("task"), str) or not isinstance(spec.get("task_kwargs", {}), dict):
+        raise CLIError(f"{directory / _STATE} holds a malformed task description")
+    name, task = make_task(spec["task"], spec.get("task_kwargs", {}), trust)
+    sess = ActiveLearningSession.load(task, directory, st)
+    return sess, {"task": name, "task_kwargs": spec.get("task_kwargs", {})}
+
+
+def _write_mirror(directory: Path, spec: dict) -> None:
+    """``session.json``, the readable copy of the task spec (after the commit; under the lock)."""
+    from lfd.io import atomic_write_json
+
+    if not _same(_read_session_json_quiet(directory), spec):
+        atomic_write_json(directory / _SESSION, {"task": spec["task"], "task_kwargs": spec.get("task_kwargs", {}),
+                                                 "version": 2, "note": "a copy; state.npz is authoritative"})
+
+
+def _read_session_json_quiet(directory: Path) -> dict | None:
+    try:
+        return _read_session_json(directory)
+    except CLIError:
+        return None
+
+
+def _lock(directory: Path):
+    from lfd.io import directory_lock
+
+    return directory_lock(directory, timeout=float(os.environ.get("LFD_LOCK_TIMEOUT", "600")))
+
+
+# ------------------------------------------------------------------------------ figures
+def _png_bytes(fig) -> bytes:
     import matplotlib.pyplot as plt
 
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _entropy_model(sess, model):
     from lfd.context_active import BGMMContextModel
 
+    if isinstance(model, BGMMContextModel):
+        return model
+    make = getattr(sess, "_make", None)
+    m = make("ours") if callable(make) else BGMMContextModel()
+    return m.fit(sess.contexts, sess.trajectories, seed=sess._fit_seed())
+
+
+def _plot_query(sess, model, s_next: np.ndarray) -> bytes:
+    """The epistemic entropy over the context space (1D curve / 2D heatmap, Fig. 7.11)."""
+    plt = _pyplot()
+    from matplotlib.patches import Ellipse
+
     space = sess.task.context_space
-    ent_model = model if isinstance(model, BGMMContextModel) else BGMMContextModel().fit(
-        sess.contexts, sess.trajectories, seed=sess._fit_seed())
+    ent_model = _entropy_model(sess, model)
     fig, ax = plt.subplots(figsize=(5, 4))
     if space.dim == 1:
         g = space.grid(200)
-        ax.plot(g[:, 0], ent_model.score(g), color="C0")
+        ax.plot(g[:, 0], ent_model.score(g), color="C0", label="epistemic entropy")
         ax.scatter(sess.contexts[:, 0], ent_model.score(sess.contexts), marker="*", s=90, color="grey",
                    label="demonstrations", zorder=3)
         ax.axvline(s_next[0], color="red", label="next context")
-        ax.set_xlabel(space.names[0])
-        ax.set_ylabel("epistemic entropy (lower bound)")
+        ax.set_xlabel(f"{space.names[0]} (context units)")
+        ax.set_ylabel("epistemic entropy, lower bound (nats)")
     else:
         n = 40
         g = space.grid(n)
         H = ent_model.score(g).reshape(n, n)
         lo, hi = space.bounds[:, 0], space.bounds[:, 1]
         im = ax.imshow(H.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]), aspect="auto", cmap="viridis")
-        fig.colorbar(im, ax=ax, label="epistemic entropy")
-        ax.scatter(sess.contexts[:, 0], sess.contexts[:, 1], marker="*", s=120, color="grey", label="demonstrations")
-        ax.scatter([s_next[0]], [s_next[1]], marker="*", s=200, color="red", label="next context")
+        fig.colorbar(im, ax=ax, label="epistemic entropy, lower bound (nats)")
+        ax.scatter(sess.contexts[:, 0], sess.contexts[:, 1], marker="*", s=120, color="grey", edgecolor="black",
+                   label="demonstrations", zorder=3)
+        ax.scatter([s_next[0]], [s_next[1]], marker="*", s=200, color="red", edgecolor="black",
+                   label="next context", zorder=4)
         # Context marginal of each BGMM component (1-sigma ellipses), as in Fig. 7.11.
         bg = ent_model.bgmm
         w = bg.weights.detach().numpy()
@@ -134,137 +222,343 @@ def _plot_query(sess, model, s_next: np.ndarray, path: Path) -> None:
             C = scale[k, :2, :2] * (df[k] / (df[k] - 2) if df[k] > 2 else 1.0)
             vals, vecs = np.linalg.eigh(C)
             ang = np.degrees(np.arctan2(vecs[1, 1], vecs[0, 1]))
-            from matplotlib.patches import Ellipse
-
-            ax.add_patch(Ellipse(loc[k, :2], 2 * np.sqrt(vals[1]), 2 * np.sqrt(vals[0]), angle=ang,
-                                 alpha=0.1 + 0.3 * float(w[k]), color="white", zorder=1))
+            ax.add_patch(Ellipse(loc[k, :2], 2 * np.sqrt(max(vals[1], 0)), 2 * np.sqrt(max(vals[0], 0)), angle=ang,
+                                 fill=False, edgecolor="white", lw=0.5 + 2 * float(w[k]), zorder=2,
+                                 label="BGMM components (1σ)" if k == 0 else None))
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
-        ax.set_xlabel(space.names[0])
-        ax.set_ylabel(space.names[1])
+        ax.set_xlabel(f"{space.names[0]} (context units)")
+        ax.set_ylabel(f"{space.names[1]} (context units)")
     ax.legend(loc="best", fontsize=7)
     ax.set_title(f"{sess.n_demos} demonstrations")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    from experiments.common import atomic_write_bytes
+    return _png_bytes(fig)
 
-    atomic_write_bytes(path, buf.getvalue())
+
+def _plot_curves(sess) -> bytes:
+    """The learning curve: mean epistemic entropy and the task cost / held-out error."""
+    plt = _pyplot()
+    from lfd.context_active import curves
+
+    cost_units = getattr(sess.task, "cost_units", "task units")
+    panels = [("mean_entropy", "mean epistemic entropy (nats)"), ("cost", f"mean task cost ({cost_units})"),
+              ("traj_error", "held-out trajectory RMS error (task units)")]
+    panels = [p for p in panels if curves(sess.history, p[0])[0].size]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    for ax, (key, label) in zip(axes[0], panels):
+        x, y = curves(sess.history, key)
+        ax.plot(x, y, "o-", label=f"strategy {sess.config.strategy}")
+        ax.set_xlabel("requested demonstrations")
+        ax.set_ylabel(label)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{sess.n_demos} demonstrations, strategy {sess.config.strategy}")
+    return _png_bytes(fig)
+
+
+def _read_only(exc: OSError) -> bool:
+    return isinstance(exc, PermissionError) or exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM)
+
+
+def _emit_png(data: bytes, directory: Path, default_name: str, png: str | None, no_png: bool, label: str) -> None:
+    """Write a figure to ``--png`` or into the session folder; a read-only folder only gets a note."""
+    from lfd.io import atomic_write_bytes
+
+    if no_png:
+        return
+    if png is not None:
+        target = Path(png)
+        if target.is_dir():
+            raise CLIError(f"--png {target} is a directory; give a file path")
+        atomic_write_bytes(target, data)
+        print(f"{label}: {target}")
+        return
+    target = directory / default_name
+    try:
+        atomic_write_bytes(target, data)
+    except OSError as exc:
+        if not _read_only(exc):
+            raise
+        print(f"note: {directory} is read-only; no figure written (use --png PATH)", file=sys.stderr)
+        return
+    print(f"{label}: {target}")
+
+
+# ------------------------------------------------------------------------------ subcommands
+def _build(task_name: str, kwargs: dict, args, trust):
+    """A complete new session in memory (initial demonstrations taken, model fitted, evaluated)."""
+    from lfd.context_active import ActiveLearningSession, LoopConfig
+    from lfd.tasks import make_task
+
+    name, task = make_task(task_name, kwargs, trust)
+    try:
+        cfg = LoopConfig(strategy=args.strategy, n_init=args.n_init, search=args.search, seed=args.seed,
+                         eval_at=() if args.no_cost else None, tpe_evals=args.tpe_evals)
+    except (TypeError, ValueError) as exc:
+        raise CLIError(str(exc)) from exc
+    spec = {"task": name, "task_kwargs": kwargs}
+    try:
+        sess = ActiveLearningSession.create(task, cfg, None, initial=not args.manual, task_spec=dict(spec))
+    except (ValueError, RuntimeError, ArithmeticError) as exc:
+        raise CLIError(f"the task's initial demonstrations failed: {type(exc).__name__}: {exc}") from exc
+    return sess, spec
+
+
+def _commit_new(sess, spec: dict, directory: Path, force: bool) -> None:
+    """Commit a session built by :func:`_build` into ``directory`` (atomic even over an old one)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    with _lock(directory):
+        exists = (directory / _STATE).exists()
+        if exists and not force:
+            raise CLIError(f"{directory} already holds a session (use --force to overwrite)")
+        old = _read_session_json_quiet(directory) if exists else None
+        if old is not None and not _same(old, spec):
+            sess.task_spec = {**spec, "replaces": old}  # session.json may lag behind if we are killed now
+        sess.directory = directory
+        sess.save(replace=True)
+        _write_mirror(directory, spec)
+
+
+def _cmd_init(args) -> int:
+    directory = Path(args.dir)
+    if directory.exists() and not directory.is_dir():
+        raise CLIError(f"{directory} exists and is not a folder")
+    if (directory / _STATE).exists() and not args.force:
+        raise CLIError(f"{directory} already holds a session (use --force to overwrite)")
+    sess, spec = _build(args.task, _parse_task_args(args.task_arg), args, args.trust)
+    _commit_new(sess, spec, directory, args.force)
+    print(f"initialised {directory}: task {spec['task']}, {sess.n_demos} demonstrations, "
+          f"strategy {sess.config.strategy}")
+    return 0
+
+
+def _need_two(sess) -> None:
+    if sess.n_demos < 2:
+        raise CLIError(f"the session has {sess.n_demos} demonstration(s); add at least 2 before querying")
+
+
+def _fit(sess):
+    try:
+        return sess.fit()
+    except (ValueError, RuntimeError, ArithmeticError) as exc:
+        raise CLIError(f"cannot fit the model to the demonstrations: {type(exc).__name__}: {exc}") from exc
 
 
 def _cmd_query(args) -> int:
     directory = Path(args.dir)
-    sess, _ = _load_session(directory)
-    if sess.n_demos < 2:
-        raise CLIError(f"the session has {sess.n_demos} demonstration(s); add at least 2 before querying")
-    model = sess.fit()
-    s, score = sess.query(model)
-    print(json.dumps({"context": dict(zip(sess.task.context_space.names, map(float, s))), "score": score,
-                      "strategy": sess.config.strategy, "n_demos": sess.n_demos}))
-    if sess.task.context_space.dim <= 2:
-        _plot_query(sess, model, s, directory / "query.png")
-        print(f"heatmap: {directory / 'query.png'}")
-    return 0
-
-
-def _read_demo(path: Path, n_context: int) -> tuple[np.ndarray | None, np.ndarray]:
-    if not path.exists():
-        raise CLIError(f"demonstration file {path} does not exist")
+    sess, _ = _open(directory, args.trust)
+    _need_two(sess)
+    model = _fit(sess)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            files = set(z.files)
-            if "trajectory" not in files:
-                raise CLIError(f"{path}: expected a key 'trajectory' (T, D), found {sorted(files)}")
-            traj = np.asarray(z["trajectory"])
-            ctx = np.asarray(z["context"]) if "context" in files else None
-    except CLIError:
-        raise
-    except Exception as exc:  # not a zip, truncated, pickled objects...
-        raise CLIError(f"{path} is not a readable .npz demonstration file: {exc}") from exc
-    if not np.issubdtype(traj.dtype, np.number):
-        raise CLIError(f"{path}: 'trajectory' must be numeric, got dtype {traj.dtype}")
-    if ctx is not None:
-        if not np.issubdtype(ctx.dtype, np.number) or ctx.reshape(-1).shape != (n_context,):
-            raise CLIError(f"{path}: 'context' must hold {n_context} numbers, got shape {ctx.shape}")
-        ctx = ctx.astype(np.float64).reshape(-1)
-    return ctx, traj.astype(np.float64)
+        s, score = sess.query(model)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
+    from lfd.io import dumps_json, save_demonstrations
+
+    task = sess.task
+    T, D = (int(v) for v in task.trajectory_shape)
+    dim_names = getattr(task, "dim_names", None) or [f"y{i}" for i in range(D)]
+    info = {"context": dict(zip(task.context_space.names, map(float, s))), "score": score,
+            "strategy": sess.config.strategy, "n_demos": sess.n_demos,
+            "demonstrate": {"trajectories": [T, D], "dim_names": list(dim_names), "dt": getattr(task, "dt", None),
+                            "units": getattr(task, "units", None),
+                            "file": "an .npz with 'trajectories' (T, D) and 'contexts' (D_s,), see data/README.md"}}
+    if args.template is not None:
+        tpl = Path(args.template)
+        if tpl.is_dir():
+            raise CLIError(f"--template {tpl} is a directory; give a file path")
+        dt = getattr(task, "dt", None)
+        save_demonstrations(tpl, np.full((1, T, D), np.nan), s[None], dt=dt, dim_names=dim_names,
+                            context_names=task.context_space.names)
+        info["template"] = str(tpl)
+    print(dumps_json(info))
+    if task.context_space.dim <= 2 and not args.no_png:
+        _emit_png(_plot_query(sess, model, s), directory, "query.png", args.png, args.no_png, "heatmap")
+    return 0
 
 
 def _cmd_add(args) -> int:
+    from lfd.io import load_demonstrations, resample
+
     directory = Path(args.dir)
-    sess, _ = _load_session(directory)
-    ctx, traj = _read_demo(Path(args.demo), sess.task.context_space.dim)
-    if args.context is not None:
-        ctx = np.asarray(args.context, dtype=np.float64)
-    if ctx is None:
-        raise CLIError("no context: give --context or store 'context' in the demonstration file")
-    try:
-        sess.add_demonstration(ctx, traj, source=str(args.demo))
-    except ValueError as exc:
-        raise CLIError(f"{args.demo}: {exc}") from exc
-    if sess.n_demos >= 2:
-        model = sess.fit()
-        rec = sess.evaluate(model, with_cost=False)
-        rec.update(query=ctx.tolist(), score=None, source="manual")
-        sess.history.append(rec)
-    sess.save()
-    print(f"added demonstration {sess.n_demos} at context {ctx.tolist()}")
+    demo_path = Path(args.demo)
+    with _lock(directory) if directory.is_dir() else _nolock():
+        sess, spec = _open(directory, args.trust)
+        T, D = (int(v) for v in sess.task.trajectory_shape)
+        try:
+            demos = load_demonstrations(demo_path, n_context=sess.task.context_space.dim)
+        except (FileNotFoundError, ValueError) as exc:
+            raise CLIError(str(exc)) from exc
+        trajs, ctxs = demos.trajectories, demos.contexts
+        if args.context is not None:
+            if trajs.shape[0] != 1:
+                raise CLIError(f"--context applies to one demonstration; {demo_path} holds {trajs.shape[0]}")
+            ctxs = np.asarray(args.context, dtype=np.float64).reshape(1, -1)
+            if ctxs.shape[1] != sess.task.context_space.dim:
+                raise CLIError(f"--context needs {sess.task.context_space.dim} numbers, got {ctxs.shape[1]}")
+        if ctxs is None:
+            raise CLIError("no context: give --context or store 'contexts' in the demonstration file")
+        if trajs.shape[1:] != (T, D):
+            if args.resample and trajs.shape[2] == D:
+                trajs = np.stack([resample(tr, T) for tr in trajs])
+            else:
+                hint = " (--resample interpolates it onto T samples)" if trajs.shape[2] == D else ""
+                raise CLIError(f"{demo_path}: trajectory must have shape {(T, D)}, got {trajs.shape[1:]}{hint}")
+        for i, (s, tr) in enumerate(zip(ctxs, trajs)):
+            dup = sess.find_duplicate(s, tr)
+            if dup is not None and not args.allow_duplicate:
+                raise CLIError(f"{demo_path}: demonstration {i + 1} is already in the session (demonstration "
+                               f"{dup + 1}, from {sess.sources[dup]}); --allow-duplicate adds it again")
+            try:
+                sess.add_demonstration(s, tr, source=str(demo_path))
+            except ValueError as exc:
+                raise CLIError(f"{demo_path}: {exc}") from exc
+        if sess.n_demos >= 2:
+            model = _fit(sess)
+            try:
+                rec = sess.evaluate(model, with_cost=False)
+            except (ValueError, RuntimeError, ArithmeticError) as exc:
+                raise CLIError(f"cannot evaluate the model with {demo_path}: {type(exc).__name__}: {exc}") from exc
+            if not all(math.isfinite(v) for v in rec.values() if isinstance(v, float)):
+                raise CLIError(f"{demo_path}: the model fitted with this demonstration is not finite "
+                               f"(values too large? {rec})")
+            rec.update(query=ctxs[-1].tolist(), score=None, source="manual")
+            sess.history.append(rec)
+        sess.save()
+        _write_mirror(directory, spec)
+    n = trajs.shape[0]
+    first = sess.n_demos - n + 1
+    which = f"demonstration {sess.n_demos}" if n == 1 else f"demonstrations {first}-{sess.n_demos}"
+    print(f"added {which} at context {ctxs.tolist() if n > 1 else ctxs[0].tolist()}")
     return 0
+
+
+class _nolock:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _check_iterations(sess, n: int) -> None:
+    if n < 0:
+        raise CLIError(f"--iterations must be >= 0, got {n}")
+    if 0 < sess.n_demos < 2:
+        raise CLIError("the session has 1 demonstration; add another or re-init")
+    space = sess.task.context_space
+    if space.candidates is not None:
+        free = int((~sess._asked(space.candidates)).sum())
+        todo = max(0, n - sess.n_requested) + (sess.config.n_init if sess.n_demos == 0 else 0)
+        if todo > free:
+            most = sess.n_requested + free - (sess.config.n_init if sess.n_demos == 0 else 0)
+            raise CLIError(f"the task has {space.candidates.shape[0]} candidate contexts and {free} are left: "
+                           f"--iterations can be at most {most}")
+
+
+def _run(directory: Path, n: int, trust, progress: bool):
+    from lfd.context_active import SessionConflict
+
+    for _ in range(_MAX_RETRIES):
+        sess, spec = _open(directory, trust)
+        _check_iterations(sess, n)
+        try:
+            sess.run(n, progress=progress)
+            with _lock(directory):  # repair a session.json left behind by a killed `init --force`
+                _write_mirror(directory, spec)
+            return sess, spec
+        except SessionConflict:
+            continue  # another writer committed: re-read its state and continue from there
+        except (ValueError, RuntimeError, ArithmeticError) as exc:
+            raise CLIError(f"run stopped after {sess.n_requested} requested demonstrations (those are saved): "
+                           f"{type(exc).__name__}: {exc}") from exc
+    raise CLIError(f"{directory} kept changing under the run ({_MAX_RETRIES} retries)")
 
 
 def _cmd_run(args) -> int:
-    directory = Path(args.dir)
-    sess, _ = _load_session(directory)
-    if sess.n_demos < 2 and sess.n_demos > 0:
-        raise CLIError("the session has 1 demonstration; add another or re-init")
-    sess.run(args.iterations, progress=not args.no_progress)
-    last = sess.history[-1]
-    print(f"{sess.n_requested} requested demonstrations; mean epistemic entropy {last['mean_entropy']:.3f}")
+    sess, _ = _run(Path(args.dir), args.iterations, args.trust, not args.no_progress)
+    last = sess.history[-1] if sess.history else {}
+    ent = last.get("mean_entropy")
+    print(f"{sess.n_requested} requested demonstrations; mean epistemic entropy "
+          f"{'-' if ent is None else f'{ent:.3f}'}")
     return 0
 
 
-def _cmd_status(args) -> int:
-    directory = Path(args.dir)
-    sess, spec = _load_session(directory)
+def _print_table(sess, spec) -> None:
     print(f"task {spec['task']}  strategy {sess.config.strategy}  demonstrations {sess.n_demos}")
     print(f"{'n_demos':>7} {'requested':>9} {'query':>24} {'score':>10} {'entropy':>10} {'cost':>8}")
     for h in sess.history:
         q = "-" if h.get("query") is None else ",".join(f"{v:.3f}" for v in h["query"])
         sc = "-" if h.get("score") is None else f"{h['score']:.3f}"
         co = "-" if h.get("cost") is None else f"{h['cost']:.2f}"
-        print(f"{h['n_demos']:>7} {h['n_requested']:>9} {q:>24} {sc:>10} {h['mean_entropy']:>10.3f} {co:>8}")
-    from experiments.common import atomic_write_bytes, use_agg
+        en = "-" if h.get("mean_entropy") is None else f"{h['mean_entropy']:.3f}"
+        print(f"{h.get('n_demos', '-'):>7} {h.get('n_requested', '-'):>9} {q:>24} {sc:>10} {en:>10} {co:>8}")
 
-    use_agg()
-    import matplotlib.pyplot as plt
 
-    from lfd.context_active import curves
-
-    fig, axes = plt.subplots(1, 2, figsize=(8, 3))
-    x, y = curves(sess.history, "mean_entropy")
-    axes[0].plot([h["n_demos"] for h in sess.history], [h["mean_entropy"] for h in sess.history], "o-")
-    axes[0].set_xlabel("demonstrations")
-    axes[0].set_ylabel("mean epistemic entropy")
-    x, y = curves(sess.history, "cost")
-    if x.size:
-        axes[1].plot(x, y, "o-")
-    axes[1].set_xlabel("requested demonstrations")
-    axes[1].set_ylabel("task cost")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(directory / "status.png", buf.getvalue())
-    print(f"curves: {directory / 'status.png'}")
+def _cmd_status(args) -> int:
+    directory = Path(args.dir)
+    sess, spec = _open(directory, args.trust)
+    _print_table(sess, spec)
+    if sess.history:
+        _emit_png(_plot_curves(sess), directory, "status.png", args.png, args.no_png, "curves")
     return 0
 
 
+def _cmd_tasks(args) -> int:
+    from lfd.tasks import GROUP, installed_tasks
+
+    tasks = installed_tasks()
+    print(f"installed '{GROUP}' entry points ({len(tasks)}):")
+    for name, value in sorted(tasks.items()):
+        print(f"  {name:<20} {value}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    """The main job: active learning on the committed pouring database, no physics."""
+    directory = Path(args.dir)
+    spec = {"task": "pouring-db", "task_kwargs": {"dims": args.dims}}
+    if (directory / _STATE).exists() and not args.force:
+        sess, have = _open(directory, args.trust)
+        if not _same(have, spec):
+            raise CLIError(f"{directory} holds another session ({have['task']} {have['task_kwargs']}); "
+                           f"use another folder or --force")
+        print(f"resuming {directory}: {sess.n_demos} demonstrations")
+    else:
+        args.n_init, args.search, args.no_cost, args.tpe_evals, args.manual = 2, "grid", False, 60, False
+        sess, spec = _build(spec["task"], spec["task_kwargs"], args, args.trust)
+        _commit_new(sess, spec, directory, args.force)
+        print(f"initialised {directory}: task {spec['task']} (dims={args.dims}), {sess.n_demos} demonstrations")
+    sess, _ = _run(directory, args.iterations, args.trust, not args.no_progress)
+    model = _fit(sess)
+    s, _score = sess.query(model)
+    from lfd.io import atomic_write_bytes
+
+    curve, heat = directory / "learning_curve.png", directory / "uncertainty.png"
+    atomic_write_bytes(curve, _plot_curves(sess))
+    atomic_write_bytes(heat, _plot_query(sess, model, s))
+    last = sess.history[-1]
+    err = last.get("traj_error")
+    print(f"{sess.n_requested} requested demonstrations; mean epistemic entropy {last['mean_entropy']:.3f}"
+          + ("" if err is None else f"; held-out trajectory error {err:.4f}"))
+    print(f"learning curve: {curve}")
+    print(f"uncertainty heatmap: {heat}")
+    return 0
+
+
+# ------------------------------------------------------------------------------ parser + dispatch
 def _active_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lfd-active", description="Active learning of context-conditioned ProMPs "
-                                "(thesis Section 7.4).")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    q = sub.add_parser("init", help="create a session")
+    trust_help = "allow this import path as a task (runs its code; see README 'Security')"
+    top = _Parser(add_help=False)
+    top.add_argument("--trust", action="append", default=[], metavar="MODULE:CLASS", help=trust_help)
+    common = _Parser(add_help=False)  # SUPPRESS: a subcommand's default must not reset a top-level --trust
+    common.add_argument("--trust", action="append", default=argparse.SUPPRESS, metavar="MODULE:CLASS",
+                        help=trust_help)
+    p = _Parser(prog="lfd-active", description="Active learning of context-conditioned ProMPs "
+                "(thesis Section 7.4).", parents=[top])
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    q = sub.add_parser("init", help="create a session", parents=[common])
     q.add_argument("dir")
-    q.add_argument("--task", required=True, help="MODULE:CLASS implementing lfd.context_active.Task")
+    q.add_argument("--task", required=True, help="an installed task name (see `lfd-active tasks`) or a "
+                   "--trust'ed MODULE:CLASS implementing lfd.context_active.Task")
     q.add_argument("--task-arg", action="append", metavar="KEY=VALUE", help="task constructor argument")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--strategy", default="ours", help="ours | random | gp | conkey19")
@@ -273,33 +567,81 @@ def _active_parser() -> argparse.ArgumentParser:
     q.add_argument("--tpe-evals", type=int, default=60)
     q.add_argument("--manual", action="store_true", help="no automatic initial demonstrations")
     q.add_argument("--no-cost", action="store_true", help="never execute the task to measure its cost")
-    q.add_argument("--force", action="store_true", help="overwrite an existing session")
+    q.add_argument("--force", action="store_true", help="replace an existing session (atomically)")
     q.set_defaults(func=_cmd_init)
-    q = sub.add_parser("query", help="print the next context to demonstrate")
+    q = sub.add_parser("query", help="print the next context to demonstrate and what to record", parents=[common])
     q.add_argument("dir")
+    q.add_argument("--template", default=None, metavar="FILE.npz",
+                   help="write a demonstration file to fill in (NaN trajectory of the right shape, the context)")
+    q.add_argument("--png", default=None, metavar="PATH", help="write the figure here instead of DIR/query.png")
+    q.add_argument("--no-png", action="store_true", help="no figure")
     q.set_defaults(func=_cmd_query)
-    q = sub.add_parser("add", help="add a recorded demonstration")
+    q = sub.add_parser("add", help="add recorded demonstrations", parents=[common])
     q.add_argument("dir")
-    q.add_argument("--demo", required=True, help=".npz with 'trajectory' (T, D) [and 'context' (D_s,)]")
+    q.add_argument("--demo", required=True, help=".npz with 'trajectories' (T, D) or (N, T, D) "
+                   "[and 'contexts' (D_s,) or (N, D_s)], see data/README.md")
     q.add_argument("--context", type=float, nargs="+", default=None)
+    q.add_argument("--resample", action="store_true", help="interpolate other lengths onto the task's T samples")
+    q.add_argument("--allow-duplicate", action="store_true", help="add a demonstration already in the session")
     q.set_defaults(func=_cmd_add)
-    q = sub.add_parser("run", help="automatic loop with the task's demonstrator")
+    q = sub.add_parser("run", help="automatic loop with the task's demonstrator", parents=[common])
     q.add_argument("dir")
     q.add_argument("--iterations", type=int, required=True, help="total requested demonstrations to reach")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=_cmd_run)
-    q = sub.add_parser("status", help="history table and curves")
+    q = sub.add_parser("status", help="history table and curves", parents=[common])
     q.add_argument("dir")
+    q.add_argument("--png", default=None, metavar="PATH", help="write the figure here instead of DIR/status.png")
+    q.add_argument("--no-png", action="store_true", help="no figure")
     q.set_defaults(func=_cmd_status)
+    q = sub.add_parser("tasks", help="list the installed tasks", parents=[common])
+    q.set_defaults(func=_cmd_tasks)
+    q = sub.add_parser("demo", help="the main job: active learning on the committed pouring database "
+                       "(no physics), learning curve + uncertainty heatmap", parents=[common])
+    q.add_argument("dir")
+    q.add_argument("--dims", type=int, default=2, choices=[1, 2])
+    q.add_argument("--iterations", type=int, default=10)
+    q.add_argument("--strategy", default="ours", help="ours | random | gp | conkey19")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--force", action="store_true", help="replace another session in DIR")
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=_cmd_demo)
     return p
 
 
+def _error_line(exc: BaseException) -> str:
+    from lfd.context_active import SessionCorrupt
+    from lfd.io import LockTimeout
+    from lfd.tasks import TaskError, UntrustedTask
+
+    if isinstance(exc, (CLIError, SessionCorrupt, TaskError, UntrustedTask, LockTimeout)):
+        msg = str(exc)
+    elif isinstance(exc, OSError):
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        if exc.errno == errno.ENOSPC:
+            msg = f"no space left on the device while writing{where}; nothing was committed"
+        elif _read_only(exc):
+            msg = f"cannot write{where}: {exc.strerror or exc} (read-only session folder?); nothing was committed"
+        else:
+            msg = f"{type(exc).__name__}{where}: {exc.strerror or exc}"
+    else:
+        msg = f"{type(exc).__name__}: {exc}"
+    return "error: " + " ".join(msg.split())  # one line
+
+
 def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
         return int(args.func(args) or 0)
-    except CLIError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0) if isinstance(exc.code, int) else 0
+    except KeyboardInterrupt:
+        print("error: interrupted (the last committed state is kept)", file=sys.stderr)
+        return 130
+    except Exception as exc:  # every error path: one line, exit 2, nothing committed
+        if os.environ.get("LFD_DEBUG"):
+            raise
+        print(_error_line(exc), file=sys.stderr)
         return 2
 
 

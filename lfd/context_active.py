@@ -28,6 +28,7 @@ stopped with the same result as an uninterrupted one.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -51,7 +52,8 @@ from lfd.context_models import (
     epistemic_entropy,
     make_model,
 )
-from lfd.io import atomic_write_bytes, to_jsonable
+from lfd.io import clean_stale_temps, commit_temp, directory_lock, to_jsonable, write_temp
+from lfd.tasks import task_fingerprint
 
 __all__ = [
     "Strategy",
@@ -69,6 +71,9 @@ __all__ = [
     "LoopConfig",
     "ActiveLearningSession",
     "SessionCorrupt",
+    "SessionConflict",
+    "SavedState",
+    "read_state",
 ]
 
 
@@ -222,11 +227,73 @@ class LoopConfig:
 
 
 class SessionCorrupt(ValueError):
-    """The session folder holds a state that cannot be read."""
+    """The session folder holds a state that cannot be read (or one recorded under another task)."""
+
+
+class SessionConflict(RuntimeError):
+    """Another writer committed to the session folder since this session was read (re-read it)."""
 
 
 _STATE = "state.npz"
 _MODEL = "model.pt"
+_SESSION_FILES = (_STATE, _MODEL, "session.json")
+
+
+@dataclass(frozen=True)
+class SavedState:
+    """The parsed ``state.npz`` of a session folder: ``meta`` (JSON), ``contexts (N, D_s)``,
+    ``trajectories (N, T, D)`` and the SHA-256 ``digest`` of the file's bytes."""
+
+    meta: dict
+    contexts: np.ndarray
+    trajectories: np.ndarray
+    digest: str
+
+
+def _require(cond: bool, path: Path, what: str) -> None:
+    if not cond:
+        raise SessionCorrupt(f"{path} is not a valid session state: {what}")
+
+
+def read_state(directory: str | os.PathLike) -> SavedState:
+    """Read and validate ``DIRECTORY/state.npz`` without any task (never unpickles, never imports).
+
+    Raises ``FileNotFoundError`` if missing, ``OSError`` if unreadable and :class:`SessionCorrupt`
+    for anything else (truncated, not an ``.npz``, missing keys, malformed JSON, bad shapes, NaN).
+    """
+    path = Path(directory) / _STATE
+    if not path.is_file():
+        raise FileNotFoundError(f"no session in {directory} (missing {_STATE})")
+    data = path.read_bytes()
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            missing = {"meta", "contexts", "trajectories"} - set(z.files)
+            _require(not missing, path, f"missing arrays {sorted(missing)}")
+            meta = json.loads(str(z["meta"][()]))
+            contexts, trajectories = np.asarray(z["contexts"]), np.asarray(z["trajectories"])
+    except SessionCorrupt:
+        raise
+    except Exception as exc:  # BadZipFile, EOFError, JSONDecodeError, ValueError (pickles) ...
+        raise SessionCorrupt(f"cannot read {path}: {type(exc).__name__}: {exc}") from exc
+    _require(isinstance(meta, dict), path, "meta is not a JSON object")
+    _require(isinstance(meta.get("config"), dict), path, "meta.config missing")
+    _require(isinstance(meta.get("rng"), dict), path, "meta.rng missing")
+    hist = meta.get("history")
+    _require(isinstance(hist, list) and all(isinstance(h, dict) for h in hist), path, "meta.history not a list")
+    for arr, nd, name in ((contexts, 2, "contexts"), (trajectories, 3, "trajectories")):
+        _require(arr.ndim == nd and arr.dtype.kind == "f", path, f"{name} must be a {nd}-D float array")
+        _require(bool(np.all(np.isfinite(arr))), path, f"{name} contains NaN/inf")
+    _require(contexts.shape[0] == trajectories.shape[0], path, "contexts and trajectories differ in length")
+    src = meta.get("sources", [])
+    _require(isinstance(src, list) and len(src) in (0, contexts.shape[0]), path, "meta.sources malformed")
+    return SavedState(meta, contexts.astype(np.float64), trajectories.astype(np.float64),
+                      hashlib.sha256(data).hexdigest())
+
+
+def _fingerprint_diff(saved: dict, task: Task) -> list[str]:
+    now = to_jsonable(task_fingerprint(task))
+    return [f"{k}: saved {saved.get(k)!r}, task {now[k]!r}" for k in ("trajectory_shape", "bounds", "names",
+                                                                     "candidates") if saved.get(k) != now[k]]
 
 
 @dataclass
@@ -252,56 +319,126 @@ class ActiveLearningSession:
     history: list[dict] = field(default_factory=list)
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     sources: list[str] = field(default_factory=list)
+    task_spec: dict | None = None  #: how the task was named and constructed (stored in state.npz)
+    _base_digest: str | None = field(default=None, repr=False, compare=False)  #: state.npz this was read from
 
     # -------------------------------------------------------------- construction & persistence
     @classmethod
     def create(cls, task: Task, config: LoopConfig, directory: str | os.PathLike | None = None,
-               *, initial: bool = True) -> ActiveLearningSession:
-        """A new session; with ``initial`` the ``n_init`` random demonstrations are taken now."""
+               *, initial: bool = True, task_spec: dict | None = None) -> ActiveLearningSession:
+        """A new session; with ``initial`` the ``n_init`` random demonstrations are taken now.
+
+        With a ``directory`` that already holds a state, saving raises :class:`SessionConflict`
+        (build the session without a directory, then set it and ``save(replace=True)``).
+        ``task_spec`` (JSON) is stored with the state (the CLI keeps the task name there)."""
         if not isinstance(task, Task):
             raise TypeError(f"task must implement the Task protocol, got {type(task).__name__}")
         T, D = task.trajectory_shape
         sess = cls(task=task, config=config, directory=Path(directory) if directory is not None else None,
                    contexts=np.zeros((0, task.context_space.dim)), trajectories=np.zeros((0, T, D)),
-                   rng=np.random.default_rng(config.seed))
+                   rng=np.random.default_rng(config.seed), task_spec=task_spec)
         if initial:
             sess.initialize()
         return sess
 
     @classmethod
-    def load(cls, task: Task, directory: str | os.PathLike) -> ActiveLearningSession:
-        """Read a session saved by :meth:`save` (``task`` must be the one it was created with)."""
-        directory = Path(directory)
-        path = directory / _STATE
-        if not path.exists():
-            raise FileNotFoundError(f"no session in {directory} (missing {_STATE})")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                contexts, trajectories = z["contexts"].astype(np.float64), z["trajectories"].astype(np.float64)
-        except (OSError, ValueError, KeyError) as exc:
-            raise SessionCorrupt(f"cannot read {path}: {exc}") from exc
-        cfg = LoopConfig(**meta["config"])
-        rng = np.random.default_rng()
-        rng.bit_generator.state = meta["rng"]
-        return cls(task=task, config=cfg, directory=directory, contexts=contexts, trajectories=trajectories,
-                   history=meta["history"], rng=rng, sources=meta.get("sources", []))
+    def load(cls, task: Task, directory: str | os.PathLike, state: SavedState | None = None) -> ActiveLearningSession:
+        """Read a session saved by :meth:`save` (``state``: an already parsed :func:`read_state`).
 
-    def save(self) -> None:
-        """Atomically write ``state.npz`` (and ``model.pt``) when the session has a directory."""
-        if self.directory is None:
-            return
+        Raises :class:`SessionCorrupt` when the state cannot be read or was recorded under a task
+        with another fingerprint (trajectory shape, context box, names, candidate set).
+        """
+        directory = Path(directory)
+        st = read_state(directory) if state is None else state
+        path = directory / _STATE
+        meta = st.meta
+        try:
+            cfg = LoopConfig(**meta["config"])
+        except (TypeError, ValueError) as exc:
+            raise SessionCorrupt(f"{path}: invalid loop settings: {exc}") from exc
+        fp = meta.get("task_fingerprint")
+        diff = _fingerprint_diff(fp, task) if isinstance(fp, dict) else []
+        T, D = (int(v) for v in task.trajectory_shape)
+        if st.trajectories.shape[1:] != (T, D):
+            diff.append(f"trajectories {st.trajectories.shape[1:]} vs trajectory_shape {(T, D)}")
+        if st.contexts.shape[1] != task.context_space.dim:
+            diff.append(f"contexts of dimension {st.contexts.shape[1]} vs {task.context_space.dim}")
+        if diff:
+            raise SessionCorrupt(f"{path} was recorded under another task ({'; '.join(dict.fromkeys(diff))})")
+        rng = np.random.default_rng()
+        try:
+            rng.bit_generator.state = meta["rng"]
+        except (TypeError, ValueError, KeyError) as exc:
+            raise SessionCorrupt(f"{path}: invalid random-generator state: {exc}") from exc
+        sources = [str(v) for v in meta.get("sources", [])] or ["?"] * st.contexts.shape[0]
+        spec = meta.get("task")
+        sess = cls(task=task, config=cfg, directory=directory, contexts=st.contexts, trajectories=st.trajectories,
+                   history=meta["history"], rng=rng, sources=sources,
+                   task_spec=spec if isinstance(spec, dict) else None)
+        sess._base_digest = st.digest
+        return sess
+
+    def _state_bytes(self) -> bytes:
         meta = {"config": asdict(self.config), "history": self.history, "rng": self.rng.bit_generator.state,
-                "sources": self.sources, "version": 1}
+                "sources": self.sources, "task": self.task_spec, "task_fingerprint": task_fingerprint(self.task),
+                "version": 2}
         buf = io.BytesIO()
         np.savez(buf, contexts=self.contexts, trajectories=self.trajectories,
-                 meta=np.array(json.dumps(to_jsonable(meta))))
+                 meta=np.array(json.dumps(to_jsonable(meta), allow_nan=False)))
+        return buf.getvalue()
+
+    def save(self, *, replace: bool = False) -> None:
+        """Commit the session to its directory (no-op without one).
+
+        Under the folder's advisory lock (:func:`lfd.io.directory_lock`): stale temporaries of
+        killed writers are removed, the state on disk is re-read and must be the one this session
+        was loaded from (else :class:`SessionConflict`: another process committed meanwhile; with
+        ``replace`` any existing state is overwritten), then ``state.npz`` is replaced atomically
+        (the commit point). ``model.pt`` (the last fitted BGMM model, with ``n_demos`` and the
+        ``state_sha256`` it belongs to) is written to a temporary file before and renamed after
+        the commit, so it never describes demonstrations that are not in ``state.npz``.
+        """
+        if self.directory is None:
+            return
+        data = self._state_bytes()
+        digest = hashlib.sha256(data).hexdigest()
         model = getattr(self, "_model", None)
-        if isinstance(model, BGMMContextModel) and model.promp is not None:
+        mbytes = None
+        if (isinstance(model, BGMMContextModel) and model.promp is not None
+                and getattr(self, "_model_n", None) == self.n_demos):
             mbuf = io.BytesIO()
-            torch.save({"n_demos": int(self.n_demos), **model.state_dict()}, mbuf)
-            atomic_write_bytes(self.directory / _MODEL, mbuf.getvalue())
-        atomic_write_bytes(self.directory / _STATE, buf.getvalue())  # the commit point
+            torch.save({"n_demos": int(self.n_demos), "state_sha256": digest, **model.state_dict()}, mbuf)
+            mbytes = mbuf.getvalue()
+        self.directory.mkdir(parents=True, exist_ok=True)
+        path = self.directory / _STATE
+        with directory_lock(self.directory):
+            clean_stale_temps(self.directory, _SESSION_FILES)
+            on_disk = hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+            if not replace and on_disk != self._base_digest:
+                raise SessionConflict(f"{path} was changed by another process since it was read"
+                                      if on_disk is not None and self._base_digest is not None
+                                      else f"{self.directory} already holds a session state")
+            mtmp = write_temp(self.directory / _MODEL, mbytes) if mbytes is not None else None
+            try:
+                commit_temp(write_temp(path, data), path)  # the commit point
+            except BaseException:
+                if mtmp is not None and mtmp.exists():
+                    mtmp.unlink()
+                raise
+            self._base_digest = digest
+            if mtmp is not None:
+                commit_temp(mtmp, self.directory / _MODEL)
+
+    def saved_model_state(self) -> dict | None:
+        """The state dict in ``model.pt`` if it belongs to the committed state this session holds
+        (its ``state_sha256`` matches), else ``None`` (missing, stale or unreadable)."""
+        if self.directory is None or self._base_digest is None:
+            return None
+        try:
+            sd = torch.load(self.directory / _MODEL, weights_only=True)
+        except Exception:
+            return None
+        return sd if isinstance(sd, dict) and sd.get("state_sha256") == self._base_digest else None
 
     # -------------------------------------------------------------- the loop
     @property
@@ -320,6 +457,7 @@ class ActiveLearningSession:
         model = make_model(self.config.strategy, self.config.n_basis, self.config.n_components)
         model.fit(self.contexts, self.trajectories, seed=self._fit_seed())
         self._model = model
+        self._model_n = self.n_demos  # save() writes model.pt only for the demonstrations it was fitted on
         return model
 
     def _asked(self, candidates: np.ndarray) -> np.ndarray:
@@ -339,6 +477,8 @@ class ActiveLearningSession:
 
     def add_demonstration(self, s: np.ndarray, trajectory: np.ndarray, source: str = "task") -> None:
         """Append a validated demonstration (does not save)."""
+        if np.iscomplexobj(s) or np.iscomplexobj(trajectory):
+            raise ValueError("context and trajectory must be real (got a complex array)")
         s = np.asarray(s, dtype=np.float64).reshape(-1)
         tr = np.asarray(trajectory, dtype=np.float64)
         if not self.task.context_space.contains(s):
@@ -351,6 +491,17 @@ class ActiveLearningSession:
         self.contexts = np.concatenate([self.contexts, s[None]], 0)
         self.trajectories = np.concatenate([self.trajectories, tr[None]], 0)
         self.sources.append(source)
+
+    def find_duplicate(self, s: np.ndarray, trajectory: np.ndarray) -> int | None:
+        """Index of a stored demonstration with exactly this context ``(D_s,)`` and trajectory
+        ``(T, D)``, or ``None``."""
+        s = np.asarray(s, dtype=np.float64).reshape(1, -1)
+        tr = np.asarray(trajectory, dtype=np.float64)
+        if self.n_demos == 0 or tr.shape != self.trajectories.shape[1:] or s.shape[1] != self.contexts.shape[1]:
+            return None
+        same = np.all(self.contexts == s, axis=1) & np.all(self.trajectories == tr[None], axis=(1, 2))
+        hits = np.flatnonzero(same)
+        return int(hits[0]) if hits.size else None
 
     def evaluate(self, model: ContextModel, with_cost: bool | None = None) -> dict[str, Any]:
         """Mean BGMM epistemic entropy over the entropy contexts and the mean task cost over the test

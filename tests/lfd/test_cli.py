@@ -1,11 +1,6 @@
 """lfd-active end to end: init, query, run, kill and resume, status, add, bad files (lfd-train: test_train_cli)."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +10,7 @@ import torch
 from lfd.cli import main_active
 
 ROOT = Path(__file__).resolve().parents[2]
-TASK = "experiments.pouring.task:SyntheticTiltTask"
+TASK = "experiments.pouring.task:SyntheticTiltTask"  # the value of the installed entry point synthetic-tilt
 
 
 def _init(d, *extra):
@@ -34,7 +29,7 @@ def _strip(history):
     return [{k: v for k, v in h.items() if k != "eval_seconds"} for h in history]
 
 
-def test_cli_end_to_end_with_killed_run(tmp_path, capsys):
+def test_cli_end_to_end_with_interrupted_run(tmp_path, capsys, monkeypatch):
     a, b = tmp_path / "a", tmp_path / "b"
     _init(a)
     capsys.readouterr()
@@ -48,41 +43,44 @@ def test_cli_end_to_end_with_killed_run(tmp_path, capsys):
     # The query printed before equals the context the run then asked first.
     assert np.allclose(_state(a)[0][2], [q["context"]["pitcher_fill"], q["context"]["mug_fill"]])
 
-    # A slow teacher (0.25 s per demonstration) so that the run can be killed in the middle.
-    _init(b, "--task-arg", "delay=0.25")
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "lfd.cli", "active", "run", str(b), "--iterations", "4", "--no-progress"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    t0 = time.time()
-    while time.time() - t0 < 60:
-        if len(_state(b)[2]["history"]) >= 2:  # first requested demonstration checkpointed
-            break
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done = _state(b)[2]["history"][-1]["n_requested"]
-    assert 1 <= done < 4, "the run must have been interrupted mid-way"
-    assert main_active(["run", str(b), "--iterations", "4", "--no-progress"]) == 0
+    # A teacher interrupted during the second requested demonstration (Ctrl-C; SIGKILLs from
+    # another process are in test_cli_faults.py): the first one is kept, the run resumes.
+    from lfd.context_active import ActiveLearningSession
+
+    _init(b)
+    real, calls = ActiveLearningSession.add_demonstration, []
+
+    def interrupted(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(ActiveLearningSession, "add_demonstration", interrupted)
+    assert main_active(["run", str(b), "--iterations", "3", "--no-progress"]) == 130
+    monkeypatch.undo()
+    assert _state(b)[2]["history"][-1]["n_requested"] == 1
+    assert main_active(["run", str(b), "--iterations", "3", "--no-progress"]) == 0
 
     # Same as an uninterrupted run of the same session.
     c = tmp_path / "c"
-    _init(c, "--task-arg", "delay=0.25")
-    assert main_active(["run", str(c), "--iterations", "4", "--no-progress"]) == 0
+    _init(c)
+    assert main_active(["run", str(c), "--iterations", "3", "--no-progress"]) == 0
     cb, tb, mb = _state(b)
     cc, tc, mc = _state(c)
     np.testing.assert_array_equal(cb, cc)
     np.testing.assert_array_equal(tb, tc)
     assert _strip(mb["history"]) == _strip(mc["history"])
     assert mb["rng"] == mc["rng"]
-    assert len(mb["history"]) == 5  # initial + 4 requests, none lost, none duplicated
+    assert len(mb["history"]) == 4  # initial + 3 requests, none lost, none duplicated
 
     capsys.readouterr()
     assert main_active(["status", str(b)]) == 0
     table = capsys.readouterr().out
-    assert "requested" in table and len(table.splitlines()) >= 8
+    assert "requested" in table and len(table.splitlines()) >= 6
     assert (b / "status.png").stat().st_size > 0
     state = torch.load(b / "model.pt", weights_only=True)
-    assert state["n_demos"] == 6
+    assert state["n_demos"] == 5
 
 
 def test_add_demo_and_malformed_files(tmp_path, capsys):
@@ -105,11 +103,11 @@ def test_add_demo_and_malformed_files(tmp_path, capsys):
     np.savez(tmp_path / "noctx.npz", trajectory=np.zeros((30, 1)))
     cases = {
         "garbage.npz": "not a readable .npz",
-        "nokey.npz": "expected a key 'trajectory'",
+        "nokey.npz": "expected a key 'trajectories'",
         "shape.npz": r"trajectory must have shape (30, 1)",
         "nan.npz": "finite",
         "ctx.npz": "outside the task's context space",
-        "ctxdim.npz": "'context' must hold 2 numbers",
+        "ctxdim.npz": "'contexts' must hold 2 numbers",
         "noctx.npz": "no context",
         "missing.npz": "does not exist",
     }
