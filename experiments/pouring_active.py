@@ -59,15 +59,15 @@ def study_settings(dims: int, quick: bool, proxy: bool = False) -> dict[str, Any
         loop = {"eval_at": (0, 1, 2)} if dims == 2 else {"eval_at": (0, 1, 2), "search": "tpe", "tpe_evals": 8}
         return {"task": task, "task_kwargs": kw, "reps": 1, "iterations": 2, "loop": loop}
     # Test grids and evaluation points are sized for a 2-core machine (the thesis gives neither):
-    # the physics task cost at 6 (1D, 2D) or 5 (3D) request counts on 5 (1D), 3 x 3 (2D) or
-    # 2 x 2 x 2 (3D) test contexts; the epistemic entropy and the proxy are recorded after every
-    # request.
+    # the physics task cost at 0, 5, 10 and 20 requests (every count the thesis's claims name) on 5
+    # (1D), 3 x 3 (2D) or 2 x 2 x 2 (3D) test contexts; the epistemic entropy and the physics-free
+    # proxy (held-out trajectory error) are recorded after every request.
     if dims == 1:
         kw = {"dims": 1, "database": str(_DATA / "pouring_1d.npz"), "n_test": 5}
-        loop = {"eval_at": (0, 2, 5, 10, 15, 20)}
+        loop = {"eval_at": (0, 5, 10, 20)}
     elif dims == 2:
         kw = {"dims": 2, "database": str(_DATA / "pouring_2d.npz"), "n_test": 3}
-        loop = {"eval_at": (0, 2, 5, 10, 15, 20)}
+        loop = {"eval_at": (0, 5, 10, 20)}
     else:
         kw = {"dims": 3, "n_test": 2, "n_entropy": 6}
         loop = {"eval_at": (0, 5, 10, 15, 20), "search": "tpe", "tpe_evals": 60}
@@ -174,7 +174,7 @@ def stopping_analysis(results: list[dict], cost_key: str, threshold: float, pati
                                                            if x["fires_at"] is not None])) if fires else None}
 
 
-_LABELS = {"mean_entropy": "mean epistemic entropy H_lower (nats, Eq. 7.20)",
+_LABELS = {"mean_entropy": "mean epistemic entropy H_lower (nats, Eq. 7.20)",  # see ActiveLearningSession
            "cost": "task cost |spheres in mug − desired| (spheres)",
            "cost_proxy": "task cost: RMS tilt error on test grid (deg)",
            "traj_error": "held-out trajectory RMS error (rad)"}
@@ -196,8 +196,13 @@ def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool):
             n, m, sd = (np.asarray(data[st][k]) for k in ("n", "mean", "std"))
             ax.plot(n, m, "o-", color=f"C{j}", label=f"{names[st]} (mean ± std)", ms=3)
             ax.fill_between(n, m - sd, m + sd, color=f"C{j}", alpha=0.15)
+        if key == "mean_entropy":
+            # Section 7.4.1 caps the mixture at min(5, n_demos - 1) components: with n_init = 2 the
+            # cap grows until 4 requests, each new component narrowing the context support.
+            ax.axvline(4, color="0.5", ls=":", label="component cap reaches 5 (Sec. 7.4.1)")
         ax.set_xlabel("number of requested demonstrations")
         ax.set_ylabel(_LABELS["cost_proxy" if (key == "cost" and proxy) else key])
+        ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
         ax.legend(fontsize=8)
     panel = "a/b" if len(keys) > 1 else "a"
     fig.suptitle(f"Simulated pouring, {dims}D context (cf. Fig. {fig_no}{panel})"

@@ -110,3 +110,14 @@ def test_epistemic_ratio_and_stopping_point():
         stopping_point(hist, 0.0)
     with pytest.raises(ValueError, match="patience"):
         stopping_point(hist, 0.5, patience=0)
+
+
+def test_status_prints_the_stopping_rule(capsys):
+    from lfd.cli import _print_stopping
+
+    hist = [{"n_requested": i, "epistemic_ratio_max": r} for i, r in enumerate([3.0, 0.8, 0.6])]
+    _print_stopping(hist)
+    out = capsys.readouterr().out
+    assert "unlikely to help" in out and "since 1 requested" in out
+    _print_stopping(hist[:2])
+    assert "keep demonstrating" in capsys.readouterr().out
