@@ -48,6 +48,7 @@ from lfd.context_models import (
     Conkey19Model,
     ContextModel,
     GPContextModel,
+    ModelSetup,
     Strategy,
     epistemic_entropy,
     make_model,
@@ -74,6 +75,8 @@ __all__ = [
     "SessionConflict",
     "SavedState",
     "read_state",
+    "held_out_error",
+    "stopping_point",
 ]
 
 
@@ -152,7 +155,9 @@ class Task(Protocol):
     * ``entropy_contexts() -> (M, D_s)``: where the mean epistemic entropy is averaged.
 
     ``execute`` takes the trajectory rather than the model so that a task never depends on how the
-    policy was learned.
+    policy was learned. Optionally ``reference() -> (contexts (M, D_s), trajectories (M, T, D))`` or
+    ``None``: demonstrations (a database) for the physics-free proxy metric ``traj_error``
+    (:func:`held_out_error`) recorded beside the task cost.
     """
 
     context_space: ContextSpace
@@ -216,10 +221,12 @@ class LoopConfig:
     tpe_evals: int = 60
     eval_at: tuple[int, ...] | None = None  #: requested-demo counts where the task cost is measured (None: all)
     seed: int = 0
+    setup: str = "standardized"  #: BGMM-ProMP set-up (:class:`lfd.context_models.ModelSetup`)
 
     def __post_init__(self) -> None:
         Strategy.parse(self.strategy, "strategy")
         Search.parse(self.search, "search")
+        ModelSetup.parse(self.setup, "setup")
         if self.n_init < 2:
             raise ValueError(f"n_init must be >= 2 (the BGMM needs two demonstrations), got {self.n_init}")
         if self.eval_at is not None:
@@ -452,9 +459,13 @@ class ActiveLearningSession:
     def _fit_seed(self) -> int:
         return int(np.random.SeedSequence([self.config.seed, self.n_demos]).generate_state(1)[0])
 
+    def _make(self, strategy: str) -> ContextModel:
+        return make_model(strategy, self.config.n_basis, self.config.n_components, setup=self.config.setup,
+                          context_bounds=self.task.context_space.bounds)
+
     def fit(self) -> ContextModel:
         """Fit the strategy's model on the current demonstrations (deterministic given the data)."""
-        model = make_model(self.config.strategy, self.config.n_basis, self.config.n_components)
+        model = self._make(self.config.strategy)
         model.fit(self.contexts, self.trajectories, seed=self._fit_seed())
         self._model = model
         self._model_n = self.n_demos  # save() writes model.pt only for the demonstrations it was fitted on
@@ -510,9 +521,14 @@ class ActiveLearningSession:
         rec: dict[str, Any] = {"n_demos": self.n_demos, "n_requested": self.n_requested}
         ent_model = model if isinstance(model, BGMMContextModel) else None
         if ent_model is None:
-            ent_model = BGMMContextModel(Strategy.OURS, self.config.n_basis, self.config.n_components).fit(
-                self.contexts, self.trajectories, seed=self._fit_seed())
-        rec["mean_entropy"] = float(np.mean(ent_model.score(self.task.entropy_contexts())))
+            ent_model = self._make(Strategy.OURS.value).fit(self.contexts, self.trajectories, seed=self._fit_seed())
+        ent_contexts = self.task.entropy_contexts()
+        rec["mean_entropy"] = float(np.mean(ent_model.score(ent_contexts)))
+        rec["epistemic_ratio_max"] = float(np.max(ent_model.epistemic_ratio(ent_contexts)))
+        reference = getattr(self.task, "reference", None)
+        ref = reference() if callable(reference) else None
+        if ref is not None:  # the physics-free proxy: error to the held-out demonstrations
+            rec["traj_error"] = held_out_error(model, *ref, self.contexts)
         due = self.config.eval_at is None or self.n_requested in self.config.eval_at
         if with_cost if with_cost is not None else due:
             S = self.task.test_contexts()
@@ -581,6 +597,52 @@ class ActiveLearningSession:
         if bar is not None:
             bar.close()
         return self.history
+
+
+def stopping_point(history: Sequence[dict], threshold: float = 1.0, patience: int = 2) -> int | None:
+    """Requested-demonstration count at which more demonstrations are unlikely to help, or ``None``.
+
+    The rule (beyond the thesis; its Section 7.5 names when to stop asking as future work): the
+    largest epistemic-to-aleatoric variance ratio over the context space
+    (:meth:`lfd.context_models.BGMMContextModel.epistemic_ratio`, recorded as
+    ``epistemic_ratio_max``) has stayed below ``threshold`` for ``patience`` consecutive models:
+    nowhere would a demonstration remove more than that fraction of the demonstrations' own
+    variability. The default 1 is the natural unit: everywhere the model's ignorance is already
+    smaller than the variability between the teacher's own demonstrations. Returns the
+    ``n_requested`` of the first model of that run.
+    """
+    if not (threshold > 0 and math.isfinite(threshold)):
+        raise ValueError(f"threshold must be a positive float, got {threshold!r}")
+    if not isinstance(patience, int) or patience < 1:
+        raise ValueError(f"patience must be a positive int, got {patience!r}")
+    run = 0
+    for i, h in enumerate(history):
+        r = h.get("epistemic_ratio_max")
+        run = run + 1 if r is not None and r < threshold else 0
+        if run >= patience:
+            return int(history[i - patience + 1]["n_requested"])
+    return None
+
+
+def held_out_error(model: ContextModel, contexts: np.ndarray, trajectories: np.ndarray,
+                   demonstrated: np.ndarray) -> float:
+    """Mean over the reference contexts not yet demonstrated of the RMS error (task units) between
+    the model's mean trajectory and the reference demonstration there.
+
+    Args:
+        model: a fitted :class:`ContextModel`.
+        contexts: (M, D_s) reference contexts (e.g. a whole demonstration database).
+        trajectories: (M, T, D) their demonstrations.
+        demonstrated: (N, D_s) contexts already demonstrated (left out of the mean).
+    """
+    S = np.asarray(contexts, dtype=np.float64)
+    Y = np.asarray(trajectories, dtype=np.float64)
+    d = np.asarray(demonstrated, dtype=np.float64).reshape(-1, S.shape[1])
+    held = ~(np.abs(S[:, None, :] - d[None, :, :]).max(-1) < 1e-9).any(1) if d.size else np.ones(len(S), bool)
+    if not held.any():
+        raise ValueError("every reference context has been demonstrated: no held-out demonstration left")
+    pred = model.trajectory(S[held])  # (M', T, D)
+    return float(np.sqrt(((pred - Y[held]) ** 2).mean(axis=(1, 2))).mean())
 
 
 def curves(history: Sequence[dict], key: str) -> tuple[np.ndarray, np.ndarray]:

@@ -217,6 +217,25 @@ class BGMMContextModel(ContextModel):
         with torch.no_grad():
             return epistemic_entropy(self.bgmm, _as_t(s).reshape(-1, self.n_context), self.n_context).numpy()
 
+    def epistemic_ratio(self, s: np.ndarray) -> np.ndarray:
+        """Epistemic-to-aleatoric variance ratio of ``p(w | s)`` at contexts ``s (M, D_s)`` → (M,).
+
+        Per component the split (7.12)–(7.14) of the conditional scale is ``δ²/(ν + D_in) · S``
+        (epistemic) against ``ν/(ν + D_in) · S`` (aleatoric); mixed with the conditional weights
+        (7.7), ``ρ(s) = Σ_k π_k δ_k² tr S_k / Σ_k π_k ν_k tr S_k``. Scale-free: how much the model's
+        ignorance at ``s`` adds to the demonstrations' own variability there. A demonstration at
+        ``s`` can remove at most the epistemic part, so a small ``max_s ρ(s)`` says more
+        demonstrations are unlikely to change the policy (the stopping rule of
+        :func:`lfd.context_active.stopping_point`, beyond the thesis, Section 7.5's outlook).
+        """
+        with torch.no_grad():
+            parts = self.bgmm.conditional_parts(_as_t(s).reshape(-1, self.n_context), list(range(self.n_context)))
+            pi = torch.softmax(parts.log_weights, -1)  # (M, K), Eq. (7.7)
+            tr = parts.schur.diagonal(dim1=-2, dim2=-1).sum(-1)  # (M, K)
+            num = (pi * parts.delta2 * tr).sum(-1)
+            den = (pi * parts.df * tr).sum(-1)
+            return (num / den).numpy()
+
     def state_dict(self) -> dict[str, Any]:
         """Tensors of the fitted model (ProMP predictive and BGMM posterior) for ``torch.save``."""
         return {"promp": self.promp.state_dict(), "bgmm": self.bgmm.state_dict()}

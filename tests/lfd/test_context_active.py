@@ -193,10 +193,14 @@ def test_resume_equals_uninterrupted(tmp_path, strategy):
 
 
 def test_entropy_falls_with_ours_on_synthetic_task():
-    """Sanity of the whole loop: the mean epistemic entropy ends lower than it started."""
+    """Sanity of the whole loop: once the mixture has more than one component (from the first request
+    on: with 2 demonstrations Section 7.4.1's cap allows one), the mean epistemic entropy falls with
+    every request; the task cost and the held-out trajectory error end lower than they started."""
     task = SyntheticTiltTask(dims=1, n_candidates=30)
     sess = ActiveLearningSession.create(task, LoopConfig(strategy="ours", seed=2, n_basis=8))
     sess.run(6)
     ent = [h["mean_entropy"] for h in sess.history]
-    assert ent[-1] < ent[0]
+    assert all(b < a for a, b in zip(ent[2:], ent[3:])), ent
+    assert ent[-1] < ent[1]
     assert sess.history[-1]["cost"] < sess.history[0]["cost"]
+    assert sess.history[-1]["traj_error"] < sess.history[0]["traj_error"]
