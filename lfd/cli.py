@@ -497,9 +497,26 @@ def _cmd_status(args) -> int:
     directory = Path(args.dir)
     sess, spec = _open(directory, args.trust)
     _print_table(sess, spec)
+    _print_stopping(sess.history)
     if sess.history:
         _emit_png(_plot_curves(sess), directory, "status.png", args.png, args.no_png, "curves")
     return 0
+
+
+def _print_stopping(history) -> None:
+    """The stopping rule (:func:`lfd.context_active.stopping_point`, beyond the thesis)."""
+    from lfd.context_active import stopping_point
+
+    ratios = [h.get("epistemic_ratio_max") for h in history if h.get("epistemic_ratio_max") is not None]
+    if not ratios:
+        return
+    at = stopping_point(history)
+    if at is None:
+        print(f"stopping rule: keep demonstrating (largest epistemic/aleatoric variance ratio {ratios[-1]:.2f}, "
+              f"stop below 1 for 2 models)")
+    else:
+        print(f"stopping rule: more demonstrations are unlikely to help (epistemic below aleatoric variance "
+              f"everywhere since {at} requested demonstrations; now {ratios[-1]:.2f})")
 
 
 def _cmd_tasks(args) -> int:

@@ -193,9 +193,10 @@ def test_resume_equals_uninterrupted(tmp_path, strategy):
 
 
 def test_entropy_falls_with_ours_on_synthetic_task():
-    """Sanity of the whole loop: once the mixture has more than one component (from the first request
-    on: with 2 demonstrations Section 7.4.1's cap allows one), the mean epistemic entropy falls with
-    every request; the task cost and the held-out trajectory error end lower than they started."""
+    """Sanity of the whole loop on a small synthetic task: after the first request (2 demonstrations
+    allow one component under Section 7.4.1's cap) the mean epistemic entropy falls with every request
+    here; the task cost and the held-out trajectory error end lower than they started. (On the 1D
+    pouring database the mean rises until the cap reaches 5 components, see docs/results.)"""
     task = SyntheticTiltTask(dims=1, n_candidates=30)
     sess = ActiveLearningSession.create(task, LoopConfig(strategy="ours", seed=2, n_basis=8))
     sess.run(6)
