@@ -1,22 +1,46 @@
-"""Iterative LQR by dynamic programming, returning the local feedback controller of Eq. (6.3).
+"""Iterative LQR / control-bounded DDP returning the local feedback controller of Eq. (6.3).
 
 Problem (Eqs. 6.1–6.2), batched over independent problems ``*B``::
 
-    min_u  c_T(x_T) + Σ_{t=0}^{T-1} c_t(x_t, u_t)    s.t.  x_{t+1} = f(x_t, u_t),  x_0 given.
+    min_u  c_T(x_T) + Σ_{t=0}^{T-1} c_t(x_t, u_t)    s.t.  x_{t+1} = f(x_t, u_t),  x_0 given,
+           (optionally u_lower ≤ u_t ≤ u_upper).
 
-Each iteration linearises the dynamics (``A_t = ∂f/∂x``, ``B_t = ∂f/∂u``) and takes a second-order
-expansion of the costs along the nominal trajectory, all with ``torch.func`` (``jacrev`` /
-``hessian``, vmapped over time and problems), runs the Riccati-like backward pass (second-order
-dynamics terms dropped: iLQR, not DDP) and a backtracking forward pass
+Each iteration linearises the dynamics (``A_t = ∂f/∂x``, ``B_t = ∂f/∂u``; constant and never
+recomputed for :class:`~control.shooting.LinearDynamics`) and takes a second-order expansion of the
+costs (``torch.func`` vmapped over time and problems, or the costs' own ``derivatives`` method, see
+:class:`QuadraticRunningCost`), runs the Riccati-like backward pass (second-order dynamics terms
+dropped: iLQR) and a backtracking forward pass
 
     u_t = û_t + K_t (x_t - x̂_t) + α k_t,                                          Eq. (6.3)
 
 accepting the first ``α ∈ {1, ½, ¼, …}`` whose actual decrease is at least ``armijo`` times the
-predicted one. ``Q_uu`` gets a Levenberg term ``μ I``; ``μ`` grows when ``Q_uu + μ I`` is not
-positive definite or the line search fails, and shrinks after a successful step.
+predicted one. The control Hessian gets a Levenberg term ``μ I``; ``μ`` grows when the
+backward pass meets a non-positive-definite ``Q_uu`` or the line search fails, and shrinks after a
+successful step.
 
-The returned ``K``, ``k`` come from a backward pass around the returned nominal ``(x, u)``, so
-``u_t + K_t (x - x_t) + k_t`` is the local feedback law at the solution (``k ≈ 0`` once converged).
+Control bounds (control-bounded DDP, Tassa, Mansard & Todorov, ICRA 2014): ``k_t`` solves the box QP
+``min ½kᵀQ_uu k + Q_uᵀk, u_lower − û_t ≤ k ≤ u_upper − û_t`` (:func:`control.boxqp.box_qp`), the rows
+of ``K_t`` of clamped controls are zero and its free rows are ``−Q_ff⁻¹ Q_fx``; the forward pass
+clamps the controls.
+
+Recursions (``recursion``): ``"sequential"`` runs the textbook per-step loops; ``"scan"`` the
+parallel-in-time ones of :mod:`control.scan` (the Riccati pass by the associative scan of Särkkä &
+García-Fernández 2023; with bounds, repeated with the clamped sets fixed until they agree with the
+box QPs — then it equals the sequential pass; linear dynamics: closed-loop and open-loop rollouts as
+affine scans, all line-search steps at once); ``"auto"`` picks the scan from
+:data:`control.scan.SCAN_MIN_HORIZON` steps. Two documented differences of the scan path: μ is added
+to ``l_uu`` (so the value function includes ``½ μ‖δu‖²``; with ``μ = 0`` both are equal to round-off),
+and for linear dynamics with bounds the forward pass clamps ``û + α(k + K δx_lin)`` of the
+unclamped linear closed loop (then rolls the clamped controls out exactly) instead of clamping
+inside the loop. The scan needs ``l_uu + μI ≻ 0``; otherwise that pass falls back to the sequential
+one.
+
+Gradients (issue 15): the iterations run under ``torch.no_grad``. When grad mode is on at the call,
+a final pass at the solution recomputes ``x`` (a rollout from the given ``x0`` with the returned
+``u``), the cost, and ``K``, ``k`` (derivatives and backward pass) with autograd, so they are
+graph-connected to ``x0`` and to tensors the callables close over; ``u`` itself is the solver's
+(detached) optimum — differentiate the solution map with :mod:`control.implicit`. Call under
+``torch.no_grad()`` to skip that pass.
 
 Counting: ``n_f`` counts objective evaluations (one rollout of ``T`` dynamics steps plus the costs),
 ``n_j`` derivative evaluations (one set of ``A_t, B_t`` and cost derivatives along a trajectory).
@@ -29,13 +53,26 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
-from torch.func import hessian, jacrev, vmap
+from torch import Tensor
+from torch.func import jacfwd, jacrev, vmap
 
-__all__ = ["ILQRResult", "ilqr", "rollout", "trajectory_cost"]
+from control.boxqp import box_qp, free_solve
+from control.scan import affine_recursion, lqr_backward, use_scan
+from control.shooting import LinearDynamics
 
-Dynamics = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-RunningCost = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
-TerminalCost = Callable[[torch.Tensor], torch.Tensor]
+__all__ = [
+    "ILQRResult",
+    "QuadraticRunningCost",
+    "QuadraticTerminalCost",
+    "ilqr",
+    "rollout",
+    "trajectory_cost",
+]
+
+Dynamics = Callable[[Tensor, Tensor], Tensor]
+RunningCost = Callable[[Tensor, Tensor, Tensor], Tensor]
+TerminalCost = Callable[[Tensor], Tensor]
+Jacobians = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
 
 
 @dataclass
@@ -55,21 +92,67 @@ class ILQRResult:
         n_j: derivative evaluations per problem ``(*B,)`` long.
         history: per-iteration records ``{"cost": (*B,), "mu": (*B,), "alpha": (*B,)}``; entry 0 is
             the initial guess (``alpha`` NaN).
+        recursion: ``"scan"`` or ``"sequential"``, the backward pass used last.
     """
 
-    x: torch.Tensor
-    u: torch.Tensor
-    K: torch.Tensor
-    k: torch.Tensor
-    cost: torch.Tensor
-    converged: torch.Tensor
+    x: Tensor
+    u: Tensor
+    K: Tensor
+    k: Tensor
+    cost: Tensor
+    converged: Tensor
     iterations: int
-    n_f: torch.Tensor
-    n_j: torch.Tensor
-    history: list[dict[str, torch.Tensor]] = field(default_factory=list)
+    n_f: Tensor
+    n_j: Tensor
+    history: list[dict[str, Tensor]] = field(default_factory=list)
+    recursion: str = "sequential"
 
 
-def rollout(dynamics: Dynamics, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+class QuadraticRunningCost:
+    """``c(x, u) = ½xᵀQx + xᵀN u + ½uᵀRu + qᵀx + rᵀu`` (Crocoddyl's LQR cost) with exact derivatives.
+
+    Args:
+        Q: ``(n, n)``; R: ``(m, m)``; N: ``(n, m)`` or None; q: ``(n,)`` or None; r: ``(m,)`` or None.
+    """
+
+    def __init__(self, Q: Tensor, R: Tensor, N: Tensor | None = None, q: Tensor | None = None,
+                 r: Tensor | None = None) -> None:  # fmt: skip
+        n, m = Q.shape[-1], R.shape[-1]
+        if Q.shape != (n, n) or R.shape != (m, m):
+            raise ValueError(f"Q must be (n, n) and R (m, m), got {tuple(Q.shape)}, {tuple(R.shape)}")
+        self.Q, self.R = Q, R
+        self.N = Q.new_zeros(n, m) if N is None else N
+        self.q = Q.new_zeros(n) if q is None else q
+        self.r = R.new_zeros(m) if r is None else r
+
+    def __call__(self, x: Tensor, u: Tensor, t: Tensor | None = None) -> Tensor:
+        return ((0.5 * x @ self.Q + u @ self.N.mT + self.q) * x).sum(-1) + ((0.5 * u @ self.R + self.r) * u).sum(-1)
+
+    def derivatives(self, x: Tensor, u: Tensor, t: Tensor | None = None) -> tuple[Tensor, ...]:
+        """``l_x (..., n), l_u (..., m), l_xx (..., n, n), l_ux (..., m, n), l_uu (..., m, m)``."""
+        lead = x.shape[:-1]
+        n, m = x.shape[-1], u.shape[-1]
+        lx = x @ self.Q + u @ self.N.mT + self.q
+        lu = u @ self.R + x @ self.N + self.r
+        return (lx, lu, self.Q.expand(*lead, n, n), self.N.mT.expand(*lead, m, n), self.R.expand(*lead, m, m))
+
+
+class QuadraticTerminalCost:
+    """``c_T(x) = ½xᵀQx + qᵀx`` with exact derivatives. Args: Q ``(n, n)``; q ``(n,)`` or None."""
+
+    def __init__(self, Q: Tensor, q: Tensor | None = None) -> None:
+        self.Q = Q
+        self.q = Q.new_zeros(Q.shape[-1]) if q is None else q
+
+    def __call__(self, x: Tensor) -> Tensor:
+        return ((0.5 * x @ self.Q + self.q) * x).sum(-1)
+
+    def derivatives(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``v_x (..., n)``, ``V_xx (..., n, n)``."""
+        return x @ self.Q + self.q, self.Q.expand(*x.shape[:-1], *self.Q.shape)
+
+
+def rollout(dynamics: Dynamics, x0: Tensor, u: Tensor) -> Tensor:
     """Open-loop rollout ``x_{t+1} = f(x_t, u_t)``.
 
     Args:
@@ -77,17 +160,20 @@ def rollout(dynamics: Dynamics, x0: torch.Tensor, u: torch.Tensor) -> torch.Tens
         x0: ``(*B, n)``; u: ``(*B, T, m)``.
 
     Returns:
-        ``(*B, T+1, n)``.
+        ``(*B, T+1, n)``. For :class:`~control.shooting.LinearDynamics` with a long horizon, an
+        affine scan (:func:`control.scan.affine_recursion`).
     """
+    if isinstance(dynamics, LinearDynamics) and use_scan(u.shape[-2], u.device):
+        A, B = dynamics.mats(x0)
+        xs = affine_recursion(A, u @ B.mT, x0)
+        return torch.cat([x0.unsqueeze(-2).expand(*xs.shape[:-2], 1, xs.shape[-1]), xs], -2)
     xs = [x0]
     for t in range(u.shape[-2]):
         xs.append(dynamics(xs[-1], u[..., t, :]))
     return torch.stack(xs, dim=-2)
 
 
-def trajectory_cost(
-    running_cost: RunningCost, terminal_cost: TerminalCost, x: torch.Tensor, u: torch.Tensor
-) -> torch.Tensor:
+def trajectory_cost(running_cost: RunningCost, terminal_cost: TerminalCost, x: Tensor, u: Tensor) -> Tensor:
     """``c_T(x_T) + Σ_t c_t(x_t, u_t)`` of Eq. (6.1).
 
     Args:
@@ -103,9 +189,9 @@ def trajectory_cost(
     return running_cost(x[..., :-1, :], u, t).sum(-1) + terminal_cost(x[..., -1, :])
 
 
-def _check_inputs(x0: torch.Tensor, u_init: torch.Tensor) -> None:
+def _check_inputs(x0: Tensor, u_init: Tensor) -> None:
     for name, v in (("x0", x0), ("u_init", u_init)):
-        if not isinstance(v, torch.Tensor):
+        if not isinstance(v, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(v).__name__}")
         if not v.is_floating_point():
             raise TypeError(f"{name} must be a floating-point tensor, got {v.dtype}")
@@ -124,12 +210,33 @@ def _check_inputs(x0: torch.Tensor, u_init: torch.Tensor) -> None:
         raise ValueError("x0 and u_init must have the same dtype and device")
 
 
+def _bounds(u_lower, u_upper, u_init: Tensor) -> tuple[Tensor, Tensor] | None:
+    """Bounds broadcast to ``(*B, T, m)`` (None when both are None)."""
+    if u_lower is None and u_upper is None:
+        return None
+    out = []
+    for name, v, inf in (("u_lower", u_lower, -math.inf), ("u_upper", u_upper, math.inf)):
+        v = torch.full_like(u_init, inf) if v is None else torch.as_tensor(v, dtype=u_init.dtype, device=u_init.device)
+        if torch.isnan(v).any():
+            raise ValueError(f"{name} must not contain NaN")
+        try:
+            v = v.expand_as(u_init)
+        except RuntimeError as e:
+            raise ValueError(
+                f"{name} must broadcast to u_init's shape {tuple(u_init.shape)}, got {tuple(v.shape)}"
+            ) from e
+        out.append(v)
+    if bool((out[0] > out[1]).any()):
+        raise ValueError("need u_lower <= u_upper")
+    return out[0], out[1]
+
+
 def ilqr(
     dynamics: Dynamics,
     running_cost: RunningCost,
     terminal_cost: TerminalCost,
-    x0: torch.Tensor,
-    u_init: torch.Tensor,
+    x0: Tensor,
+    u_init: Tensor,
     max_iter: int = 100,
     tol: float = 1e-6,
     rtol: float = 1e-8,
@@ -140,16 +247,24 @@ def ilqr(
     armijo: float = 1e-4,
     max_line_search: int = 12,
     terminal_vmap: bool = True,
+    *,
+    u_lower: Tensor | float | None = None,
+    u_upper: Tensor | float | None = None,
+    jacobians: Jacobians | None = None,
+    recursion: str = "auto",
 ) -> ILQRResult:
-    """Solve Eqs. (6.1)–(6.2) with iLQR and return the feedback controller of Eq. (6.3).
+    """Solve Eqs. (6.1)–(6.2) with iLQR (control-bounded DDP with bounds) and return Eq. (6.3).
 
     Args:
         dynamics: discrete dynamics ``f(x (..., n), u (..., m)) -> (..., n)``; must work on any
-            leading batch shape (it is vmapped for the Jacobians).
-        running_cost: ``c_t(x (..., n), u (..., m), t (...) long) -> (...)``.
-        terminal_cost: ``c_T(x (..., n)) -> (...)``.
+            leading batch shape (it is vmapped for the Jacobians unless it is a
+            :class:`~control.shooting.LinearDynamics` or ``jacobians`` is given).
+        running_cost: ``c_t(x (..., n), u (..., m), t (...) long) -> (...)``; if it has a method
+            ``derivatives(x, u, t) -> (l_x, l_u, l_xx, l_ux, l_uu)`` (e.g.
+            :class:`QuadraticRunningCost`), that is used instead of autodiff.
+        terminal_cost: ``c_T(x (..., n)) -> (...)``; optional ``derivatives(x) -> (v_x, V_xx)``.
         x0: initial states ``(*B, n)``.
-        u_init: initial control guess ``(*B, T, m)``.
+        u_init: initial control guess ``(*B, T, m)`` (clamped into the bounds).
         max_iter: maximum outer iterations.
         tol: converged when the predicted decrease ``-(kᵀQ_u + ½ kᵀQ_uu k)`` summed over time is
             below ``tol``, ...
@@ -160,7 +275,11 @@ def ilqr(
         max_line_search: backtracking steps (``α = 2^{-i}``) before the step counts as failed.
         terminal_vmap: compute the terminal-cost derivatives with ``vmap`` over problems; set
             ``False`` when ``terminal_cost`` has data-dependent Python control flow (e.g. input
-            validation in a kinematics library), then they are computed per problem in a loop.
+            validation in a kinematics library): then they come from batched autograd over all
+            problems at once (one gradient, ``n`` Hessian rows).
+        u_lower, u_upper: control bounds broadcastable to ``(*B, T, m)`` (scalars allowed), or None.
+        jacobians: optional ``(x (*, n), u (*, m)) -> (A (*, n, n), B (*, n, m))``.
+        recursion: ``"auto"``, ``"scan"`` or ``"sequential"`` (see the module docstring).
 
     Returns:
         :class:`ILQRResult`.
@@ -178,23 +297,21 @@ def ilqr(
         raise ValueError(f"mu_factor must be > 1, got {mu_factor!r}")
     batch = x0.shape[:-1]
     n, (T, m) = x0.shape[-1], u_init.shape[-2:]
-    res = _solve(
-        dynamics,
-        running_cost,
-        terminal_cost,
-        x0.reshape(-1, n),
-        u_init.reshape(-1, T, m),
-        max_iter,
-        tol,
-        rtol,
-        mu_init,
-        mu_min,
-        mu_max,
-        mu_factor,
-        armijo,
-        max_line_search,
-        terminal_vmap,
-    )
+    scan = use_scan(T, x0.device, recursion)
+    bounds = _bounds(u_lower, u_upper, u_init)
+    if bounds is not None:
+        bounds = tuple(b.reshape(-1, T, m) for b in bounds)
+    graph = torch.is_grad_enabled()
+    p = _Problem(dynamics, running_cost, terminal_cost, jacobians, terminal_vmap, bounds, scan)
+    with torch.no_grad():
+        res = _solve(p, x0.detach().reshape(-1, n), u_init.detach().reshape(-1, T, m), max_iter, tol, rtol,
+                     mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search)  # fmt: skip
+    if graph:  # graph-connected x, cost, K, k at the solution (issue 15)
+        res.x = rollout(dynamics, x0.reshape(-1, n), res.u)
+        res.cost = trajectory_cost(running_cost, terminal_cost, res.x, res.u)
+        derivs = p.derivatives(res.x, res.u)
+        K, k, *_ = p.backward(derivs, res.u, p.final_mu, p.last_side)
+        res.K, res.k = K, k
     res.x = res.x.reshape(*batch, T + 1, n)
     res.u = res.u.reshape(*batch, T, m)
     res.K = res.K.reshape(*batch, T, m, n)
@@ -205,189 +322,347 @@ def ilqr(
     return res
 
 
-def _derivatives(dynamics, running_cost, terminal_cost, x, u, terminal_vmap):
-    """A (N,T,n,n), B (N,T,n,m), cost gradients/Hessians along the trajectory x (N,T+1,n), u (N,T,m)."""
-    N, T, m = u.shape
+class _Problem:
+    """The callables of one :func:`ilqr` call and its derivative / backward / forward passes."""
+
+    def __init__(self, dynamics, running_cost, terminal_cost, jacobians, terminal_vmap, bounds, scan):
+        self.f, self.lt, self.lT = dynamics, running_cost, terminal_cost
+        self.jacobians, self.terminal_vmap = jacobians, terminal_vmap
+        self.linear = isinstance(dynamics, LinearDynamics)
+        self.bounds, self.scan = bounds, scan
+        self.last_side = None  # clamped sets of the last box-DDP backward pass (warm start)
+        self.used = "sequential"
+
+    # ------------------------------------------------------------------ derivatives
+    def derivatives(self, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
+        """A (N,T,n,n), B (N,T,n,m), l_x (N,T,n), l_u (N,T,m), l_xx, l_ux, l_uu, v_T (N,n), V_T (N,n,n)."""
+        N, T, m = u.shape
+        n = x.shape[-1]
+        xs = x[:, :-1]  # (N, T, n)
+        if self.linear:
+            A, B = self.f.jacobians(xs, u)  # constant, expanded views
+        elif self.jacobians is not None:
+            A, B = self.jacobians(xs, u)
+        else:
+            A, B = vmap(jacrev(self.f, argnums=(0, 1)))(xs.reshape(N * T, n), u.reshape(N * T, m))
+            A, B = A.reshape(N, T, n, n), B.reshape(N, T, n, m)
+        ts = torch.arange(T, device=u.device).expand(N, T)
+        if hasattr(self.lt, "derivatives"):
+            lx, lu, lxx, lux, luu = self.lt.derivatives(xs, u, ts)
+        else:
+            lt = self.lt
+
+            def lz(z, t):  # running cost of z = [x; u] (n+m,)
+                return lt(z[:n], z[n:], t)
+
+            def grad_aux(z, t):
+                g = jacrev(lz)(z, t)
+                return g, g
+
+            zs = torch.cat([xs, u], -1).reshape(N * T, n + m)
+            H, g = vmap(jacfwd(grad_aux, has_aux=True))(zs, ts.reshape(-1))  # (NT, n+m, n+m), (NT, n+m)
+            H, g = H.reshape(N, T, n + m, n + m), g.reshape(N, T, n + m)
+            lx, lu, lxx, lux, luu = g[..., :n], g[..., n:], H[..., :n, :n], H[..., n:, :n], H[..., n:, n:]
+        xT = x[:, -1]  # (N, n)
+        if hasattr(self.lT, "derivatives"):
+            vT, VT = self.lT.derivatives(xT)
+        elif self.terminal_vmap:
+            VT, vT = vmap(jacfwd(lambda z: (jacrev(self.lT)(z),) * 2, has_aux=True))(xT)
+        else:
+            vT, VT = _batched_grad_hessian(self.lT, xT)
+        return A, B, lx, lu, lxx, lux, luu, vT, VT
+
+    # ------------------------------------------------------------------ backward pass
+    def backward(self, derivs, u: Tensor, mu: Tensor, side=None):
+        """K (N,T,m,n), k (N,T,m), dV1, dV2 (N,), ok (N,) bool; records the clamped sets."""
+        A, B, lx, lu, lxx, lux, luu, vT, VT = derivs
+        m = u.shape[-1]
+        eye = torch.eye(m, dtype=u.dtype, device=u.device)
+        lo = hi = None
+        if self.bounds is not None:
+            lo, hi = self.bounds[0] - u, self.bounds[1] - u  # bounds on δu (N, T, m)
+        if self.scan:
+            luu_r = luu + mu[:, None, None, None] * eye
+            pd = torch.linalg.cholesky_ex(luu_r)[1] == 0  # (N, T)
+            if bool(pd.all()):
+                out = (_scan_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT) if lo is None
+                       else _scan_box_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT, lo, hi, side,
+                                               warm=_side_start(side, lo, hi)))  # fmt: skip
+                if out is not None:
+                    K, k, Qu, Quu, side_new = out
+                    self.used = "scan"
+                    self.last_side = side_new
+                    return (K, k, *_expected(k, Qu, Quu - mu[:, None, None, None] * eye),
+                            torch.linalg.cholesky_ex(Quu)[1].eq(0).all(-1))  # fmt: skip
+        self.used = "sequential"
+        K, k, Qu, Quu, ok, side_new = _sequential_backward(
+            A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo, hi, side, _side_start(side, lo, hi)
+        )
+        self.last_side = side_new
+        return (K, k, *_expected(k, Qu, Quu), ok)
+
+    # ------------------------------------------------------------------ forward pass
+    def trial(self, x: Tensor, u: Tensor, K: Tensor, k: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
+        """Closed-loop rollouts of Eq. (6.3) for step lengths ``alpha (S, N)``: (S,N,T+1,n), (S,N,T,m)."""
+        S = alpha.shape[0]
+        if self.linear and self.scan:
+            A, B = self.f.mats(x)
+            # δx_{t+1} = (A + B K_t) δx_t + B k_t: linear in α without bounds
+            dx = affine_recursion(A + B @ K, k @ B.mT)  # (N, T, n), δx_1 … δx_T at α = 1
+            dx = torch.cat([torch.zeros_like(x[:, :1]), dx], 1)  # (N, T+1, n)
+            du = (K @ dx[:, :-1].unsqueeze(-1)).squeeze(-1) + k  # (N, T, m)
+            a = alpha[:, :, None, None]
+            if self.bounds is None:
+                return x + a * dx, u + a * du
+            uc = torch.minimum(torch.maximum(u + a * du, self.bounds[0]), self.bounds[1])  # (S, N, T, m)
+            xs = affine_recursion(A, uc @ B.mT, x[:, 0].expand(S, *x[:, 0].shape))
+            return torch.cat([x[:, :1].expand(S, *x[:, :1].shape), xs], 2), uc
+        xs, us = [], []
+        for i in range(S):
+            xi, ui = _forward(self.f, x, u, K, k, alpha[i], self.bounds)
+            xs.append(xi)
+            us.append(ui)
+        return torch.stack(xs), torch.stack(us)
+
+
+def _side_start(side: Tensor | None, lo: Tensor | None, hi: Tensor | None) -> Tensor | None:
+    """Box-QP warm start from the last clamped sets: the bound where clamped, 0 elsewhere."""
+    if side is None or lo is None:
+        return None
+    return torch.where(side < 0, lo, torch.where(side > 0, hi, torch.zeros_like(lo)))
+
+
+def _batched_grad_hessian(fun: TerminalCost, x: Tensor) -> tuple[Tensor, Tensor]:
+    """Gradient ``(N, n)`` and Hessian ``(N, n, n)`` of independent ``fun(x_i)`` by batched autograd:
+    one gradient of ``Σ_i fun(x_i)`` and ``n`` Hessian rows (no loop over problems)."""
     n = x.shape[-1]
-    xs = x[:, :-1].reshape(N * T, n)  # (NT, n)
-    us = u.reshape(N * T, m)  # (NT, m)
-    ts = torch.arange(T, device=u.device).repeat(N)  # (NT,)
-    A, B = vmap(jacrev(dynamics, argnums=(0, 1)))(xs, us)  # (NT, n, n), (NT, n, m)
-
-    def lz(z, t):  # running cost of z = [x; u] (n+m,)
-        return running_cost(z[:n], z[n:], t)
-
-    zs = torch.cat([xs, us], dim=-1)  # (NT, n+m)
-    lz_grad = vmap(jacrev(lz))(zs, ts)  # (NT, n+m)
-    lz_hess = vmap(hessian(lz))(zs, ts)  # (NT, n+m, n+m)
-    xT = x[:, -1]  # (N, n)
-    if terminal_vmap:
-        vT = vmap(jacrev(terminal_cost))(xT)  # (N, n)
-        VT = vmap(hessian(terminal_cost))(xT)  # (N, n, n)
-    else:
-        vT = torch.stack([jacrev(terminal_cost)(xi) for xi in xT])
-        VT = torch.stack([hessian(terminal_cost)(xi) for xi in xT])
-    return (
-        A.reshape(N, T, n, n),
-        B.reshape(N, T, n, m),
-        lz_grad.reshape(N, T, n + m),
-        lz_hess.reshape(N, T, n + m, n + m),
-        vT,
-        VT,
-    )
+    with torch.enable_grad():
+        xr = x.detach().requires_grad_(True) if not x.requires_grad else x
+        (g,) = torch.autograd.grad(fun(xr).sum(), xr, create_graph=True)
+        rows = []
+        for j in range(n):
+            (h,) = torch.autograd.grad(g[:, j].sum(), xr, retain_graph=True, create_graph=x.requires_grad,
+                                       allow_unused=True)  # fmt: skip
+            rows.append(torch.zeros_like(x) if h is None else h)
+    H = torch.stack(rows, -2)  # (N, n, n)
+    if not x.requires_grad:
+        g, H = g.detach(), H.detach()
+    return g, 0.5 * (H + H.mT)
 
 
-def _backward(A, B, lg, lH, vT, VT, mu):
-    """Riccati-like backward pass. Returns K (N,T,m,n), k (N,T,m), dV1, dV2 (N,), ok (N,) bool.
+def _expected(k: Tensor, Qu: Tensor, Quu: Tensor) -> tuple[Tensor, Tensor]:
+    """dV1 = Σ kᵀQ_u, dV2 = ½ Σ kᵀQ_uu k (N,)."""
+    dV1 = (k * Qu).sum((-1, -2))
+    dV2 = 0.5 * ((Quu @ k.unsqueeze(-1)).squeeze(-1) * k).sum((-1, -2))
+    return dV1, dV2
+
+
+def _sequential_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, side=None, warm=None):
+    """Riccati-like backward pass, one step at a time. Returns K, k, Q_u, Q_uu, ok (N,), side.
 
     Written in homogeneous coordinates ẑ = [δx; 1; δu] to keep the per-step op count low: with
-    F̂_t = [[A_t, 0, B_t], [0, 1, 0]] and V̂ = [[V_xx, V_x], [V_xᵀ, 0]], the Q-function is
-    Q̂ = l̂_t + F̂_tᵀ V̂ F̂_t, whose blocks are Q_xx, Q_x, Q_ux, Q_u, Q_uu.
+    F̂_t = [[A_t, 0, B_t], [0, 1, 0]] and V̂ = [[V_xx, V_x], [V_xᵀ, ·]], the Q-function is
+    Q̂ = l̂_t + F̂_tᵀ V̂ F̂_t, whose blocks are Q_xx, Q_x, Q_ux, Q_u, Q_uu; with S = [−K | −k] the
+    value update V̂ = Q̂_aa + SᵀQ_uu S − SᵀQ̂_ua − Q̂_au S (a = [x; 1]) is Tassa's
+    V_xx = Q_xx + KᵀQ_uu K + KᵀQ_ux + Q_uxᵀK, V_x = Q_x + KᵀQ_uu k + KᵀQ_u + Q_uxᵀk, valid for any
+    (regularised or box-constrained) K, k.
     """
     N, T, n, m = B.shape
+    n1 = n + 1
     dt, dev = B.dtype, B.device
     eye = torch.eye(m, dtype=dt, device=dev)
+    z1 = B.new_zeros(N, T, 1, n)
+    one = torch.ones(N, T, 1, 1, dtype=dt, device=dev)
     # F̂ (N, T, n+1, n+1+m)
-    Fh = B.new_zeros(N, T, n + 1, n + 1 + m)
-    Fh[..., :n, :n] = A
-    Fh[..., :n, n + 1 :] = B
-    Fh[..., n, n] = 1.0
-    FhT = Fh.transpose(-1, -2)
+    Fh = torch.cat([torch.cat([A, B.new_zeros(N, T, n, 1), B], -1),
+                    torch.cat([z1, one, B.new_zeros(N, T, 1, m)], -1)], -2)  # fmt: skip
+    FhT = Fh.mT
     # l̂ (N, T, n+1+m, n+1+m) in the order [x, 1, u]
-    lh = B.new_zeros(N, T, n + 1 + m, n + 1 + m)
-    lh[..., :n, :n] = lH[..., :n, :n]
-    lh[..., :n, n + 1 :] = lH[..., :n, n:]
-    lh[..., n + 1 :, :n] = lH[..., n:, :n]
-    lh[..., n + 1 :, n + 1 :] = lH[..., n:, n:]
-    lh[..., :n, n] = lg[..., :n]
-    lh[..., n, :n] = lg[..., :n]
-    lh[..., n + 1 :, n] = lg[..., n:]
-    lh[..., n, n + 1 :] = lg[..., n:]
-    ok = torch.ones(N, dtype=torch.bool, device=dev)
-    Vh = B.new_zeros(N, n + 1, n + 1)
-    Vh[:, :n, :n], Vh[:, :n, n], Vh[:, n, :n] = VT, vT, vT
+    lh = torch.cat([torch.cat([lxx, lx.unsqueeze(-1), lux.mT], -1),
+                    torch.cat([lx.unsqueeze(-2), one * 0, lu.unsqueeze(-2)], -1),
+                    torch.cat([lux, lu.unsqueeze(-1), luu], -1)], -2)  # fmt: skip
+    Vh = torch.cat([torch.cat([VT, vT.unsqueeze(-1)], -1),
+                    torch.cat([vT.unsqueeze(-2), VT.new_zeros(N, 1, 1)], -1)], -2)  # fmt: skip
     mu_eye = mu[:, None, None] * eye  # Levenberg term μ I
-    sols, Qus, Quus = [], [], []
+    sols, Quas, Quus, infos, sides = [], [], [], [], []
     for t in range(T - 1, -1, -1):
-        Qh = lh[:, t] + FhT[:, t] @ Vh @ Fh[:, t]  # (N, n+1+m, n+1+m)
-        rhs = Qh[:, n + 1 :, : n + 1]  # [Q_ux | Q_u] (N, m, n+1)
-        Quu = Qh[:, n + 1 :, n + 1 :]  # (N, m, m)
-        L, info = torch.linalg.cholesky_ex(Quu + mu_eye)
-        ok &= info == 0
-        L = torch.where((info == 0)[:, None, None], L, eye)
-        sol = -torch.cholesky_solve(rhs, L)  # [K | k] (N, m, n+1); solve, never invert
-        Kt = sol[..., :n]  # (N, m, n)
-        W = Quu @ sol + rhs  # [Q_uu K + Q_ux | Q_uu k + Q_u]
-        # [V_xx | V_x] = [Q_xx | Q_x] + Kᵀ W + Q_uxᵀ [K | k]
-        top = Qh[:, :n, : n + 1] + Kt.transpose(-1, -2) @ W + rhs[..., :n].transpose(-1, -2) @ sol  # (N, n, n+1)
-        Vxx = top[..., :n]
-        Vh = torch.cat([torch.cat([0.5 * (Vxx + Vxx.transpose(-1, -2)), top[..., n:]], -1),
-                        torch.cat([top[..., n:].transpose(-1, -2), Vh[:, n:, n:]], -1)], -2)  # fmt: skip
-        sols.append(sol)
-        Qus.append(rhs[..., n])
+        Qh = torch.baddbmm(lh[:, t], FhT[:, t], Vh @ Fh[:, t])  # (N, n+1+m, n+1+m)
+        Qua = Qh[:, n1:, :n1]  # [Q_ux | Q_u] (N, m, n+1)
+        Quu = Qh[:, n1:, n1:]  # (N, m, m)
+        if lo is None:
+            L, info = torch.linalg.cholesky_ex(Quu + mu_eye)
+            S = torch.cholesky_solve(Qua, L)  # −[K | k]; solve, never invert
+        else:
+            H = Quu + mu_eye
+            info = torch.linalg.cholesky_ex(H)[1]
+            kt, st, _ = box_qp(H, Qua[..., n], lo[:, t], hi[:, t], None if warm is None else warm[:, t])
+            Kt = -free_solve(H, st == 0, Qua[..., :n])  # free rows −H_ff⁻¹ Q_fx, clamped rows 0
+            S = -torch.cat([Kt, kt.unsqueeze(-1)], -1)
+            sides.append(st)
+        G = torch.baddbmm(Qua, Quu, S, beta=-1)  # Q_uu S − Q̂_ua
+        Vh = torch.baddbmm(torch.baddbmm(Qh[:, :n1, :n1], S.mT, G), Qua.mT, S, alpha=-1)
+        sols.append(S)
+        Quas.append(Qua)
         Quus.append(Quu)
-    sol = torch.stack(sols[::-1], 1)  # (N, T, m, n+1)
-    K, k = sol[..., :n], sol[..., n]
-    Qu, Quu = torch.stack(Qus[::-1], 1), torch.stack(Quus[::-1], 1)  # (N, T, m), (N, T, m, m)
-    dV1 = (k * Qu).sum((-1, -2))
-    dV2 = 0.5 * (k.unsqueeze(-2) @ Quu @ k.unsqueeze(-1)).squeeze(-1).squeeze(-1).sum(-1)
-    return K, k, dV1, dV2, ok
+        infos.append(info)
+    sol = -torch.stack(sols[::-1], 1)  # (N, T, m, n+1) = [K | k]
+    Qu = torch.stack(Quas[::-1], 1)[..., n]  # (N, T, m)
+    Quu = torch.stack(Quus[::-1], 1)
+    ok = torch.stack(infos, 1).eq(0).all(1)
+    side = torch.stack(sides[::-1], 1) if sides else None
+    return sol[..., :n], sol[..., n], Qu, Quu, ok, side
 
 
-def _forward(dynamics, x, u, K, k, alpha):
-    """Closed-loop rollout of Eq. (6.3) with step ``alpha (N,)``: returns x_new (N,T+1,n), u_new (N,T,m)."""
+def _gains(A, B, lx, lu, lux, luu_r, S, s):
+    """Q_uu (regularised), Q_ux, Q_u at every t from the value functions S_{t+1}, s_{t+1}."""
+    Sn, sn = S[:, 1:], s[:, 1:]  # (N, T, n, n), (N, T, n)
+    SB = Sn @ B  # (N, T, n, m)
+    Quu = luu_r + B.mT @ SB
+    Qux = lux + SB.mT @ A
+    Qu = lu + (sn.unsqueeze(-2) @ B).squeeze(-2)
+    return 0.5 * (Quu + Quu.mT), Qux, Qu
+
+
+def _scan_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT):
+    """Backward pass by the parallel-in-time Riccati scan. Returns K, k, Q_u, Q_uu (regularised), None."""
+    S, s = lqr_backward(A, B, lxx, lux, luu_r, lx, lu, VT, vT)
+    Quu, Qux, Qu = _gains(A, B, lx, lu, lux, luu_r, S, s)
+    L, _ = torch.linalg.cholesky_ex(Quu)
+    sol = -torch.cholesky_solve(torch.cat([Qux, Qu.unsqueeze(-1)], -1), L)  # [K | k] (N, T, m, n+1)
+    n = A.shape[-1]
+    return sol[..., :n], sol[..., n], Qu, Quu, None
+
+
+def _scan_box_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT, lo, hi, side, max_rounds: int = 30, warm=None):
+    """Control-bounded backward pass by scans with the clamped sets fixed, repeated until the box
+    QPs at every step reproduce the clamped sets they were computed with.
+
+    With clamped controls fixed, ``δu = D w + u_c`` (``D`` the free-set selector, ``u_c`` the bound
+    values), the subproblem is again an LQ problem: ``B' = B D``, ``l_uu' = D l_uu D + (I − D)``,
+    ``l_ux' = D l_ux``, ``l_u' = D (l_u + l_uu u_c)``, ``l_x' = l_x + l_uxᵀ u_c``, drift ``B u_c``
+    (folded into ``l_x`` of the next step via ``c``). At a consistent clamped set the value
+    functions equal those of the sequential box-DDP pass (the box QP's free gradient vanishes), so
+    the gains do too. Returns None when the sets do not settle (the caller falls back).
+    """
+    N, T, n, m = B.shape
+    eye = torch.eye(m, dtype=B.dtype, device=B.device)
+    if side is None:
+        side = torch.zeros(N, T, m, dtype=torch.int8, device=B.device)
+    k = warm
+    for _ in range(max_rounds):
+        free = side == 0
+        f = free.to(B.dtype)
+        uc = torch.where(side < 0, lo, torch.where(side > 0, hi, torch.zeros_like(lo)))  # (N, T, m)
+        uc = torch.where(free, torch.zeros_like(uc), uc)
+        Bf = B * f.unsqueeze(-2)  # B D
+        luu_f = luu_r * (f.unsqueeze(-1) * f.unsqueeze(-2)) + eye * (1 - f).unsqueeze(-1)
+        lux_f = lux * f.unsqueeze(-1)
+        lu_f = (lu + (luu_r @ uc.unsqueeze(-1)).squeeze(-1)) * f
+        lx_f = lx + (lux.mT @ uc.unsqueeze(-1)).squeeze(-1)
+        lxx_f = lxx
+        c = (B @ uc.unsqueeze(-1)).squeeze(-1)  # drift of the clamped controls (N, T, n)
+        S, s = lqr_backward(A, Bf, lxx_f, lux_f, luu_f, lx_f, lu_f, VT, vT, c=c)
+        Quu, Qux, Qu = _gains(A, B, lx, lu, lux, luu_r, S, s)
+        k, side_new, _ = box_qp(Quu, Qu, lo, hi, k)
+        if bool((side_new == side).all()):
+            K = -free_solve(Quu, side_new == 0, Qux)
+            return K, k, Qu, Quu, side_new
+        side = side_new
+    return None
+
+
+def _forward(dynamics, x, u, K, k, alpha, bounds=None):
+    """Closed-loop rollout of Eq. (6.3) with step ``alpha (N,)`` (controls clamped into the bounds):
+    returns x_new (N,T+1,n), u_new (N,T,m)."""
     xs, us = [x[:, 0]], []
     ff = u + alpha[:, None, None] * k  # (N, T, m) û_t + α k_t
     for t in range(u.shape[1]):
-        dx = xs[-1] - x[:, t]  # (N, n)
-        ut = ff[:, t] + (K[:, t] @ dx.unsqueeze(-1)).squeeze(-1)  # (N, m)
+        ut = torch.baddbmm(ff[:, t].unsqueeze(-1), K[:, t], (xs[-1] - x[:, t]).unsqueeze(-1)).squeeze(-1)
+        if bounds is not None:
+            ut = torch.minimum(torch.maximum(ut, bounds[0][:, t]), bounds[1][:, t])
         us.append(ut)
         xs.append(dynamics(xs[-1], ut))
     return torch.stack(xs, 1), torch.stack(us, 1)
 
 
-def _solve(
-    dynamics,
-    running_cost,
-    terminal_cost,
-    x0,
-    u,
-    max_iter,
-    tol,
-    rtol,
-    mu_init,
-    mu_min,
-    mu_max,
-    mu_factor,
-    armijo,
-    max_line_search,
-    terminal_vmap,
-):
+def _pick(v: Tensor, first: Tensor) -> Tensor:
+    """``v[first[i], i]`` for ``v (S, N, ...)``, ``first (N,)`` long → ``(N, ...)``."""
+    idx = first.reshape(1, -1, *([1] * (v.ndim - 2))).expand(1, *v.shape[1:])
+    return v.gather(0, idx).squeeze(0)
+
+
+def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search):
     N = x0.shape[0]
-    dev = x0.device
+    dev, dt = x0.device, x0.dtype
+    if p.bounds is not None:
+        u = torch.minimum(torch.maximum(u, p.bounds[0]), p.bounds[1])
     long0 = torch.zeros(N, dtype=torch.long, device=dev)
     n_f, n_j = long0.clone(), long0.clone()
-    with torch.no_grad():
-        x = rollout(dynamics, x0, u)
-        J = trajectory_cost(running_cost, terminal_cost, x, u)
-    n_f += 1
+    x = rollout(p.f, x0, u)
+    J = trajectory_cost(p.lt, p.lT, x, u)
+    n_f = n_f + 1
     if not bool(torch.isfinite(J).all()):
         raise ValueError("the cost of the initial guess is not finite; check x0, u_init and the callables")
-    mu = torch.full((N,), mu_init, dtype=x0.dtype, device=dev)
+    mu = torch.full((N,), mu_init, dtype=dt, device=dev)
     active = torch.ones(N, dtype=torch.bool, device=dev)
     converged = torch.zeros(N, dtype=torch.bool, device=dev)
     small_step = torch.zeros(N, dtype=torch.bool, device=dev)
-    nan = torch.full((N,), math.nan, dtype=x0.dtype, device=dev)
+    nan = torch.full((N,), math.nan, dtype=dt, device=dev)
     history = [{"cost": J.clone(), "mu": mu.clone(), "alpha": nan.clone()}]
     K = k = None
     iterations = 0
     mu_bump = max(mu_min, 1e-8)  # floor of an increased μ, so that μ = 0 can grow
     moved = active.clone()  # problems whose nominal changed since the last linearisation
     derivs = None
+    alphas = 0.5 ** torch.arange(max_line_search, dtype=dt, device=dev)  # (S,)
     for it in range(max_iter + 1):
         if bool(moved.any()):
-            derivs = _derivatives(dynamics, running_cost, terminal_cost, x, u, terminal_vmap)
-            n_j += moved.long()
+            derivs = p.derivatives(x, u)
+            n_j = n_j + moved.long()
         # Backward pass; raise μ where Q_uu + μI is not positive definite.
         while True:
-            Kn, kn, dV1, dV2, ok = _backward(*derivs, mu)
+            Kn, kn, dV1, dV2, ok = p.backward(derivs, u, mu, p.last_side)
             bad = active & ~ok
             if not bool(bad.any()):
                 break
             mu = torch.where(bad, torch.clamp(mu * mu_factor, min=mu_bump), mu)
-            dead = bad & (mu > mu_max)
-            active &= ~dead
+            active = active & ~(bad & (mu > mu_max))
             mu = torch.clamp(mu, max=mu_max)
         # Gains around the current nominal (kept for problems that stopped earlier).
         K = Kn if K is None else torch.where(active[:, None, None, None], Kn, K)
         k = kn if k is None else torch.where(active[:, None, None], kn, k)
         expected = -(dV1 + dV2)  # predicted decrease of a full step
         newly = active & ((expected < tol) | small_step)
-        converged |= newly
-        active &= ~newly
+        converged = converged | newly
+        active = active & ~newly
         if not bool(active.any()) or it == max_iter:
             break
         iterations = it + 1
-        # Backtracking line search on α, per problem.
-        alpha = torch.ones(N, dtype=x0.dtype, device=dev)
+        # Backtracking line search on α, per problem: α = 1 first, the other steps all at once
+        # when linear rollouts make them cheap, else one at a time.
         searching = active.clone()
-        x_new, u_new, J_new = x.clone(), u.clone(), J.clone()
+        x_new, u_new, J_new = x, u, J
         accepted_alpha = nan.clone()
-        for _ in range(max_line_search):
-            with torch.no_grad():
-                xc, uc = _forward(dynamics, x, u, Kn, kn, alpha)
-                Jc = trajectory_cost(running_cost, terminal_cost, xc, uc)
-            n_f += searching.long()
-            pred = -(alpha * dV1 + alpha**2 * dV2)
-            accept = searching & torch.isfinite(Jc) & (J - Jc >= armijo * pred) & (Jc < J)
-            x_new = torch.where(accept[:, None, None], xc, x_new)
-            u_new = torch.where(accept[:, None, None], uc, u_new)
-            J_new = torch.where(accept, Jc, J_new)
-            accepted_alpha = torch.where(accept, alpha, accepted_alpha)
-            searching &= ~accept
+        batched = p.linear and p.scan
+        chunks = [alphas[:1], alphas[1:]] if batched else [alphas[i : i + 1] for i in range(max_line_search)]
+        for a in chunks:
+            if a.numel() == 0:
+                break
+            a2 = a[:, None].expand(a.shape[0], N)  # (S, N)
+            xc, uc = p.trial(x, u, Kn, kn, a2)
+            Jc = trajectory_cost(p.lt, p.lT, xc, uc)  # (S, N)
+            n_f = n_f + searching.long() * a.shape[0]
+            pred = -(a2 * dV1 + a2**2 * dV2)
+            acc = searching & torch.isfinite(Jc) & (J - Jc >= armijo * pred) & (Jc < J)  # (S, N)
+            first = acc.to(torch.int8).argmax(0)  # first accepted step per problem
+            any_acc = acc.any(0)
+            x_new = torch.where(any_acc[:, None, None], _pick(xc, first), x_new)
+            u_new = torch.where(any_acc[:, None, None], _pick(uc, first), u_new)
+            J_new = torch.where(any_acc, _pick(Jc, first), J_new)
+            accepted_alpha = torch.where(any_acc, a[first], accepted_alpha)
+            searching = searching & ~any_acc
             if not bool(searching.any()):
                 break
-            alpha = torch.where(searching, alpha * 0.5, alpha)
         took = active & ~searching
         moved = took
         small_step = took & ((J - J_new) <= rtol * J.abs())
@@ -397,18 +672,9 @@ def _solve(
         mu = torch.where(took, torch.clamp(mu / mu_factor, min=mu_min), mu)
         failed = active & searching
         mu = torch.where(failed, torch.clamp(mu * mu_factor, min=mu_bump), mu)
-        active &= ~(failed & (mu > mu_max))
+        active = active & ~(failed & (mu > mu_max))
         mu = torch.clamp(mu, max=mu_max)
         history.append({"cost": J.clone(), "mu": mu.clone(), "alpha": accepted_alpha})
-    return ILQRResult(
-        x=x,
-        u=u,
-        K=K,
-        k=k,
-        cost=J,
-        converged=converged,
-        iterations=iterations,
-        n_f=n_f,
-        n_j=n_j,
-        history=history,
-    )
+    p.final_mu = mu
+    return ILQRResult(x=x, u=u, K=K, k=k, cost=J, converged=converged, iterations=iterations,
+                      n_f=n_f, n_j=n_j, history=history, recursion=p.used)  # fmt: skip

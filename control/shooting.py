@@ -38,6 +38,7 @@ from torch import Tensor
 from torch.func import jacrev, vmap
 
 from control.projections import Projection
+from control.scan import affine_recursion, use_scan
 from control.spg import ALSPGResult, Constraint, SPGResult, alspg, spg
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "ShootingResult",
     "solve_shooting",
     "linear_dynamics",
+    "LinearDynamics",
 ]
 
 Dynamics = Callable[[Tensor, Tensor], Tensor]
@@ -70,36 +72,61 @@ def _check_traj(x0: Tensor, u: Tensor) -> None:
         raise ValueError("x0 and u must be finite")
 
 
-def linear_dynamics(A: Tensor, B: Tensor) -> tuple[Dynamics, Jacobians]:
-    """x_{t+1} = A x_t + B u_t as a dynamics callable and its constant Jacobians.
+class LinearDynamics:
+    """x_{t+1} = A x_t + B u_t as a callable ``f(x (*, dx), u (*, du)) -> (*, dx)``.
+
+    Solvers recognise it: its Jacobians are the constant ``A``, ``B`` (never recomputed), and the
+    rollouts/adjoints/closed-loop passes are linear recursions (:mod:`control.scan`). ``A``, ``B``
+    may require grad (the results are then differentiable in them).
 
     Args:
         A: ``(dx, dx)``; B: ``(dx, du)``.
     """
-    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
-        raise ValueError(f"A must be (dx, dx) and B (dx, du), got {tuple(A.shape)}, {tuple(B.shape)}")
 
-    cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor]] = {}
+    def __init__(self, A: Tensor, B: Tensor) -> None:
+        for name, v in (("A", A), ("B", B)):
+            if not isinstance(v, Tensor) or not v.is_floating_point():
+                raise TypeError(f"{name} must be a floating-point torch.Tensor")
+        if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+            raise ValueError(f"A must be (dx, dx) and B (dx, du), got {tuple(A.shape)}, {tuple(B.shape)}")
+        self.A, self.B = A, B
 
-    def mats(x: Tensor) -> tuple[Tensor, Tensor]:
-        key = (x.dtype, x.device)
-        if key not in cache:
-            cache[key] = (A.to(x), B.to(x))
-        return cache[key]
+    def mats(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """``A``, ``B`` in the dtype/device of ``like``."""
+        return self.A.to(like), self.B.to(like)
 
-    def f(x: Tensor, u: Tensor) -> Tensor:
-        Ax, Bx = mats(x)
-        return x @ Ax.T + u @ Bx.T
+    def __call__(self, x: Tensor, u: Tensor) -> Tensor:
+        A, B = self.mats(x)
+        return x @ A.mT + u @ B.mT
 
-    def jac(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        Ax, Bx = mats(x)
-        return Ax.expand(*x.shape[:-1], *A.shape), Bx.expand(*x.shape[:-1], *B.shape)
-
-    return f, jac
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Constant Jacobians expanded (no copy) to ``(*, dx, dx)``, ``(*, dx, du)``."""
+        A, B = self.mats(x)
+        return A.expand(*x.shape[:-1], *A.shape), B.expand(*x.shape[:-1], *B.shape)
 
 
-def rollout(dynamics: Dynamics, x0: Tensor, u: Tensor) -> Tensor:
-    """F(x₀, u) of (3.9): states x₁ … x_T, shape ``(*B, T, dx)`` for ``x0 (*B, dx)``, ``u (*B, T, du)``."""
+def linear_dynamics(A: Tensor, B: Tensor) -> tuple[LinearDynamics, Jacobians]:
+    """x_{t+1} = A x_t + B u_t as a dynamics callable and its constant Jacobians.
+
+    Args:
+        A: ``(dx, dx)``; B: ``(dx, du)``.
+
+    Returns:
+        ``(f, jacobians)``: a :class:`LinearDynamics` and its ``jacobians`` method.
+    """
+    f = LinearDynamics(A, B)
+    return f, f.jacobians
+
+
+def rollout(dynamics: Dynamics, x0: Tensor, u: Tensor, recursion: str = "auto") -> Tensor:
+    """F(x₀, u) of (3.9): states x₁ … x_T, shape ``(*B, T, dx)`` for ``x0 (*B, dx)``, ``u (*B, T, du)``.
+
+    For :class:`LinearDynamics`, an affine scan (:func:`control.scan.affine_recursion`) when
+    ``recursion`` (``"auto"``: by horizon, ``"scan"``, ``"sequential"``) says so.
+    """
+    if isinstance(dynamics, LinearDynamics) and use_scan(u.shape[-2], u.device, recursion):
+        A, B = dynamics.mats(x0)
+        return affine_recursion(A, u @ B.mT, x0)
     xs = []
     x = x0
     for t in range(u.shape[-2]):
@@ -126,7 +153,7 @@ def linearize(
     return A.reshape(*lead, dx, dx), B.reshape(*lead, dx, du)
 
 
-def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor) -> Tensor:
+def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor, recursion: str = "auto") -> Tensor:
     """z = ∇_u F(x₀, u)ᵀ y by the backward recursion of (3.11–3.12), never forming the matrix.
 
     With λ_{T−1} = y_{T−1}, λ_t = y_t + A_{t+1}ᵀ λ_{t+1} and z_t = B_tᵀ λ_t (y_t is the cotangent of
@@ -135,6 +162,8 @@ def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor) -> Tensor:
 
     Args:
         A: ``(*B, T, dx, dx)``; B: ``(*B, T, dx, du)``; y: ``(*B, T, dx)``.
+        recursion: ``"auto"`` (scan from :data:`control.scan.SCAN_MIN_HORIZON` steps), ``"scan"`` or
+            ``"sequential"``.
 
     Returns:
         z: ``(*B, T, du)``.
@@ -142,6 +171,10 @@ def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor) -> Tensor:
     T = y.shape[-2]
     if A.shape[-3] != T or B.shape[-3] != T:
         raise ValueError(f"A, B and y must share the horizon T = {T}: {tuple(A.shape)}, {tuple(B.shape)}")
+    if use_scan(T, y.device, recursion):  # the same recursion as a reversed affine scan (control.scan)
+        M = torch.cat([A[..., 1:, :, :].mT, A.new_zeros(A.shape[:-3] + (1,) + A.shape[-2:])], -3)  # A_{t+1}ᵀ
+        lam = affine_recursion(M, y, reverse=True)  # (*B, T, dx)
+        return (lam.unsqueeze(-2) @ B).squeeze(-2)
     lams = [y[..., T - 1, :]]
     for t in range(T - 2, -1, -1):
         # λ_t = y_t + A_{t+1}ᵀ λ_{t+1}, written as the row vector λ_{t+1}ᵀ A_{t+1}
@@ -168,7 +201,9 @@ class ShootingResult:
     """Result of :func:`solve_shooting`.
 
     Attributes:
-        u: ``(*B, T, du)``; x: ``(*B, T, dx)`` (x₁ … x_T); cost: ``(*B,)``; converged, n_f, n_j:
+        u: ``(*B, T, du)`` (the solver's optimum, detached); x: ``(*B, T, dx)`` (x₁ … x_T); cost:
+        ``(*B,)`` — x and cost come from a final rollout from the given ``x0`` that is graph-connected
+        when grad mode is on (to x0 and tensors the callables close over); converged, n_f, n_j:
         ``(*B,)``; solver: the underlying :class:`~control.spg.SPGResult` or
         :class:`~control.spg.ALSPGResult` (decision variable flattened to ``(*B, T·du)``).
     """
@@ -210,7 +245,7 @@ def solve_shooting(
     for i, c in enumerate(constraints):
         if not isinstance(c, TrajectoryConstraint):
             raise TypeError(f"constraints[{i}] must be a TrajectoryConstraint, got {type(c).__name__}")
-    x0 = x0.detach()
+    x0_in, x0 = x0, x0.detach()  # the solver runs on detached values; the returned x, cost use x0_in
     T, du = u0.shape[-2], u0.shape[-1]
 
     def unflat(v: Tensor) -> Tensor:
@@ -273,8 +308,9 @@ def solve_shooting(
         cons = [Constraint(gfun(c), c.set, c.name) for c in constraints]
         res = alspg(objective, v0, cons, proj_u, value_and_vjp=value_and_vjp, **solver_options)
     u = unflat(res.x)
-    with torch.no_grad():
-        xs = rollout(dynamics, x0, u)
-        c_final = cost(xs, u)
+    # Final rollout with autograd when grad mode is on (issue 15): x and cost are graph-connected to
+    # x0 and to tensors the callables close over, at the solver's (detached) optimum u.
+    xs = rollout(dynamics, x0_in, u)
+    c_final = cost(xs, u)
 
     return ShootingResult(u, xs, c_final, res.converged, res.n_f, res.n_j, res)

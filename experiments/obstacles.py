@@ -115,6 +115,7 @@ def make_settings(n: int, seed: int, T: int = 50) -> list[Setting]:
 OPTS = dict(eps=1e-5, eps_con=1e-3, eps_delta=1e-6, max_outer=30, max_inner=300)
 
 
+@torch.no_grad()  # timed solves: no graph-connected final pass (issue 15)
 def solve_alspg(setting: Setting, projections: bool) -> dict:
     cons = setting.proj_constraints() if projections else setting.plain_constraints()
     u0 = torch.zeros(1, setting.T, 2, dtype=D)

@@ -96,6 +96,7 @@ def make_goals(n: int, seed: int) -> torch.Tensor:
     return torch.cat([torch.tensor([[0.1, 0.1, math.pi / 3]], dtype=D), rand])[:n]
 
 
+@torch.no_grad()  # timed solves: no graph-connected final pass (issue 15)
 def _solve(solver: str, task: PushTask, x0: torch.Tensor, u0: torch.Tensor, max_iter: int):
     """One solve; returns (u, x, cost history list, converged, n_f, n_j)."""
     if solver == "ilqr":

@@ -66,6 +66,7 @@ def make_goals(n: int, seed: int, panda: Panda) -> torch.Tensor:
     return panda.position(q)
 
 
+@torch.no_grad()  # timed solves: no graph-connected final pass (issue 15)
 def solve_reach(solver: str, task: ReachTask, T: int, max_iter: int = 5000) -> dict:
     """Solve one reaching problem of horizon ``T`` with ``solver`` in {'spg', 'ilqr'}."""
     u0 = torch.zeros(T, 7, dtype=D)

@@ -222,3 +222,124 @@ def test_bad_input():
         ilqr(f, lt, lT, x0, u0, mu_factor=1.0)
     with pytest.raises(ValueError, match="cost of the initial guess"):
         ilqr(f, lt, lambda x: x[..., 0] / 0.0 * 0.0, x0, u0)
+
+
+# ----------------------------------------------------------------------------- issue 12 / 15 paths
+
+
+def _lq_classes(T=40):
+    from control.ilqr import QuadraticRunningCost, QuadraticTerminalCost
+    from control.shooting import LinearDynamics
+
+    A, B, Q, QT, R, xg, f, lt, lT, _ = _lq_problem(T)
+    run = QuadraticRunningCost(Q, R, q=-(Q @ xg))
+    term = QuadraticTerminalCost(QT, q=-(QT @ xg))
+    return A, B, Q, QT, R, xg, LinearDynamics(A, B), run, term
+
+
+@pytest.mark.parametrize("recursion", ["scan", "sequential"])
+def test_lq_recursions_equal_numpy(recursion):
+    T = 40
+    A, B, Q, QT, R, xg, f, run, term = _lq_classes(T)
+    x0 = torch.tensor([[0.2, 0.3, -0.1, 0.4], [1.0, 0.0, 0.5, -0.2]], dtype=D)
+    res = ilqr(f, run, term, x0, torch.zeros(2, T, 2, dtype=D), mu_init=0.0, mu_min=0.0, tol=1e-12,
+               recursion=recursion)  # fmt: skip
+    assert res.recursion == recursion and res.converged.all()
+    for i in range(2):
+        u_ref, K_ref = _numpy_lq_reference(A, B, Q, QT, R, xg, x0[i], T)
+        np.testing.assert_allclose(res.u[i].numpy(), u_ref, atol=1e-9)
+        np.testing.assert_allclose(res.K[i].numpy(), K_ref, atol=1e-8)
+
+
+def test_scan_equals_sequential_nonlinear_terminal():
+    f, lt, lT, T = _arm_problem(T=12)
+    x0 = torch.tensor([0.3, 0.5, 0.2, 0.0, 0.0, 0.0], dtype=D)
+    kw = dict(tol=1e-14, rtol=0.0, max_iter=50, mu_init=0.0, mu_min=0.0, max_line_search=30)
+    a = ilqr(f, lt, lT, x0, torch.zeros(T, 3, dtype=D), recursion="scan", **kw)
+    b = ilqr(f, lt, lT, x0, torch.zeros(T, 3, dtype=D), recursion="sequential", **kw)
+    assert a.converged and b.converged
+    np.testing.assert_allclose(a.u.numpy(), b.u.numpy(), atol=1e-6)  # same optimum (tol-limited)
+    # the two backward passes at the same nominal (μ = 0): equal to round-off
+    ga = ilqr(f, lt, lT, x0, a.u, recursion="scan", tol=1.0, mu_init=0.0, mu_min=0.0)
+    gb = ilqr(f, lt, lT, x0, a.u, recursion="sequential", tol=1.0, mu_init=0.0, mu_min=0.0)
+    assert ga.iterations == gb.iterations == 0
+    np.testing.assert_allclose(ga.K.detach().numpy(), gb.K.detach().numpy(), atol=1e-10, rtol=1e-10)
+    np.testing.assert_allclose(ga.k.detach().numpy(), gb.k.detach().numpy(), atol=1e-12)
+
+
+def test_quadratic_cost_derivatives_match_autodiff():
+    from control.ilqr import _Problem
+
+    A, B, Q, QT, R, xg, f, run, term = _lq_classes(8)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 9, 4, generator=g, dtype=D)
+    u = torch.randn(3, 8, 2, generator=g, dtype=D)
+    exact = _Problem(f, run, term, None, True, None, False).derivatives(x, u)
+    auto = _Problem(f, lambda x, u, t: run(x, u), lambda x: term(x), None, True, None, False).derivatives(x, u)
+    for a, b in zip(exact, auto):
+        np.testing.assert_allclose(a.numpy(), b.expand_as(a).numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("recursion", ["scan", pytest.param("sequential", marks=pytest.mark.slow)])
+def test_box_ddp_matches_cvxpy(recursion):
+    import cvxpy as cp
+
+    T = 15
+    A, B, Q, QT, R, xg, f, run, term = _lq_classes(T)
+    x0 = torch.tensor([0.2, 0.3, -0.1, 0.4], dtype=D)
+    umax = 1.5
+    res = ilqr(f, run, term, x0, torch.zeros(T, 2, dtype=D), tol=1e-12, rtol=0.0, max_iter=200,
+               u_lower=-umax, u_upper=umax, recursion=recursion)  # fmt: skip
+    assert res.converged
+    An, Bn, Qn, QTn, Rn, xgn = (v.numpy() for v in (A, B, Q, QT, R, xg))
+    X, U = cp.Variable((T + 1, 4)), cp.Variable((T, 2))
+    cost = sum(0.5 * cp.quad_form(X[t] - xgn, Qn) + 0.5 * cp.quad_form(U[t], Rn) for t in range(T))
+    cost += 0.5 * cp.quad_form(X[T] - xgn, QTn)
+    cons = [X[0] == x0.numpy(), cp.abs(U) <= umax] + [X[t + 1] == An @ X[t] + Bn @ U[t] for t in range(T)]
+    cp.Problem(cp.Minimize(cost), cons).solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12)
+    assert (np.abs(U.value) > umax - 1e-6).sum() >= 3  # bounds active
+    np.testing.assert_allclose(res.u.numpy(), U.value, atol=1e-5)
+    # clamped controls have zero feedback rows
+    at_bound = (res.u.abs() >= umax - 1e-12) & (res.k.abs() < 1e-12)
+    assert at_bound.any() and (res.K[at_bound].abs().max() == 0)
+
+
+def test_returned_solution_is_graph_connected():
+    f, lt, lT, np_cost, T = _pendulum()
+    x0 = torch.tensor([0.1, 0.0], dtype=D, requires_grad=True)
+    res = ilqr(f, lt, lT, x0, torch.zeros(T, 1, dtype=D), tol=1e-14, rtol=0.0, max_iter=200)
+    assert res.x.requires_grad and res.cost.requires_grad and res.K.requires_grad
+    # Envelope theorem: at an unconstrained optimum, d J*(x0) / d x0 = ∂J(x0, u*) / ∂x0.
+    (g,) = torch.autograd.grad(res.cost, x0, retain_graph=True)
+    eps, fd = 1e-6, torch.zeros(2, dtype=D)
+    for i in range(2):
+        e = torch.zeros(2, dtype=D)
+        e[i] = eps
+        with torch.no_grad():
+            up = ilqr(f, lt, lT, x0.detach() + e, res.u.detach(), tol=1e-14, rtol=0.0).cost
+            dn = ilqr(f, lt, lT, x0.detach() - e, res.u.detach(), tol=1e-14, rtol=0.0).cost
+        fd[i] = (up - dn) / (2 * eps)
+    np.testing.assert_allclose(g.numpy(), fd.numpy(), rtol=1e-5, atol=1e-7)
+    # the closed loop u + K (x - x̂) + k can be differentiated (no in-place error)
+    xs = x0 + 0.01
+    loss = 0.0
+    for t in range(T):
+        ut = res.u[t] + res.K[t] @ (xs - res.x[t]) + res.k[t]
+        xs = f(xs, ut)
+        loss = loss + (xs**2).sum()
+    loss.backward()
+    assert torch.isfinite(x0.grad).all()
+    with torch.no_grad():
+        r2 = ilqr(f, lt, lT, x0, torch.zeros(T, 1, dtype=D))
+    assert not r2.x.requires_grad
+
+
+def test_bounds_validation():
+    f, lt, lT, np_cost, T = _pendulum()
+    x0, u0 = torch.zeros(2, dtype=D), torch.zeros(T, 1, dtype=D)
+    with pytest.raises(ValueError, match="u_lower <= u_upper"):
+        ilqr(f, lt, lT, x0, u0, u_lower=1.0, u_upper=-1.0)
+    with pytest.raises(ValueError, match="u_lower must broadcast"):
+        ilqr(f, lt, lT, x0, u0, u_lower=torch.zeros(3, dtype=D))
+    with pytest.raises(ValueError, match="recursion"):
+        ilqr(f, lt, lT, x0, u0, recursion="parallel")

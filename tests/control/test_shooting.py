@@ -132,3 +132,49 @@ def test_bad_inputs():
         solve_shooting(f, torch.zeros(1, 4, dtype=DT), torch.zeros(1, 5, 2, dtype=DT), cost, [lambda x, u: x])
     with pytest.raises(ValueError, match="horizon"):
         adjoint_vjp(torch.zeros(3, 2, 2), torch.zeros(3, 2, 1), torch.zeros(4, 2))
+
+
+def test_scan_paths_equal_sequential():
+    from control.shooting import LinearDynamics
+
+    g = torch.Generator().manual_seed(4)
+    T, dx, du = 37, 4, 2
+    A = torch.eye(dx, dtype=DT) + 0.1 * torch.randn(3, T, dx, dx, generator=g, dtype=DT)
+    B = torch.randn(3, T, dx, du, generator=g, dtype=DT)
+    y = torch.randn(3, T, dx, generator=g, dtype=DT)
+    np.testing.assert_allclose(adjoint_vjp(A, B, y, "scan").numpy(), adjoint_vjp(A, B, y, "sequential").numpy(),
+                               rtol=1e-10, atol=1e-10)  # fmt: skip
+    Ad, Bd = double_integrator(2, 0.1)
+    f = LinearDynamics(Ad, Bd)
+    x0 = torch.randn(3, dx, generator=g, dtype=DT)
+    u = torch.randn(3, T, du, generator=g, dtype=DT)
+    xs, x = [], x0.numpy()
+    for t in range(T):
+        x = x @ Ad.numpy().T + u[:, t].numpy() @ Bd.numpy().T
+        xs.append(x)
+    ref = torch.as_tensor(np.stack(xs, 1))
+    for rec in ("scan", "sequential"):
+        np.testing.assert_allclose(rollout(f, x0, u, rec).numpy(), ref.numpy(), atol=1e-10)
+
+
+def test_solution_graph_connected_to_x0():
+    Ad, Bd = double_integrator(1, 0.1)
+    f, jac = linear_dynamics(Ad, Bd)
+    x0 = torch.tensor([0.5, 0.0], dtype=DT, requires_grad=True)
+
+    def cost(x, u):
+        return (x**2).sum((-1, -2)) + 0.1 * (u**2).sum((-1, -2))
+
+    res = solve_shooting(f, x0, torch.zeros(10, 1, dtype=DT), cost, jacobians=jac, eps=1e-10)
+    assert res.x.requires_grad and res.cost.requires_grad and not res.u.requires_grad
+    # envelope theorem at the unconstrained optimum: dJ*/dx0 = ∂J(x0, u*)/∂x0
+    (gr,) = torch.autograd.grad(res.cost, x0)
+    eps, fd = 1e-6, []
+    for i in range(2):
+        e = torch.zeros(2, dtype=DT)
+        e[i] = eps
+        with torch.no_grad():
+            up = solve_shooting(f, x0 + e, res.u, cost, jacobians=jac, eps=1e-11).cost
+            dn = solve_shooting(f, x0 - e, res.u, cost, jacobians=jac, eps=1e-11).cost
+        fd.append(float((up - dn) / (2 * eps)))
+    np.testing.assert_allclose(gr.numpy(), fd, rtol=1e-4, atol=1e-6)
