@@ -15,7 +15,19 @@ The pieces, in the order the active-learning loop uses them:
 4. :func:`select_query` — the mean of q's heaviest component, moved to the closest feasible state
    when it is infeasible; :func:`renyi2_entropy` of q is the convergence monitor (Fig. 7.3).
 5. :func:`joint_limit_log_density`, :func:`upright_log_density` — the constraint densities added to
-   the target in the Panda experiment (Section 7.3.4).
+   the target in the Panda experiment (Section 7.3.4); :func:`clearance_log_density`, the same
+   log-normal-CDF inequality term on any clearance (signed distance), e.g. to obstacles.
+
+Feasibility belongs in the target, not only in the query (refines Section 7.3.4). The thesis
+moves the query to "the closest feasible position to the mean ... if it collides with the
+obstacles" after fitting q to Eq. (7.18), whose target ``H₂ᵉᵖ + β log p_sim`` knows nothing of
+feasibility. But the epistemic uncertainty is largest exactly where no demonstration can ever be
+given (inside obstacles, outside the region), so q keeps its mass there whatever is demonstrated
+next to it, and the entropy of q cannot show the "decrease ... at each iteration" that Section
+7.3.3 expects. Section 7.3.3 itself allows augmenting the cost "so that q(x) can represent a more
+constrained space (e.g. being away from an undesirable region)", as the robot experiment does with
+``f_limits``; the experiments add such terms (``extra`` of :class:`InformationDensity`) and keep the
+literal target as an option.
 
 The context-space active learning of ProMPs (Section 7.4) lives in ``lfd/context_active.py``.
 """
@@ -45,6 +57,8 @@ __all__ = [
     "fit_reverse_kl",
     "select_query",
     "closest_feasible",
+    "box_signed_distance",
+    "clearance_log_density",
     "joint_limit_log_density",
     "quaternion_log_map",
     "upright_log_density",
@@ -336,6 +350,47 @@ def _log_lognormal_cdf(y: torch.Tensor, mu: float, sigma: float, knee: float) ->
     return torch.where(y >= eps, val, tangent)
 
 
+def box_signed_distance(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """Signed distance of points x (*S, D) to axis-aligned boxes ``[low_r, high_r]`` (R, D) → (*S, R).
+
+    Positive outside (the Euclidean distance to the box), negative inside (minus the distance to
+    its boundary); differentiable in x almost everywhere. With :func:`clearance_log_density` it
+    keeps a query density away from obstacles (Section 7.3.3's "away from an undesirable region").
+    """
+    if not (torch.is_tensor(x) and torch.is_tensor(low) and torch.is_tensor(high)):
+        raise TypeError("x, low and high must be torch tensors")
+    if low.dim() != 2 or low.shape != high.shape or x.shape[-1] != low.shape[-1]:
+        raise ValueError(f"x (*S, D), low (R, D), high (R, D) must agree, got {tuple(x.shape)}, "
+                         f"{tuple(low.shape)}, {tuple(high.shape)}")
+    if not bool((high >= low).all()):
+        raise ValueError("high must be >= low elementwise")
+    low, high = low.to(x.dtype), high.to(x.dtype)
+    centre, half = 0.5 * (low + high), 0.5 * (high - low)  # (R, D)
+    d = (x[..., None, :] - centre).abs() - half  # (*S, R, D)
+    outside = torch.sqrt((d.clamp_min(0.0) ** 2).sum(-1) + 1e-18)
+    inside = d.max(-1).values.clamp_max(0.0)
+    return outside + inside
+
+
+def clearance_log_density(
+    distance: torch.Tensor, margin: float = 0.1, sigma: float = 0.5, knee: float = 3.0
+) -> torch.Tensor:
+    """``log F_LN(d)``: the soft inequality ``d ≥ 0`` on a clearance ``d`` (*S,) → (*S,) (Section 7.3.4).
+
+    The thesis's ``f_limits`` term for one inequality: the log CDF of a log-normal with median
+    ``margin`` and log-scale ``sigma``, ≈ 0 for clearances well above ``margin``, ½ at ``margin``,
+    falling smoothly towards the boundary. Below ``margin·exp(−knee·σ)`` — and for ``d ≤ 0``, i.e. a
+    violated constraint, where the CDF is 0 and its log −∞ — the tangent line continues it, so the
+    term stays finite with a constant (steep) gradient pointing back to the feasible side. ``d`` can
+    be any signed distance (to a joint limit, to an obstacle, positive outside it).
+    """
+    if not torch.is_tensor(distance):
+        raise TypeError(f"distance must be a torch.Tensor, got {type(distance).__name__}")
+    if not (margin > 0 and sigma > 0 and knee > 0):
+        raise ValueError("margin, sigma and knee must be positive")
+    return _log_lognormal_cdf(distance, math.log(margin), sigma, knee)
+
+
 def joint_limit_log_density(
     q: torch.Tensor,
     lower: torch.Tensor,
@@ -346,11 +401,12 @@ def joint_limit_log_density(
 ) -> torch.Tensor:
     """``f_limits(q) = Σ_j log F_LN(q_j − lower_j) + log F_LN(upper_j − q_j)`` (Section 7.3.4) → (*S,).
 
-    A sum of log log-normal CDFs, one per inequality ``q_j ≥ lower_j`` and ``q_j ≤ upper_j``: ≈ 0
-    well inside the limits, falling smoothly as a joint approaches a limit. The log-normal has median
-    ``margin`` (the CDF is ½ at a distance ``margin`` from the limit) and log-scale ``sigma``; closer
-    than ``margin·exp(−knee·σ)`` to a limit, and beyond it, the log CDF is continued by its tangent
-    (finite, gradient pointing inside) instead of falling to −∞.
+    A sum of log log-normal CDFs (:func:`clearance_log_density`), one per inequality
+    ``q_j ≥ lower_j`` and ``q_j ≤ upper_j``: ≈ 0 well inside the limits, falling smoothly as a joint
+    approaches a limit. The log-normal has median ``margin`` (the CDF is ½ at a distance ``margin``
+    from the limit) and log-scale ``sigma``; closer than ``margin·exp(−knee·σ)`` to a limit, and
+    beyond it, the log CDF is continued by its tangent (finite, gradient pointing inside) instead of
+    falling to −∞. Also the soft form of any box ``[lower, upper]`` (e.g. the region of interest).
 
     Args:
         q: (*S, n) configurations; lower, upper: (n,).

@@ -15,6 +15,8 @@ from lfd.active import (
     InformationDensity,
     VariationalGMM,
     box_gaussian,
+    box_signed_distance,
+    clearance_log_density,
     closest_feasible,
     epistemic_entropy,
     fit_reverse_kl,
@@ -28,6 +30,10 @@ from lfd.bgmm import BayesianGMM
 from lfd.distributions import Gaussian, GaussianMixture
 
 f64 = torch.float64
+# scikit-learn's defaults, pinned so that a change of the library's BayesianGMM defaults cannot
+# desynchronise the model from the scikit-learn reference below
+SK_DEFAULTS = {"weight_prior": "dirichlet_process", "mean_precision_prior": 1.0, "max_iter": 100, "tol": 1e-3,
+               "reg_covar": 1e-6, "n_init": 1, "init_params": "kmeans", "prune_below": 0.0}
 
 
 def _data(seed: int = 0) -> np.ndarray:
@@ -40,7 +46,7 @@ def _data(seed: int = 0) -> np.ndarray:
 @pytest.fixture(scope="module")
 def fitted():
     X = _data()
-    model = BayesianGMM(3, random_state=0).fit(torch.from_numpy(X))
+    model = BayesianGMM(3, random_state=0, **SK_DEFAULTS).fit(torch.from_numpy(X))
     return model, BayesianGaussianMixture(n_components=3, random_state=0).fit(X)
 
 
@@ -195,6 +201,81 @@ def test_joint_limit_density_vs_scipy_lognormal():
     assert torch.autograd.gradcheck(lambda z: joint_limit_log_density(z, lower, upper), (xg,))
     with pytest.raises(ValueError, match="must agree"):
         joint_limit_log_density(q, lower[:2], upper)
+
+
+def test_box_signed_distance_vs_brute_force():
+    """Outside: the distance to the nearest of dense boundary samples; inside: minus it."""
+    low = torch.tensor([[0.0, 0.0, 0.0], [2.0, -1.0, 0.5]], dtype=f64)
+    high = torch.tensor([[1.0, 2.0, 0.5], [3.0, 1.0, 1.0]], dtype=f64)
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.uniform(-1, 4, (200, 3)))
+    got = box_signed_distance(x, low, high).numpy()
+    g = np.linspace(0, 1, 41)
+    for r in range(2):
+        lo, hi = low[r].numpy(), high[r].numpy()
+        faces = []
+        for a in range(3):
+            b, c = [i for i in range(3) if i != a]
+            u, v = np.meshgrid(g, g)
+            for side in (lo[a], hi[a]):
+                f = np.zeros((u.size, 3))
+                f[:, a] = side
+                f[:, b] = lo[b] + u.ravel() * (hi[b] - lo[b])
+                f[:, c] = lo[c] + v.ravel() * (hi[c] - lo[c])
+                faces.append(f)
+        pts = np.concatenate(faces)
+        dist = np.linalg.norm(x.numpy()[:, None] - pts[None], axis=-1).min(1)
+        inside = np.all((x.numpy() > lo) & (x.numpy() < hi), axis=1)
+        ref = np.where(inside, -dist, dist)
+        step = np.max(hi - lo) / 40
+        np.testing.assert_allclose(got[:, r], ref, atol=step)
+        assert inside.any() and (~inside).any()
+    xg = torch.tensor([[1.5, 0.3, 0.2], [0.4, 1.1, 0.3]], dtype=f64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda z: box_signed_distance(z, low, high), (xg,))
+    with pytest.raises(ValueError, match="must agree"):
+        box_signed_distance(x[:, :2], low, high)
+    with pytest.raises(ValueError, match="high must be"):
+        box_signed_distance(x, high, low)
+
+
+def test_clearance_density_vs_scipy_lognormal():
+    dist = lognorm(s=0.5, scale=0.2)
+    d = torch.tensor([0.15, 0.2, 0.6, 3.0], dtype=f64)
+    got = clearance_log_density(d, margin=0.2, sigma=0.5)
+    np.testing.assert_allclose(got.numpy(), dist.logcdf(d.numpy()), rtol=1e-6)
+    assert abs(got[1].item() - np.log(0.5)) < 1e-9  # ½ at the margin
+    # violated (d < 0): finite, linear continuation with a positive slope (back to d > 0)
+    v = torch.tensor([-1.0, -0.5, 0.0], dtype=f64, requires_grad=True)
+    out = clearance_log_density(v, margin=0.2, sigma=0.5)
+    out.sum().backward()
+    assert torch.isfinite(out).all() and bool((out.diff() > 0).all())
+    torch.testing.assert_close(v.grad[0], v.grad[1])
+    assert v.grad[0].item() > 100
+    with pytest.raises(TypeError, match="distance"):
+        clearance_log_density(np.zeros(3))
+    with pytest.raises(ValueError, match="positive"):
+        clearance_log_density(d, margin=0.0)
+
+
+@pytest.mark.parametrize("scale", [1e-2, 1.0, 1e2])
+def test_epistemic_entropy_lowest_at_demonstrated_states_at_any_scale(scale):
+    """scikit-learn's default priors (mean prior at the data mean, W₀⁻¹ the data covariance) are
+    data-derived: rescaling the data shifts every H₂ᵉᵖ by D_out·log(scale) (the 2-D Gaussian entropy
+    shift) and keeps it lower at demonstrated states than away from them (checked against the
+    numpy reference of the moment-matched epistemic mixture, independent of the library)."""
+    X = _data(3)
+    skm = BayesianGaussianMixture(n_components=3, random_state=0).fit(X * scale)
+    demo = X[::10, :2] * scale
+    far = np.array([[-3.0, 3.0], [3.0, -2.0], [0.0, 4.0]]) * scale
+    h = []
+    for xq in np.concatenate([demo, far]):
+        w, mu, _, epi = _np_parts(skm, xq)
+        h.append(_np_renyi2(w, mu, epi))
+    h = np.asarray(h) - 2 * np.log(scale)  # H₂ of a 2-D output shifts by 2 log(scale)
+    assert h[: len(demo)].max() < h[len(demo) :].min()
+    model = BayesianGMM(3, random_state=0, **SK_DEFAULTS).fit(torch.from_numpy(X * scale))
+    got = epistemic_entropy(model, torch.from_numpy(np.concatenate([demo, far])), [0, 1]).numpy()
+    np.testing.assert_allclose(got - 2 * np.log(scale), h, rtol=1e-6, atol=1e-6)
 
 
 def test_quaternion_log_map_vs_scipy_and_upright():
