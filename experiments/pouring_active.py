@@ -180,7 +180,16 @@ _LABELS = {"mean_entropy": "mean epistemic entropy H_lower (nats, Eq. 7.20)",  #
            "traj_error": "held-out trajectory RMS error (rad)"}
 
 
-def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool):
+def teacher_cost(database: str | Path, test_contexts: np.ndarray) -> float:
+    """Mean |in mug − desired| of the database demonstrations nearest the test contexts, as
+    recorded when the database was built: the teacher's own task cost, the floor of the curves."""
+    with np.load(database, allow_pickle=False) as z:
+        C, cost = z["contexts"], np.abs(z["in_mug"] - z["target"]).astype(float)
+    idx = [int(np.argmin(np.abs(C - s).sum(1))) for s in np.asarray(test_contexts).reshape(-1, C.shape[1])]
+    return float(cost[idx].mean())
+
+
+def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool, teacher: float | None = None):
     use_agg()
     import matplotlib.pyplot as plt
 
@@ -196,6 +205,8 @@ def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool):
             n, m, sd = (np.asarray(data[st][k]) for k in ("n", "mean", "std"))
             ax.plot(n, m, "o-", color=f"C{j}", label=f"{names[st]} (mean ± std)", ms=3)
             ax.fill_between(n, m - sd, m + sd, color=f"C{j}", alpha=0.15)
+        if key == "cost" and teacher is not None:
+            ax.axhline(teacher, color="k", ls="--", lw=1, label="teacher (database demonstrations)")
         if key == "mean_entropy":
             # Section 7.4.1 caps the mixture at min(5, n_demos - 1) components: with n_init = 2 the
             # cap grows until 4 requests, each new component narrowing the context support.
@@ -297,10 +308,21 @@ def main(argv=None) -> dict:
         "claims_traj_error": claims(args.dims, entropy, curves_by_key["traj_error"]) if curves_by_key["traj_error"]
         else {},
         "stopping": stopping_analysis(results, "cost", args.stop_threshold) if cost else {},
-        "wall_s": wall, "job_wall_s_mean": float(np.nanmean(job_wall)) if len(job_wall) else None,
+        "wall_s": wall,
+        "job_wall_s_mean": float(job_wall[np.isfinite(job_wall)].mean()) if np.isfinite(job_wall).any() else None,
         "queries": {f"{r['strategy']}_{r['seed']}": r["contexts"] for r in results},
     }
-    save_results(args.out, name, metrics, _plot(args.dims, curves_by_key, args.proxy))
+    teacher = None
+    if db is not None and not args.proxy and Path(db).exists():
+        from experiments.sweep import load_task
+
+        test = cfg["task_kwargs"].get("test")
+        if test is None:
+            task = load_task(cfg["task"], {**cfg["task_kwargs"], "physics": False})
+            test = task.test_contexts()
+        teacher = teacher_cost(db, np.asarray(test, dtype=float))
+    metrics["teacher_cost"] = teacher
+    save_results(args.out, name, metrics, _plot(args.dims, curves_by_key, args.proxy, teacher))
     return metrics
 
 
