@@ -25,6 +25,7 @@ vary, compare ratios.
 
     pip install -e ".[peers]"      # crocoddyl
     python -m benchmarks.bench_ocp [--horizons 100 1000 5000] [--batch 256] [--batch-horizons 100 1000]
+        [--bounds both|without|with] [--repeats 3] [--no-sequential]
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def solve_crocoddyl(pb: dict, T: int, goals: np.ndarray, bounded: bool) -> dict:
         x0 = np.zeros(n)
         prob = crocoddyl.ShootingProblem(x0, [run] * T, term)
         solver = (crocoddyl.SolverBoxFDDP if bounded else crocoddyl.SolverFDDP)(prob)
-        solver.th_stop = 1e-14
+        solver.th_stop = 1e-10  # Crocoddyl default 1e-9; 1e-14 cannot be met at T = 5000 (round-off)
         xs, us = [x0] * (T + 1), [np.zeros(m)] * T
         t0 = time.perf_counter()
         solver.solve(xs, us, 500, False)
@@ -148,11 +149,16 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--horizons", type=int, nargs="+", default=[100, 1000, 5000])
     ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--batch-horizons", type=int, nargs="+", default=[100, 1000])
+    ap.add_argument("--batch-horizons", type=int, nargs="*", default=[100, 1000])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-sequential", action="store_true", help="skip our sequential-recursion rows")
-    ap.add_argument("--no-bounds", action="store_true")
+    ap.add_argument(
+        "--bounds",
+        choices=["both", "without", "with"],
+        default="both",
+        help="LQ problems without and/or with control bounds",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
@@ -164,7 +170,7 @@ def main(argv=None) -> None:
           f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), float64")  # fmt: skip
     print("ratio = Crocoddyl time / ours (> 1: ours faster), median [min, max] over repeats")
     cases = [(T, 1) for T in args.horizons] + [(T, args.batch) for T in args.batch_horizons]
-    for bounded in (False,) if args.no_bounds else (False, True):
+    for bounded in {"both": (False, True), "without": (False,), "with": (True,)}[args.bounds]:
         peer = "BoxFDDP" if bounded else "FDDP"
         for T, P in cases:
             r = run_case(pb, T, P, bounded, args.repeats, not args.no_sequential and P == 1)

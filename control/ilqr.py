@@ -533,7 +533,9 @@ def _scan_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT):
     return sol[..., :n], sol[..., n], Qu, Quu, None
 
 
-def _scan_box_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT, lo, hi, side, max_rounds: int = 30, warm=None):
+def _scan_box_backward(
+    A, B, lx, lu, lxx, lux, luu_r, vT, VT, lo, hi, side, max_rounds: int = 30, warm=None, rounds_before_finish: int = 3
+):
     """Control-bounded backward pass by scans with the clamped sets fixed, repeated until the box
     QPs at every step reproduce the clamped sets they were computed with.
 
@@ -542,14 +544,16 @@ def _scan_box_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT, lo, hi, side, max_
     ``l_ux' = D l_ux``, ``l_u' = D (l_u + l_uu u_c)``, ``l_x' = l_x + l_uxᵀ u_c``, drift ``B u_c``
     (folded into ``l_x`` of the next step via ``c``). At a consistent clamped set the value
     functions equal those of the sequential box-DDP pass (the box QP's free gradient vanishes), so
-    the gains do too. Returns None when the sets do not settle (the caller falls back).
+    the gains do too. After ``rounds_before_finish`` rounds, the steps up to the latest mismatch
+    are finished by the sequential box pass started from the (then exact) value function after it.
+    Returns None when the sets do not settle (the caller falls back to the sequential pass).
     """
     N, T, n, m = B.shape
     eye = torch.eye(m, dtype=B.dtype, device=B.device)
     if side is None:
         side = torch.zeros(N, T, m, dtype=torch.int8, device=B.device)
     k = warm
-    for _ in range(max_rounds):
+    for r in range(max_rounds):
         free = side == 0
         f = free.to(B.dtype)
         uc = torch.where(side < 0, lo, torch.where(side > 0, hi, torch.zeros_like(lo)))  # (N, T, m)
@@ -564,10 +568,26 @@ def _scan_box_backward(A, B, lx, lu, lxx, lux, luu_r, vT, VT, lo, hi, side, max_
         S, s = lqr_backward(A, Bf, lxx_f, lux_f, luu_f, lx_f, lu_f, VT, vT, c=c)
         Quu, Qux, Qu = _gains(A, B, lx, lu, lux, luu_r, S, s)
         k, side_new, _ = box_qp(Quu, Qu, lo, hi, k)
-        if bool((side_new == side).all()):
+        mismatch = (side_new != side).any(-1).any(0)  # (T,) any problem
+        if not bool(mismatch.any()):
             K = -free_solve(Quu, side_new == 0, Qux)
             return K, k, Qu, Quu, side_new
         side = side_new
+        if r + 1 >= rounds_before_finish:
+            # Every step after the latest mismatch t* is consistent, so V_{t*+1} of this round is
+            # exact: finish steps 0 … t* with the sequential box pass from it (μ already in luu_r).
+            ts = int(mismatch.nonzero().max()) + 1
+            if ts == T:
+                return None  # nothing settled: the caller runs the sequential pass
+            K = -free_solve(Quu, side_new == 0, Qux)
+            Kh, kh, Quh, Quuh, _, sh = _sequential_backward(
+                A[:, :ts], B[:, :ts], lx[:, :ts], lu[:, :ts], lxx[:, :ts], lux[:, :ts], luu_r[:, :ts],
+                s[:, ts], S[:, ts], torch.zeros(N, dtype=B.dtype, device=B.device), lo[:, :ts], hi[:, :ts],
+                warm=_side_start(side_new[:, :ts], lo[:, :ts], hi[:, :ts]),
+            )  # fmt: skip
+            return (torch.cat([Kh, K[:, ts:]], 1), torch.cat([kh, k[:, ts:]], 1), torch.cat([Quh, Qu[:, ts:]], 1),
+                    torch.cat([Quuh, Quu[:, ts:]], 1),
+                    torch.cat([sh, side_new[:, ts:]], 1))  # fmt: skip
     return None
 
 

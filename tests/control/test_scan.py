@@ -117,13 +117,15 @@ def test_scan_box_backward_equals_sequential_box_pass():
     hi = 0.3 * torch.ones(2, T, m, dtype=D)
     mu = torch.zeros(2, dtype=D)
     K_s, k_s, Qu_s, Quu_s, ok, side_s = _sequential_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo, hi)
-    out = _scan_box_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, lo, hi, None, max_rounds=T + 1)
-    assert out is not None
-    K_p, k_p, Qu_p, Quu_p, side_p = out
     assert (side_s != 0).float().mean() > 0.2  # the test exercises the bounds
-    assert torch.equal(side_s, side_p)
-    for a, b in ((K_p, K_s), (k_p, k_s), (Qu_p, Qu_s), (Quu_p, Quu_s)):
-        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-9, atol=1e-9)
+    for finish in (2, T + 1):  # sequential finish after 2 rounds / scans only
+        out = _scan_box_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, lo, hi, None, max_rounds=T + 1,
+                                 rounds_before_finish=finish)  # fmt: skip
+        assert out is not None
+        K_p, k_p, Qu_p, Quu_p, side_p = out
+        assert torch.equal(side_s, side_p)
+        for a, b in ((K_p, K_s), (k_p, k_s), (Qu_p, Qu_s), (Quu_p, Quu_s)):
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-9, atol=1e-9)
 
 
 def test_box_qp_matches_cvxpy():
