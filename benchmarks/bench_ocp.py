@@ -6,8 +6,11 @@ Problem: x = [q, q̇] (14), u = q̈ (7), exact zero-order-hold double integrator
 100 I), zero initial controls, x₀ = 0, goals drawn per problem (seeded); with bounds |u_i| ≤ 2,
 which are active at the start of every solution.
 
-Solvers (each stops at its own test, set tight enough that every final cost is within 1e-8
-(relative) of the best cost found — checked and printed, the same accuracy for every solver):
+Stopping rule (the same for every solver): each solver runs with the smallest iteration limit at
+which all its final costs are within 1e-9 (relative) of the best cost any solver reached with its
+own test (found by untimed runs; printed as ``limit/own-test iterations`` with the cost gap).
+
+Solvers:
 
 - ours: :func:`control.ilqr.ilqr` (``recursion`` auto → the parallel-in-time scan from
   ``control.scan.SCAN_MIN_HORIZON`` steps), with :class:`~control.shooting.LinearDynamics` and
@@ -57,7 +60,9 @@ def make_problem(n_problems: int, seed: int = 0) -> dict:
     }  # fmt: skip
 
 
-def solve_ours(pb: dict, T: int, goals: np.ndarray, bounded: bool, recursion: str = "auto") -> dict:
+def solve_ours(
+    pb: dict, T: int, goals: np.ndarray, bounded: bool, recursion: str = "auto", max_iter: int = 500
+) -> dict:
     """One batched :func:`ilqr` call on the problems of ``goals (P, n)``; returns time, costs, iterations."""
     t = {k: torch.as_tensor(pb[k], dtype=D) for k in ("A", "B", "Q", "R", "QT")}
     g = torch.as_tensor(goals, dtype=D)  # (P, n)
@@ -69,7 +74,7 @@ def solve_ours(pb: dict, T: int, goals: np.ndarray, bounded: bool, recursion: st
     term = QuadraticTerminalCost(t["QT"], q=-(g @ t["QT"]))
     x0 = torch.zeros(P, pb["n"], dtype=D)
     u0 = torch.zeros(P, T, pb["m"], dtype=D)
-    kw = dict(tol=1e-10, rtol=0.0, mu_init=1e-9, recursion=recursion)
+    kw = dict(tol=1e-10, rtol=0.0, mu_init=1e-9, recursion=recursion, max_iter=max_iter)
     if bounded:
         kw.update(u_lower=-U_MAX, u_upper=U_MAX)
     with torch.no_grad():
@@ -80,7 +85,7 @@ def solve_ours(pb: dict, T: int, goals: np.ndarray, bounded: bool, recursion: st
             "converged": int(r.converged.sum()), "recursion": r.recursion}  # fmt: skip
 
 
-def solve_crocoddyl(pb: dict, T: int, goals: np.ndarray, bounded: bool) -> dict:
+def solve_crocoddyl(pb: dict, T: int, goals: np.ndarray, bounded: bool, max_iter: int = 500) -> dict:
     """Crocoddyl FDDP / BoxFDDP, one solve per goal (problem construction not timed)."""
     import crocoddyl
 
@@ -99,7 +104,7 @@ def solve_crocoddyl(pb: dict, T: int, goals: np.ndarray, bounded: bool) -> dict:
         solver.th_stop = 1e-10  # Crocoddyl default 1e-9; 1e-14 cannot be met at T = 5000 (round-off)
         xs, us = [x0] * (T + 1), [np.zeros(m)] * T
         t0 = time.perf_counter()
-        solver.solve(xs, us, 500, False)
+        solver.solve(xs, us, max_iter, False)
         total += time.perf_counter() - t0
         costs.append(solver.cost)
         iters.append(solver.iter)
@@ -120,25 +125,47 @@ def _terminal_cost_check(pb: dict) -> float:
     return abs(d.cost - (0.5 * x @ pb["QT"] @ x - (pb["QT"] @ goal) @ x))
 
 
-def run_case(pb: dict, T: int, P: int, bounded: bool, repeats: int, with_seq: bool) -> dict:
+def _iterations_to_accuracy(solve, best: np.ndarray, rtol: float, k_max: int) -> int:
+    """Smallest iteration limit whose costs are all within ``rtol`` of ``best`` (doubling, bisection)."""
+
+    def ok(k: int) -> bool:
+        return bool(np.all(np.abs(solve(k)["cost"] - best) <= rtol * np.abs(best)))
+
+    hi = 1
+    while hi < k_max and not ok(hi):
+        hi *= 2
+    hi = min(hi, k_max)
+    lo = hi // 2 + 1 if hi > 1 else 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if ok(mid):
+            hi = mid
+        else:
+            lo = mid + 1
+    return hi
+
+
+def run_case(pb: dict, T: int, P: int, bounded: bool, repeats: int, with_seq: bool, rtol: float = 1e-9) -> dict:
+    """Time every solver under one stopping rule: the first iteration limit at which all final costs are
+    within ``rtol`` of the best cost any solver found (found untimed, then timed ``repeats`` times)."""
     goals = pb["goals"][:P]
-    solvers = {"ours": lambda: solve_ours(pb, T, goals, bounded),
-               "crocoddyl": lambda: solve_crocoddyl(pb, T, goals, bounded)}  # fmt: skip
+    base = {"ours": lambda k: solve_ours(pb, T, goals, bounded, max_iter=k),
+            "crocoddyl": lambda k: solve_crocoddyl(pb, T, goals, bounded, max_iter=k)}  # fmt: skip
     if with_seq:
-        solvers["ours_sequential"] = lambda: solve_ours(pb, T, goals, bounded, "sequential")
-    for fn in solvers.values():  # warm-up (allocations, torch.func caches); not timed
-        if P == 1 or T <= 100:
-            fn()
-    runs: dict = {k: [] for k in solvers}
+        base["ours_sequential"] = lambda k: solve_ours(pb, T, goals, bounded, "sequential", max_iter=k)
+    full = {k: fn(500) for k, fn in base.items()}  # own stopping tests; also the warm-up
+    best = np.min(np.stack([r["cost"] for r in full.values()]), 0)  # (P,)
+    limits = {k: _iterations_to_accuracy(fn, best, rtol, max(full[k]["iterations"], 1)) for k, fn in base.items()}
+    runs: dict = {k: [] for k in base}
     for _ in range(repeats):
-        for k, fn in solvers.items():
-            runs[k].append(fn())
-    best = np.min(np.stack([r["cost"] for v in runs.values() for r in v]), 0)  # (P,)
+        for k, fn in base.items():
+            runs[k].append(fn(limits[k]))
     out: dict = {"T": T, "P": P, "bounded": bounded}
     for k, v in runs.items():
         rel = max(float(np.max(np.abs(r["cost"] - best) / np.abs(best))) for r in v)
-        out[k] = {"time_s": statistics.median(r["time_s"] for r in v), "iterations": v[-1]["iterations"],
-                  "max_rel_cost_gap": rel, "recursion": v[-1].get("recursion", "")}  # fmt: skip
+        out[k] = {"time_s": statistics.median(r["time_s"] for r in v), "iterations": limits[k],
+                  "own_test_iterations": full[k]["iterations"], "max_rel_cost_gap": rel,
+                  "recursion": v[-1].get("recursion", "")}  # fmt: skip
         if k != "crocoddyl":
             ratios = [c["time_s"] / o["time_s"] for c, o in zip(runs["crocoddyl"], v)]
             out[k]["ratio"] = (statistics.median(ratios), min(ratios), max(ratios))
@@ -147,7 +174,7 @@ def run_case(pb: dict, T: int, P: int, bounded: bool, repeats: int, with_seq: bo
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--horizons", type=int, nargs="+", default=[100, 1000, 5000])
+    ap.add_argument("--horizons", type=int, nargs="*", default=[100, 1000, 5000])
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--batch-horizons", type=int, nargs="*", default=[100, 1000])
     ap.add_argument("--repeats", type=int, default=3)
@@ -175,12 +202,14 @@ def main(argv=None) -> None:
         for T, P in cases:
             r = run_case(pb, T, P, bounded, args.repeats, not args.no_sequential and P == 1)
             line = f"{'bounded' if bounded else 'LQ':7s} T={T:5d} P={P:3d}  {peer} {r['crocoddyl']['time_s']:8.3f} s"
-            line += f" ({r['crocoddyl']['iterations']} it, gap {r['crocoddyl']['max_rel_cost_gap']:.0e})"
+            c = r["crocoddyl"]
+            line += f" ({c['iterations']}/{c['own_test_iterations']} it, gap {c['max_rel_cost_gap']:.0e})"
             for k in ("ours", "ours_sequential"):
                 if k in r:
                     o = r[k]
                     med, lo, hi = o["ratio"]
-                    line += (f" | {k} {o['time_s']:7.3f} s ({o['iterations']} it, {o['recursion']}, gap "
+                    line += (f" | {k} {o['time_s']:7.3f} s ({o['iterations']}/{o['own_test_iterations']} it, "
+                             f"{o['recursion']}, gap "
                              f"{o['max_rel_cost_gap']:.0e}) ratio {med:5.2f} [{lo:.2f}, {hi:.2f}]")  # fmt: skip
             print(line, flush=True)
 
