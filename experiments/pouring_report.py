@@ -20,6 +20,7 @@ _FILES = {
     "3D physics": "pouring_active_3d.json",
     "1D proxy": "pouring_active_1d_proxy.json",
     "1D proxy, thesis set-up": "pouring_active_1d_proxy_thesis.json",
+    "2D proxy": "pouring_active_2d_proxy.json",
 }
 
 
