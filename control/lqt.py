@@ -244,6 +244,10 @@ def batch_lqt(
         raise ValueError(
             f"R must have shape (..., {T * nu}, {T * nu}) (stacked u_0..u_(T-1)), got {tuple(R.shape)}"
         )
+    named = {"A": At, "B": Bt, "x0": x0, "x_d": x_d, "Q": Q, "R": R, **({} if u_d is None else {"u_d": u_d})}
+    if len({t.dtype for t in named.values()}) > 1:  # torch would raise a raw matmul RuntimeError
+        raise TypeError("A, B, x0, x_d, Q, R and u_d must share one dtype, got "
+                        + ", ".join(f"{k} {t.dtype}" for k, t in named.items()))
     u_d = _control_reference(u_d, x_d, T, nu)
     if validate:
         check_psd("Q", Q)

@@ -35,6 +35,9 @@ device="cpu")`` (a ``RobotModel``)
       ``forward_dynamics(q, dq, tau)``, ``mass_matrix_and_bias(q, dq) -> (M, b)`` (one MuJoCo
       pass): MuJoCo, values only (not differentiable), computed in float64 and returned in
       ``q``'s dtype/device; ``mujoco_model`` (the compiled ``mujoco.MjModel``).
+``class URDFRobot(urdf, ee_link, fixed_joints=None, base_link=None, ...)`` (a ``RobotModel``)
+    the same kinematics/dynamics for any serial-chain URDF (your own robot), see
+    :mod:`control.urdf_robot`.
 ``class PointMass(dim=2, mass=1.0)`` (a ``RobotModel``)
     ``M = m I``, ``C = 0``, ``g = 0``; also ``mass_matrix_and_bias``; dtype/device follow ``q``.
 
@@ -108,6 +111,7 @@ __all__ = [
     "RobotModel",
     "Panda",
     "PointMass",
+    "URDFRobot",
 ]
 
 PANDA_URDF: Path = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
@@ -593,3 +597,6 @@ class PointMass:
         q = self._q(q)
         _same_batch(q, self._q(dq, "dq"), "dq")
         return _same_batch(q, self._q(tau, "tau"), "tau") / self.mass
+
+
+from control.urdf_robot import URDFRobot  # noqa: E402  (any URDF; imports this module lazily)

@@ -44,6 +44,7 @@ the figure (or write it where ``--png`` says).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import io
 import json
@@ -152,10 +153,14 @@ def _read_session_json_quiet(directory: Path) -> dict | None:
         return None
 
 
+@contextlib.contextmanager
 def _lock(directory: Path):
-    from lfd.io import directory_lock
+    """The folder's advisory lock; once held, what killed writers left (``.state.npz.*.tmp`` ...) goes."""
+    from lfd.io import clean_stale_temps, directory_lock
 
-    return directory_lock(directory, timeout=float(os.environ.get("LFD_LOCK_TIMEOUT", "600")))
+    with directory_lock(directory, timeout=float(os.environ.get("LFD_LOCK_TIMEOUT", "600"))):
+        clean_stale_temps(directory, (_STATE, "model.pt", _SESSION))
+        yield
 
 
 # ------------------------------------------------------------------------------ figures

@@ -225,9 +225,19 @@ class Gaussian:
             raise ValueError(f"{name} must have shape (..., {self.dim}), got {tuple(x.shape)}")
         check_finite(x, name)
 
+    def _check_batch(self, shape: torch.Size, name: str) -> None:
+        try:
+            torch.broadcast_shapes(shape, self.batch_shape)
+        except RuntimeError:
+            raise ValueError(f"{name} batch shape {tuple(shape)} does not broadcast with the batch shape "
+                             f"{tuple(self.batch_shape)}") from None
+
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """Log density at ``x`` (*S, *B, D) → (*S, *B)."""
         self._check_x(x)
+        if x.dtype != self.dtype:
+            raise TypeError(f"x ({x.dtype}) must have the Gaussian's dtype {self.dtype}")
+        self._check_batch(x.shape[:-1], "x")
         diff = x - self._mean
         L = self.scale_tril
         m = mahalanobis_sq(L, diff)
@@ -272,6 +282,9 @@ class Gaussian:
             raise TypeError(f"other must be a Gaussian, got {type(other).__name__}")
         if other.dim != self.dim:
             raise ValueError(f"other has dimension {other.dim}, expected {self.dim}")
+        if other.dtype != self.dtype:
+            raise TypeError(f"other ({other.dtype}) must have this Gaussian's dtype {self.dtype}")
+        self._check_batch(other.batch_shape, "other")
         S1, S2 = self.cov, other.cov
         L = safe_cholesky(S1 + S2, name="cov + other.cov")
         G = cho_solve(L, S1).transpose(-1, -2)  # Σ₁ (Σ₁+Σ₂)⁻¹ (Σ's symmetric)

@@ -185,6 +185,10 @@ class ProMP(nn.Module):
             key = prefix + name
             if key in state_dict:
                 setattr(self, name, torch.empty_like(state_dict[key]))
+        for key, value in state_dict.items():  # a NaN/inf buffer would silently poison every prediction
+            if key.startswith(prefix) and isinstance(value, torch.Tensor) and value.is_floating_point() \
+                    and not bool(torch.isfinite(value).all()):
+                raise ValueError(f"state_dict[{key!r}] contains NaN or Inf")
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing, unexpected, errors)
 
     def extra_repr(self) -> str:
