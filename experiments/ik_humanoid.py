@@ -268,6 +268,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         stds = [out[m][key]["std"] for m in ("proj", "h")]
         ax.bar(["projections", "all in h(·)"], means, yerr=stds, color=["C0", "C1"], capsize=4)
         ax.set_title(f"{key} ({hum.dof}-DoF humanoid, {n} inits)")
+        ax.set_ylabel(("objective evaluations" if key == "n_f" else "gradient evaluations") + " (count, mean ± std)")
     save_results(args.out, NAME, metrics, fig)
     return metrics
 

@@ -103,16 +103,16 @@ def _draw_set(ax, task: str, center: np.ndarray) -> None:
     import matplotlib.patches as mp
 
     if task == "point":
-        ax.plot(*center, "r*", ms=12)
+        ax.plot(*center, "r*", ms=12, label="target set")
     elif task == "hyperplane":
         s = np.linspace(-3, 3, 2)
         d = np.array([1.0, -1.0]) / math.sqrt(2)
-        ax.plot(center[0] + s * d[0], center[1] + s * d[1], "r-")
+        ax.plot(center[0] + s * d[0], center[1] + s * d[1], "r-", label="target set")
     elif task == "annulus":
-        ax.add_patch(mp.Circle(center, 0.7, color="r", alpha=0.2))
+        ax.add_patch(mp.Circle(center, 0.7, color="r", alpha=0.2, label="target set"))
         ax.add_patch(mp.Circle(center, 0.4, color="w"))
     else:
-        ax.add_patch(mp.Rectangle(center - [0.6, 0.3], 1.2, 0.6, color="r", alpha=0.2))
+        ax.add_patch(mp.Rectangle(center - [0.6, 0.3], 1.2, 0.6, color="r", alpha=0.2, label="target set"))
 
 
 @single_threaded
@@ -148,8 +148,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         _draw_set(ax, task, center)
         pts = forward_kinematics(r["q"]).numpy()  # (steps + 1, 4, 2)
         ee = pts[:, -1]
-        ax.plot(ee[:, 0], ee[:, 1], "-", color="0.7", lw=0.8)
-        ax.plot(pts[-1, :, 0], pts[-1, :, 1], "o-", color="C0", lw=3)
+        ax.plot(ee[:, 0], ee[:, 1], "-", color="0.7", lw=0.8, label="end-effector path")
+        ax.plot(pts[-1, :, 0], pts[-1, :, 1], "o-", color="C0", lw=3, label="final arm")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.legend(fontsize=6, loc="upper right")
         ax.set_xlim(-1, 5.5)
         ax.set_ylim(-1.5, 4.5)
         ax.set_aspect("equal")
@@ -157,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for task in TASKS:
         axes[4].semilogy(np.maximum(runs[task]["violation"], 1e-12), label=task)
     axes[4].set_xlabel("control step")
-    axes[4].set_title("‖f(q) − Π(f(q))‖")
+    axes[4].set_ylabel("‖f(q) − Π(f(q))‖ (m)")
+    axes[4].set_title("constraint violation")
     axes[4].legend(fontsize=7)
     save_results(args.out, NAME, metrics, fig)
     return metrics

@@ -118,20 +118,22 @@ def main(argv: Sequence[str] | None = None) -> dict:
     gen_plot = torch.Generator().manual_seed(args.seed + 1)
     a = MU + torch.randn(30, 3, generator=gen_plot, dtype=D) @ L.T
     xs = np.linspace(-1, 5, 2)
-    for ai in a.numpy():
-        ax0.plot(xs, -(ai[0] * xs + ai[2]) / ai[1], color="0.8", lw=0.6)
+    for j, ai in enumerate(a.numpy()):
+        ax0.plot(xs, -(ai[0] * xs + ai[2]) / ai[1], color="0.8", lw=0.6, label="sampled lines" if j == 0 else None)
     ax0.plot(xs, -(MU[0].item() * xs + MU[2].item()) / MU[1].item(), "k--", lw=1, label="mean line")
     pts0 = forward_kinematics(q0[:1]).numpy()[0]
     pts = forward_kinematics(res.x.reshape(len(ETAS), n_starts, 3)[i08, :1]).numpy()[0]
     ax0.plot(pts0[:, 0], pts0[:, 1], "o-", color="C3", alpha=0.5, label="q₀")
     ax0.plot(pts[:, 0], pts[:, 1], "o-", color="C0", lw=2, label="q*, η = 0.8")
     ax0.set_aspect("equal")
+    ax0.set_xlabel("x (m)")
+    ax0.set_ylabel("y (m)")
     ax0.set_xlim(-1, 5)
     ax0.set_ylim(-1, 5)
     ax0.legend(fontsize=7)
-    ax1.plot([0.5, 1], [0.5, 1], "k:", lw=1)
+    ax1.plot([0.5, 1], [0.5, 1], "k:", lw=1, label="η (target)")
     ax1.errorbar(ETAS, sat.mean(-1).numpy(), yerr=metrics["satisfaction"]["std"].numpy(), fmt="o-", label="sampled")
-    ax1.set_xlabel("η")
+    ax1.set_xlabel("chance-constraint level η (probability)")
     ax1.set_ylabel("fraction of lines satisfied")
     ax1.legend(fontsize=7)
     save_results(args.out, NAME, metrics, fig)

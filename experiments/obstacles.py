@@ -258,12 +258,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
         for name in SOLVERS:
             p = runs[name][k]["path"]
             ax.plot(p[:, 0], p[:, 1], ".-", ms=2, color=colors[name], label=name)
-        ax.plot(*st.x0[:2].numpy(), "ks")
-        ax.plot(*st.xg[:2].numpy(), "r*", ms=10)
+        ax.plot(*st.x0[:2].numpy(), "ks", label="start")
+        ax.plot(*st.xg[:2].numpy(), "r*", ms=10, label="goal")
         ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
         ax.set_xlim(-0.1, 1.1)
         ax.set_ylim(-0.1, 1.1)
         ax.set_title(f"setting {k}")
+    axes[0, 0].add_patch(Patch((0, 0), 0, 0, color="0.6", label="obstacle"))
     axes[0, 0].legend(fontsize=6)
     save_results(args.out, NAME, metrics, fig)
     return metrics

@@ -189,6 +189,8 @@ def _plot(goals, results, params):
     g = goals[0].numpy()
     ax.plot(g[0], g[1], "k*", ms=12, label="goal")
     ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
     ax.set_title("(a) slider path to (0.1, 0.1, π/3)")
     ax.legend(fontsize=8)
     ax = axes[1]
@@ -204,18 +206,21 @@ def _plot(goals, results, params):
         ax.plot(t_grid, c.mean(0), color, label=solver.upper())
         ax.fill_between(t_grid, c.mean(0) - c.std(0), c.mean(0) + c.std(0), color=color, alpha=0.2)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("log10 cost")
+    ax.set_ylabel("log10 cost (dimensionless)")
     ax.set_title("(b) planning convergence, mean ± std over goals")
     ax.legend()
     ax = axes[2]
-    labels = ["time (s)", "n_j"]
-    for i, key in enumerate(("time_s", "n_j")):
+    ax2 = ax.twinx()  # one quantity per axis: solve time (left), derivative evaluations (right)
+    for i, (key, a) in enumerate((("time_s", ax), ("n_j", ax2))):
         for j, solver in enumerate(("ilqr", "alspg")):
             st = results["mpc_summary"][solver][key]
-            ax.bar(i * 3 + j, st["mean"], yerr=st["std"], color="rb"[j], label=solver.upper() if i == 0 else None)
+            a.bar(i * 3 + j, st["mean"], yerr=st["std"], color="rb"[j], label=solver.upper() if i == 0 else None)
     ax.set_xticks([0.5, 3.5])
-    ax.set_xticklabels(labels)
+    ax.set_xticklabels(["total solve time", "derivative evaluations n_j"])
+    ax.set_ylabel("total solve time per MPC run (s)")
+    ax2.set_ylabel("n_j per MPC run (count)")
     ax.set_yscale("log")
+    ax2.set_yscale("log")
     ax.set_title("MPC (Table 3.2)")
     ax.legend()
     fig.tight_layout()
