@@ -43,6 +43,7 @@ import pybullet as p
 import torch
 from tqdm import tqdm
 
+from control.options import Option
 from control.robot import EEFrame, Panda
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.scenes.panda import PandaScene
@@ -50,14 +51,17 @@ from lfd.active import (
     InformationDensity,
     VariationalGMM,
     box_gaussian,
+    box_signed_distance,
+    clearance_log_density,
     fit_reverse_kl,
     joint_limit_log_density,
     upright_log_density,
 )
 from lfd.poe import LQTExpert, PoEPolicy
-from lfd.policies import BGMMPolicy
+from lfd.policies import ActionMode, BGMMPolicy
 
-__all__ = ["CupBoxScene", "demonstrate", "rollout", "tilt_angle", "main"]
+__all__ = ["QueryTarget", "BGMM_KWARGS", "CupBoxScene", "demonstrate", "rollout", "tilt_angle",
+           "cup_clearance_log_density", "main"]
 
 NAME = "cup_in_box"
 f64 = torch.float64
@@ -70,6 +74,52 @@ APPROACH = 0.12
 CUP_RADIUS, CUP_HEIGHT = 0.03, 0.09
 DT = 0.05
 DOWN = np.array([0.0, 0.0, -1.0])
+FLOOR_CLEARANCE = 0.1  # start configurations keep the cup at least this high (m)
+
+#: Every BayesianGMM setting of the policy, pinned (scikit-learn's defaults, Section 7.3.4; components
+#: below 1 % weight dropped, see experiments/reaching_2d.py's BGMM_KWARGS).
+BGMM_KWARGS: dict = {
+    "weight_prior": "dirichlet_process",
+    "weight_concentration_prior": None,
+    "mean_precision_prior": 1.0,
+    "mean_prior": None,
+    "degrees_of_freedom_prior": None,
+    "covariance_prior": None,
+    "max_iter": 100,
+    "tol": 1e-3,
+    "reg_covar": 1e-6,
+    "n_init": 1,
+    "init_params": "kmeans",
+    "prune_below": 0.01,
+}
+
+
+class QueryTarget(Option):
+    """The log target of q(x) (Eq. 7.18 with the Section 7.3.4 terms)."""
+
+    __option__ = "target"
+
+    #: ``H₂ᵉᵖ + β log p_sim + β_lim f_limits + α log p_upright`` (Section 7.3.4 as written).
+    THESIS = "thesis"
+    #: the same plus :func:`cup_clearance_log_density`: a demonstration can only start with the cup
+    #: outside the box and above the floor (Section 7.3.3, "away from an undesirable region").
+    FEASIBLE = "feasible"
+
+
+def cup_clearance_log_density(model: Panda, q: torch.Tensor, margin: float = 0.03) -> torch.Tensor:
+    """Soft log density of configurations q (*S, 7) whose cup is outside the box and above the floor.
+
+    :func:`~lfd.active.clearance_log_density` of the signed distance (forward kinematics of the
+    grasp frame) to the box interior inflated by 5 cm (the start condition of the closest-feasible
+    search in :func:`main`; it contains the plates), plus the same of the height above
+    ``FLOOR_CLEARANCE``; ≈ 0 beyond ``margin`` of clearance, steeply falling inside. → (*S,).
+    """
+    pos = model.fk(q).position  # (*S, 3)
+    lo = torch.as_tensor(BOX_LO - 0.05, dtype=q.dtype)[None]
+    hi = torch.as_tensor(BOX_HI + 0.05, dtype=q.dtype)[None]
+    sd = box_signed_distance(pos, lo, hi)[..., 0]
+    return clearance_log_density(sd, margin=margin) + clearance_log_density(pos[..., 2] - FLOOR_CLEARANCE,
+                                                                             margin=margin)
 
 
 def tilt_angle(rotation: torch.Tensor) -> torch.Tensor:
@@ -230,15 +280,17 @@ def _start_configs(n: int, rng: np.random.Generator, model: Panda, cb: CupBoxSce
 
 
 def rollout(policy: BGMMPolicy, model: Panda, cb: CupBoxScene, q0: np.ndarray, n_steps: int,
-            generator: torch.Generator) -> dict:
-    """Sample the policy from q0 (7,): success, collision, max tilt, final distance to the goal."""
+            generator: torch.Generator, mode: ActionMode | str = ActionMode.SAMPLE) -> dict:
+    """Run the policy from q0 (7,) — sampled actions, or the conditional mean (GMR) with
+    ``mode="mean"`` — : success, collision, max tilt, final distance to the goal."""
+    mode = ActionMode.parse(mode)
     q = torch.as_tensor(q0, dtype=f64)
     max_tilt, collided, reached = 0.0, False, False
     dist = float("inf")
     traj = [q.numpy().copy()]
     for _ in range(n_steps):
         with torch.no_grad():
-            dq = policy.sample(q[None], generator)[0]
+            dq = policy.act(q[None], mode, generator)[0]
         q = q + DT * dq
         traj.append(q.numpy().copy())
         pose = model.fk(q)
@@ -257,8 +309,8 @@ def rollout(policy: BGMMPolicy, model: Panda, cb: CupBoxScene, q0: np.ndarray, n
             "final_dist": dist, "traj": np.asarray(traj)}
 
 
-def _evaluate(policy, model, cb, starts, n_steps, seed):
-    res = [rollout(policy, model, cb, q0, n_steps, torch.Generator().manual_seed(seed + i))
+def _evaluate(policy, model, cb, starts, n_steps, seed, mode=ActionMode.SAMPLE):
+    res = [rollout(policy, model, cb, q0, n_steps, torch.Generator().manual_seed(seed + i), mode)
            for i, q0 in enumerate(starts)]
     return {
         "success_rate": float(np.mean([r["success"] for r in res])),
@@ -275,7 +327,7 @@ def _collision_free(cb: CupBoxScene, qd: np.ndarray) -> bool:
 def _fit(qs: list[np.ndarray], dqs: list[np.ndarray], seed: int, n_components: int) -> BGMMPolicy:
     X = torch.from_numpy(np.concatenate(qs))
     U = torch.from_numpy(np.concatenate(dqs))
-    return BGMMPolicy.fit(X, U, n_components=n_components, random_state=seed, prune_below=0.01)
+    return BGMMPolicy.fit(X, U, n_components=n_components, random_state=seed, **BGMM_KWARGS)
 
 
 def _poe(policy: BGMMPolicy, qs: list[np.ndarray], temperature: float = 1.0) -> PoEPolicy:
@@ -295,13 +347,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--beta", type=float, default=1.0, help="weight of log p_sim")
     parser.add_argument("--beta-limits", type=float, default=1.0, help="weight of f_limits")
     parser.add_argument("--alpha", type=float, default=1.0, help="weight of log p_upright")
+    parser.add_argument("--target", default=QueryTarget.FEASIBLE.value, choices=[t.value for t in QueryTarget],
+                        help="log target of q: 'feasible' (default, + cup clearance) or 'thesis' (Section 7.3.4)")
+    parser.add_argument("--n-init", type=int, default=None, help="initial demonstrations (11)")
+    parser.add_argument("--q-steps", type=int, default=None, help="reverse-KL steps of the q fit (300)")
+    parser.add_argument("--n-test", type=int, default=None, help="fixed test configurations (10)")
+    parser.add_argument("--rollout-steps", type=int, default=None, help="steps per evaluation rollout (200)")
     args = parser.parse_args(argv)
+    target_kind = QueryTarget.parse(args.target)
     quick = args.quick
-    n_init = 4 if quick else 11
+    n_init = args.n_init if args.n_init is not None else (4 if quick else 11)
     n_queries = args.n_queries if args.n_queries is not None else (2 if quick else 5)
-    n_test = 3 if quick else 12
-    n_steps = 100 if quick else 250
-    q_steps = 30 if quick else 300
+    n_test = args.n_test if args.n_test is not None else (2 if quick else 10)
+    n_steps = args.rollout_steps if args.rollout_steps is not None else (80 if quick else 200)
+    q_steps = args.q_steps if args.q_steps is not None else (20 if quick else 300)
     t0 = time.time()
     cb = CupBoxScene(gui=args.gui, seed=args.seed)
     try:
@@ -322,8 +381,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     rejected += 1
         starts = np.asarray(start_list)
         policy = _fit(qs, dqs, args.seed, args.n_components)
-        before, res_before = _evaluate(policy, model, cb, test, n_steps, args.seed + 7)
-        before_poe, _ = _evaluate(_poe(policy, qs), model, cb, test, n_steps, args.seed + 7)
+
+        def evaluate_all(pol, demos_q):
+            """BGMM and PoE policies, sampled and mean actions, same starts and rollout seeds."""
+            out, res = {}, None
+            for mode in ("sample", "mean"):
+                for name, pp in (("bgmm", pol), ("poe", _poe(pol, demos_q))):
+                    ev, r = _evaluate(pp, model, cb, test, n_steps, args.seed + 7, mode)
+                    out[f"{name}_{mode}"] = ev
+                    if name == "bgmm" and mode == "sample":
+                        res = r
+            return out, res
+
+        ev_before, res_before = evaluate_all(policy, qs)
 
         # q(x) in joint space: Eq. (7.17) + joint limits + upright orientation (Section 7.3.4)
         lo, hi = model.q_min, model.q_max
@@ -336,8 +406,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         def f_upright(x):
             return args.alpha * upright_log_density(model.fk(x).quaternion, q_ref, std_up)
 
+        extra = [f_limits, f_upright]
+        if target_kind is QueryTarget.FEASIBLE:
+            extra.append(lambda x: cup_clearance_log_density(model, x))
         target = InformationDensity(policy.bgmm, list(range(7)), box_gaussian(lo, hi), beta=args.beta,
-                                    extra=[f_limits, f_upright])
+                                    extra=extra)
         gen = torch.Generator().manual_seed(args.seed)
         init = torch.from_numpy(np.concatenate(qs))[torch.randperm(sum(len(a) for a in qs), generator=gen)]
         qgmm = VariationalGMM(init[: args.q_components] + 0.3 * torch.randn(args.q_components, 7, generator=gen,
@@ -392,8 +465,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
             else:
                 skipped += 1
         policy_after = _fit(qs, dqs, args.seed, args.n_components)
-        after, res_after = _evaluate(policy_after, model, cb, test, n_steps, args.seed + 7)
-        after_poe, _ = _evaluate(_poe(policy_after, qs), model, cb, test, n_steps, args.seed + 7)
+        ev_after, res_after = evaluate_all(policy_after, qs)
+        # random-query baseline: as many added demonstrations, from random start configurations (the
+        # distribution of the initial and test starts), with the same collision rule and evaluation
+        rqs, rdqs = list(qs[:n_init]), list(dqs[:n_init])
+        rrng = np.random.default_rng(args.seed + 100)
+        while len(rqs) < n_init + added:
+            for q0 in _start_configs(max(added, 1), rrng, model, cb):
+                qd, dqd = demonstrate(model, q0)
+                if len(rqs) < n_init + added and _collision_free(cb, qd):
+                    rqs.append(qd)
+                    rdqs.append(dqd)
+        ev_random, _ = evaluate_all(_fit(rqs, rdqs, args.seed, args.n_components), rqs) if added else (ev_before, None)
         start_pos = model.fk(torch.from_numpy(starts)).position.numpy()
         query_pos = model.fk(queries).position.numpy()
         test_trajs = [r["traj"] for r in res_after]
@@ -421,13 +504,28 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "q_samples_tilt_deg_max": st_max,
         "q_entropy": kl.entropy[-1],
         "q_fit_steps": kl.n_steps,
-        "before": before,
-        "after": after,
-        "before_poe": before_poe,
-        "after_poe": after_poe,
+        "target": target_kind.value,
+        "bgmm_kwargs": BGMM_KWARGS,
+        # sampled actions (as in Figs. 7.1/7.4) — the historical keys
+        "before": ev_before["bgmm_sample"],
+        "after": ev_after["bgmm_sample"],
+        "before_poe": ev_before["poe_sample"],
+        "after_poe": ev_after["poe_sample"],
+        # every policy × action mode: before, after the queried demonstrations, and after as many
+        # random ones
+        "evaluation": {"before": ev_before, "after_queries": ev_after, "after_random": ev_random},
+        "success_change": {
+            k: {"before": ev_before[k]["success_rate"], "after_queries": ev_after[k]["success_rate"],
+                "after_random": ev_random[k]["success_rate"],
+                "change_queries": ev_after[k]["success_rate"] - ev_before[k]["success_rate"],
+                "change_random": ev_random[k]["success_rate"] - ev_before[k]["success_rate"]}
+            for k in ev_before
+        },
         "n_test": n_test,
+        "rollout_steps": n_steps,
         "wall_time_s": time.time() - t0,
     }
+    save_results(args.out, NAME, metrics)  # the metrics first: a long run is not lost to a plotting error
     use_agg()
     import matplotlib.pyplot as plt
 
@@ -444,15 +542,22 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for z in (BOX_LO[2], BOX_HI[2]):
         ax.plot(xs, ys, [z] * 5, "k-")
     ax.set_title("cup positions of the demonstrations (red: initial, blue: queried)", fontsize=9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
     ax.legend(fontsize=7)
     ax = fig.add_subplot(1, 2, 2, projection="3d")
     for tp in traj_pos:
         ax.plot(tp[:, 0], tp[:, 1], tp[:, 2], "-", lw=1)
     for z in (BOX_LO[2], BOX_HI[2]):
         ax.plot(xs, ys, [z] * 5, "k-")
-    ax.set_title(f"BGMM policy after queries: success {after['success_rate']:.2f} (before "
-                 f"{before['success_rate']:.2f}); PoE {after_poe['success_rate']:.2f} "
-                 f"(before {before_poe['success_rate']:.2f})", fontsize=9)
+    sc = metrics["success_change"]
+    ax.set_title("BGMM policy (sampled actions) after queries; success before → after queries (random):\n"
+                 + "\n".join(f"{k}: {v['before']:.2f} → {v['after_queries']:.2f} ({v['after_random']:.2f})"
+                              for k, v in sc.items()), fontsize=8)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
     save_results(args.out, NAME, metrics, fig)
     return metrics
 

@@ -53,6 +53,19 @@ def test_collision_checker_detects_box_and_floor(scene):
     assert scene.in_collision(q)
 
 
+def test_cup_clearance_density(scene):
+    """≈ 0 with the cup well outside the box and above the floor, far lower with the cup inside."""
+    model = scene.model
+    starts = torch.from_numpy(exp._start_configs(3, np.random.default_rng(5), model, scene))
+    qd, _ = exp.demonstrate(model, starts[0].numpy())
+    inside = torch.from_numpy(qd[-1:])  # the demonstration ends with the cup in the box
+    f_out = exp.cup_clearance_log_density(model, starts)
+    f_in = exp.cup_clearance_log_density(model, inside)
+    pos = model.fk(starts).position.numpy()
+    clear = ~np.all((pos > exp.BOX_LO - 0.15) & (pos < exp.BOX_HI + 0.15), axis=1) & (pos[:, 2] > 0.25)
+    assert clear.any() and (f_out.numpy()[clear] > -0.2).all() and f_in.item() < -6.0
+
+
 def test_quick_run(tmp_path):
     m = exp.main(["--quick", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "cup_in_box.json").read_text())
@@ -67,3 +80,8 @@ def test_quick_run(tmp_path):
     assert data["queries_added"] + data["queries_skipped_collision"] == data["n_queries"]
     assert data["queries_moved_to_closest_feasible"] <= data["queries_added"]
     assert m["n_initial_demos"] == 4
+    # every policy × action mode evaluated before, after the queries and after as many random demos
+    assert set(data["success_change"]) == {"bgmm_sample", "poe_sample", "bgmm_mean", "poe_mean"}
+    for v in data["success_change"].values():
+        assert abs(v["change_queries"] - (v["after_queries"] - v["before"])) < 1e-12
+    assert data["target"] == "feasible"
