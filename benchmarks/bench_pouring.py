@@ -14,8 +14,9 @@ and once with the default (fast) settings, both with the database's geometry, an
 * the same for ``rollout_pose`` on the 100-sphere contexts (the database tilt turned into a hand
   trajectory with :func:`ee_pose_from_tilt`, grasps 0.2 and 0.8).
 
-Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_pouring.py [--quick] [--out DIR]`` (writes
-``DIR/bench_pouring.json``, default ``results/``).
+Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_pouring.py [--quick] [--workers N] [--out DIR]``
+(writes ``DIR/bench_pouring.json``, default ``results/``, after every episode pair; each worker process
+times its own episodes in CPU seconds, so the ratio does not depend on ``--workers``).
 """
 
 from __future__ import annotations
@@ -72,79 +73,125 @@ def _summary(rows: list[dict], label: str) -> dict:
     return out
 
 
+_CACHE: dict = {}
+
+
+def _scenes(dims: int):
+    """(database, reference scene, fast scene) for a database, built once per process."""
+    if dims not in _CACHE:
+        from experiments.pouring.make_database import load_database
+        from experiments.scenes.pouring import PouringConfig, PouringScene
+
+        db = load_database(ROOT / "data" / f"pouring_{dims}d.npz")
+        fast_cfg = PouringConfig(**db["meta"]["scene"])  # what PouringTask builds: the fast defaults
+        _CACHE[dims] = (db, PouringScene(fast_cfg.as_reference()), PouringScene(fast_cfg))
+    return _CACHE[dims]
+
+
+def _job(job: tuple) -> dict:
+    """One context, reference then fast: ``(kind, dims, index, grasp, task_seed)``."""
+    from experiments.pouring.task import context_seed
+    from experiments.scenes.pouring import ee_pose_from_tilt
+
+    kind, dims, i, grasp, task_seed = job
+    db, ref, fast = _scenes(dims)
+    cfg = fast.config
+    s = db["contexts"][i]
+    theta = db["trajectories"][i][:, 0]
+    row = {"dims": dims, "index": int(i), "context": s.tolist()}
+    if kind == "tilt":
+        n = int(round(float(s[0]) * cfg.n_full))
+        seed = context_seed(task_seed + 1, s)  # PouringTask.execute
+        o_r, c_r, w_r = _timed(ref.rollout_tilt, theta, n, seed=seed)
+        o_f, c_f, w_f = _timed(fast.rollout_tilt, theta, n, seed=seed)
+    else:  # the 3D study's hand trajectory: the database tilt at grasp height ``grasp``
+        n = cfg.n_full
+        ee = ee_pose_from_tilt(theta, grasp, cfg)
+        seed = context_seed(task_seed + 1, np.r_[s, grasp])
+        o_r, c_r, w_r = _timed(ref.rollout_pose, ee, n, grasp, seed=seed)
+        o_f, c_f, w_f = _timed(fast.rollout_pose, ee, n, grasp, seed=seed)
+        row["grasp"] = grasp
+    for o in (o_r, o_f):
+        if o.in_mug + o.in_pitcher + o.spilled != n:
+            raise AssertionError(f"spheres lost at context {s}: {o}")
+    row.update({"n_spheres": n, "ref_in_mug": o_r.in_mug, "fast_in_mug": o_f.in_mug,
+                "ref_in_pitcher": o_r.in_pitcher, "fast_in_pitcher": o_f.in_pitcher,
+                "ref_spilled": o_r.spilled, "fast_spilled": o_f.spilled,
+                "ref_steps": o_r.sim_steps, "fast_steps": o_f.sim_steps,
+                "ref_cpu": c_r, "fast_cpu": c_f, "ref_wall": w_r, "fast_wall": w_f})
+    return row
+
+
 def main(argv=None) -> dict:
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     from tqdm import tqdm
 
     from experiments.pouring.make_database import load_database
-    from experiments.pouring.task import context_seed
-    from experiments.scenes.pouring import PouringConfig, PouringScene, ee_pose_from_tilt
+    from experiments.scenes.pouring import PouringConfig
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--contexts", type=int, default=25, help="contexts per database (default 25 + 25)")
-    parser.add_argument("--pose", type=int, default=2, help="100-sphere contexts per grasp for rollout_pose")
-    parser.add_argument("--quick", action="store_true", help="3 contexts per database, 1 per grasp for rollout_pose")
+    parser.add_argument("--pose", type=int, default=2, help="100-sphere contexts per database for rollout_pose")
+    parser.add_argument("--quick", action="store_true", help="3 contexts per database, 1 for rollout_pose")
     parser.add_argument("--seed", type=int, default=0, help="task seed (PouringTask's seed; executions use seed + 1)")
+    parser.add_argument("--workers", type=int, default=1, help="processes; times are CPU seconds per process")
     parser.add_argument("--out", type=Path, default=ROOT / "results")
     args = parser.parse_args(argv)
     if args.quick:
         args.contexts, args.pose = 3, 1
 
-    rows: list[dict] = []
-    pose_rows: list[dict] = []
+    jobs = []
     fast_cfg = None
     for dims in (1, 2):
         db = load_database(ROOT / "data" / f"pouring_{dims}d.npz")
-        fast_cfg = PouringConfig(**db["meta"]["scene"])  # what PouringTask builds: the fast defaults
-        ref_cfg = fast_cfg.as_reference()
-        with PouringScene(ref_cfg) as ref, PouringScene(fast_cfg) as fast:
-            idx = _contexts(db, args.contexts)
-            for i in tqdm(idx, desc=f"rollout_tilt {dims}D"):
-                s = db["contexts"][i]
-                n = int(round(float(s[0]) * fast_cfg.n_full))
-                theta = db["trajectories"][i][:, 0]
-                seed = context_seed(args.seed + 1, s)
-                o_r, c_r, w_r = _timed(ref.rollout_tilt, theta, n, seed=seed)
-                o_f, c_f, w_f = _timed(fast.rollout_tilt, theta, n, seed=seed)
-                if o_f.in_mug + o_f.in_pitcher + o_f.spilled != n:
-                    raise AssertionError(f"fast scene lost spheres at context {s}")
-                rows.append({"dims": dims, "index": int(i), "context": s.tolist(), "n_spheres": n,
-                             "ref_in_mug": o_r.in_mug, "fast_in_mug": o_f.in_mug,
-                             "ref_in_pitcher": o_r.in_pitcher, "fast_in_pitcher": o_f.in_pitcher,
-                             "ref_spilled": o_r.spilled, "fast_spilled": o_f.spilled,
-                             "ref_cpu": c_r, "fast_cpu": c_f, "ref_wall": w_r, "fast_wall": w_f})
-            # rollout_pose (3D study): 100-sphere contexts, the database tilt as a hand trajectory.
-            full = [i for i in range(db["contexts"].shape[0]) if round(float(db["contexts"][i, 0]) * fast_cfg.n_full)
-                    == fast_cfg.n_full]
-            pick = [full[j] for j in np.linspace(0, len(full) - 1, args.pose).round().astype(int)] if full else []
-            for i in tqdm(pick, desc=f"rollout_pose {dims}D"):
-                s = db["contexts"][i]
-                theta = db["trajectories"][i][:, 0]
-                for grasp in (0.2, 0.8):
-                    ee = ee_pose_from_tilt(theta, grasp, fast_cfg)
-                    seed = context_seed(args.seed + 1, np.r_[s, grasp])
-                    n = fast_cfg.n_full
-                    o_r, c_r, w_r = _timed(ref.rollout_pose, ee, n, grasp, seed=seed)
-                    o_f, c_f, w_f = _timed(fast.rollout_pose, ee, n, grasp, seed=seed)
-                    pose_rows.append({"dims": dims, "index": int(i), "grasp": grasp, "n_spheres": n,
-                                      "ref_in_mug": o_r.in_mug, "fast_in_mug": o_f.in_mug,
-                                      "ref_cpu": c_r, "fast_cpu": c_f, "ref_wall": w_r, "fast_wall": w_f})
-    print()
-    summary = {
-        "rollout_tilt, all contexts": _summary(rows, "rollout_tilt, all contexts"),
-        "rollout_tilt, 100 spheres": _summary([r for r in rows if r["n_spheres"] == 100], "rollout_tilt, 100 spheres"),
-        "rollout_pose, 100 spheres": _summary(pose_rows, "rollout_pose, 100 spheres"),
-    }
-    result = {
-        "summary": summary,
-        "fast_config": asdict(fast_cfg),
-        "reference_config": asdict(replace(fast_cfg, fast=False)),
-        "rollout_tilt": rows,
-        "rollout_pose": pose_rows,
-        "quick": bool(args.quick),
-    }
+        fast_cfg = PouringConfig(**db["meta"]["scene"])
+        jobs += [("tilt", dims, int(i), None, args.seed) for i in _contexts(db, args.contexts)]
+        full = [i for i in range(db["contexts"].shape[0])
+                if round(float(db["contexts"][i, 0]) * fast_cfg.n_full) == fast_cfg.n_full]
+        if full and args.pose > 0:
+            pick = sorted({full[j] for j in np.linspace(0, len(full) - 1, args.pose).round().astype(int)})
+            jobs += [("pose", dims, int(i), g, args.seed) for i in pick for g in (0.2, 0.8)]
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "bench_pouring.json"
-    path.write_text(json.dumps(result, indent=1))
+    done: dict[int, dict] = {}
+
+    def write(final: bool) -> dict:
+        tilt = [done[k] for k in sorted(done) if jobs[k][0] == "tilt"]
+        pose = [done[k] for k in sorted(done) if jobs[k][0] == "pose"]
+        summary = {}
+        if final:
+            print()
+            summary = {
+                "rollout_tilt, all contexts": _summary(tilt, "rollout_tilt, all contexts"),
+                "rollout_tilt, 100 spheres": _summary([r for r in tilt if r["n_spheres"] == 100],
+                                                      "rollout_tilt, 100 spheres"),
+                "rollout_pose, 100 spheres": _summary(pose, "rollout_pose, 100 spheres"),
+            }
+        result = {
+            "summary": summary,
+            "complete": final,
+            "fast_config": asdict(fast_cfg),
+            "reference_config": asdict(replace(fast_cfg, fast=False)),
+            "rollout_tilt": tilt,
+            "rollout_pose": pose,
+            "quick": bool(args.quick),
+            "workers": int(args.workers),
+        }
+        path.write_text(json.dumps(result, indent=1))  # partial results after every episode pair
+        return result
+
+    if args.workers > 1:
+        with ProcessPoolExecutor(args.workers) as ex:
+            futures = {ex.submit(_job, j): k for k, j in enumerate(jobs)}
+            for fut in tqdm(as_completed(futures), total=len(jobs), desc="episodes"):
+                done[futures[fut]] = fut.result()
+                write(False)
+    else:
+        for k, j in enumerate(tqdm(jobs, desc="episodes")):
+            done[k] = _job(j)
+            write(False)
+    result = write(True)
     print(f"wrote {path}")
     return result
 

@@ -24,7 +24,8 @@ pitcher). Everything is deterministic given the seed: every episode starts from
 Speed (not in the thesis; issue 10): ``PouringConfig.fast`` (the default) keeps the physical model and
 its parameters and changes how it is run: the spheres, the table and the mug are maximal-coordinate
 rigid bodies (``btRigidBody`` instead of one-link ``btMultiBody``), no visual shapes in DIRECT mode,
-and an open-loop episode stops early once its commanded pose stays constant for the rest of the
+a fresh DIRECT physics server per episode (so no episode depends on the ones before it), and an
+open-loop episode stops early once its commanded pose stays constant for the rest of the
 episode and no sphere can change its class any more (:meth:`PouringScene._all_decided`); the counts
 are those of the full-length episode. ``PouringConfig.reference()`` / ``config.as_reference()`` is the
 scene as first committed; ``benchmarks/bench_pouring.py`` compares the two on the same contexts.
@@ -87,10 +88,11 @@ class PouringConfig:
     # these fields, so loading a database gets the defaults, i.e. the fast scene with its geometry.
     fast: bool = True
     fast_solver_iterations: int = 20
+    fast_dt: float | None = None  # physics step of the fast scene (None: ``dt``)
     maximal_coordinates: bool = True
     early_stop: bool = True
     freeze_settled: bool = False
-    rest_speed: float = 0.02  # m/s: a sphere slower than this is at rest
+    rest_speed: float = 0.005  # m/s: a sphere slower than this is at rest
 
     def __post_init__(self) -> None:
         for name in ("radius", "dt", "duration", "pitcher_half", "pitcher_height", "mug_half", "mug_height"):
@@ -109,6 +111,11 @@ class PouringConfig:
     def as_reference(self) -> PouringConfig:
         """This geometry with the reference (``fast=False``) simulation."""
         return replace(self, fast=False)
+
+    @property
+    def step_dt(self) -> float:
+        """The physics time step in use (s): ``fast_dt`` in the fast scene when set, else ``dt``."""
+        return self.fast_dt if (self.fast and self.fast_dt is not None) else self.dt
 
     @property
     def lip_height(self) -> float:
@@ -305,15 +312,24 @@ class PouringScene:
         return body
 
     def _build(self, n_spheres: int, pitcher_pos: np.ndarray, pitcher_R: np.ndarray, seed: int) -> None:
-        p, c, cfg = self._p, self._cid, self.config
+        p, cfg = self._p, self.config
         fast = cfg.fast
         maximal = fast and cfg.maximal_coordinates
         # The reference scene builds visual shapes even in DIRECT mode; they do not touch the physics.
         self._visuals = self.gui or not fast
+        if fast and not self.gui:
+            # A fresh physics server per episode: with rigid-body spheres, resetSimulation leaves state
+            # behind that changes later episodes (measured: one sphere more or less in the mug after
+            # other episodes on the same client), and episodes must not depend on their order.
+            p.disconnect(physicsClientId=self._cid)
+            self._cid = p.connect(p.DIRECT)
+            if self._cid < 0:
+                raise RuntimeError("could not connect to PyBullet")
+        c = self._cid
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(
-            fixedTimeStep=cfg.dt,
+            fixedTimeStep=cfg.step_dt,
             numSolverIterations=cfg.fast_solver_iterations if fast else cfg.solver_iterations,
             deterministicOverlappingPairs=1,
             physicsClientId=c,
@@ -450,16 +466,18 @@ class PouringScene:
         early = cfg.fast and cfg.early_stop
         freeze = cfg.fast and cfg.freeze_settled and cfg.maximal_coordinates
         self._frozen = np.zeros(len(self._spheres), dtype=bool)
+        self._slow = np.zeros(len(self._spheres), dtype=bool)
 
         def hand_of(pos, R):
             return np.concatenate([pos + R @ g_local, (R @ _R_GRASP).reshape(-1)])
 
-        n_settle = int(round(cfg.settle / cfg.dt))
+        dt = cfg.step_dt
+        n_settle = int(round(cfg.settle / dt))
         for _ in range(n_settle):
             p.stepSimulation(physicsClientId=c)
-        n_steps = int(round(cfg.duration / cfg.dt))
-        n_tail = int(round(cfg.tail / cfg.dt))
-        every = max(1, int(round(1.0 / (cfg.control_hz * cfg.dt))))
+        n_steps = int(round(cfg.duration / dt))
+        n_tail = int(round(cfg.tail / dt))
+        every = max(1, int(round(1.0 / (cfg.control_hz * dt))))
         poured = np.zeros(n_steps, dtype=np.int64)
         joints = []
         t_stop = cfg.duration if (controller is not None or t_const is None) else float(t_const)
@@ -467,7 +485,7 @@ class PouringScene:
         stopped = False
         k = 0
         for k in range(n_steps):
-            t_s = k * cfg.dt
+            t_s = k * dt
             if k % every == 0:
                 if controller is not None:
                     controller(t_s, self)
@@ -559,7 +577,9 @@ class PouringScene:
         in_mug = inner & (x[:, 2] > cfg.wall) & (x[:, 2] < cfg.wall + cfg.mug_height - r)
         outer = (np.abs(x[:, 0]) > cfg.mug_half + cfg.wall + r) | (np.abs(x[:, 1]) > cfg.mug_half + cfg.wall + r)
         on_table = outer & (x[:, 2] < 1.5 * r)
-        new = (in_mug | on_table) & (speed < 0.25 * cfg.rest_speed) & ~self._frozen
+        slow = (in_mug | on_table) & (speed < 0.25 * cfg.rest_speed) & ~self._frozen
+        new = slow & self._slow  # slow at two control steps in a row: at rest, not at a bounce's apex
+        self._slow = slow
         for i in np.flatnonzero(new):
             p.changeDynamics(self._spheres[i], -1, mass=0.0, physicsClientId=c)
             p.resetBaseVelocity(self._spheres[i], [0, 0, 0], [0, 0, 0], physicsClientId=c)
@@ -633,14 +653,16 @@ def _random_packing(n: int, cfg: PouringConfig, rng: np.random.Generator) -> np.
     r, a = cfg.radius, cfg.pitcher_half
     lo, hi = -a + r + 0.0005, a - r - 0.0005
     height = max(n * (4.0 / 3.0) * math.pi * r**3 / 0.3 / (hi - lo) ** 2, 2 * r)
-    pts = np.empty((0, 3))
+    pts = np.empty((n, 3))
+    m = 0  # spheres placed so far (pts[:m])
     min_d2 = (2 * r + 0.0005) ** 2
     z_cap = r + 0.0005 + height
     tries = 0
-    while pts.shape[0] < n:
+    while m < n:
         cand = np.array([rng.uniform(lo, hi), rng.uniform(lo, hi), rng.uniform(r + 0.0005, z_cap)])
-        if pts.shape[0] == 0 or np.min(np.sum((pts - cand) ** 2, axis=1)) > min_d2:
-            pts = np.vstack([pts, cand])
+        if m == 0 or np.min(np.sum((pts[:m] - cand) ** 2, axis=1)) > min_d2:
+            pts[m] = cand
+            m += 1
         tries += 1
         if tries > 200 * n:  # grow the column rather than loop forever
             z_cap += 2 * r

@@ -193,8 +193,9 @@ def test_fast_scene_matches_the_reference_on_database_trajectories():
             assert a.in_mug + a.in_pitcher + a.spilled == n
             assert b.in_mug + b.in_pitcher + b.spilled == n
             assert abs(a.in_mug - b.in_mug) <= 2, (i, a, b)
-            full = int(round((cfg.settle + cfg.duration + cfg.tail) / cfg.dt))
-            assert a.sim_steps == full and b.sim_steps < full
+            length = cfg.settle + cfg.duration + cfg.tail
+            assert a.sim_steps == int(round(length / cfg.dt))
+            assert b.sim_steps < int(round(length / cfg.step_dt))
 
 
 def _pour_and_return(t_return: float, T: int = 31, up: float = 1.8) -> np.ndarray:
@@ -212,7 +213,7 @@ def test_early_stop_counts_like_the_full_episode(n, theta):
         b = full.rollout_tilt(theta, n, seed=2)
     assert a.in_mug + a.in_pitcher + a.spilled == n
     assert (a.in_mug, a.in_pitcher, a.spilled) == (b.in_mug, b.in_pitcher, b.spilled)
-    assert b.sim_steps == int(round((SMALL.settle + SMALL.duration + SMALL.tail) / SMALL.dt))
+    assert b.sim_steps == int(round((SMALL.settle + SMALL.duration + SMALL.tail) / SMALL.step_dt))
     assert a.sim_steps < b.sim_steps
     assert a.poured_curve.shape == b.poured_curve.shape
     assert a.poured_curve[-1] == n - a.in_pitcher
@@ -223,3 +224,14 @@ def test_constant_from():
         assert sc._constant_from(np.array([[0.0], [1.0], [0.5], [0.5], [0.5]])) == pytest.approx(0.5 * TINY.duration)
         assert sc._constant_from(np.zeros((4, 1))) == 0.0
         assert sc._constant_from(np.array([[0.0], [1.0]])) == pytest.approx(TINY.duration)
+
+
+@pytest.mark.parametrize("cfg", [TINY, TINY.as_reference()], ids=["fast", "reference"])
+def test_episode_does_not_depend_on_earlier_episodes(cfg):
+    theta = np.r_[np.linspace(0.0, 2.0, 8), np.linspace(2.0, 0.0, 4), np.zeros(4)]
+    with PouringScene(cfg) as used, PouringScene(cfg) as fresh:
+        used.rollout_tilt(np.linspace(0.0, 2.3, 6), 9, seed=7)  # another episode first
+        a = used.rollout_tilt(theta, 10, seed=3)
+        b = fresh.rollout_tilt(theta, 10, seed=3)
+        np.testing.assert_array_equal(used.sphere_positions(), fresh.sphere_positions())
+    assert (a.in_mug, a.in_pitcher, a.spilled, a.sim_steps) == (b.in_mug, b.in_pitcher, b.spilled, b.sim_steps)
