@@ -1,0 +1,156 @@
+"""Demonstration-guided DDP for long-horizon pushing: Table 6.1, Figs. 6.1–6.2 (Section 6.1.6).
+
+Random targets in the task space ``x, y ∈ [-25, 25] cm, θ ∈ [-π, π]``, the three demonstrations of
+``data/pushing_demos.npz`` (:mod:`experiments.push_demonstrator`), the initial state
+``[0, 0, 0, 1.3 p_x, 0, 0, 0]`` (separation), and four planners on the library's iLQR
+(:func:`control.pushing.plan_push`): DS-DDP (6.6), DC-DDP (6.7–6.10), WS-DDP (DC then 6.6) and
+plain DDP from a zero initial guess (no demonstration in the initial guess). All targets of a
+method are solved in one batch. Success: ``|x_err|, |y_err| < 1 cm`` and ``|θ_err| < 5°``.
+
+Figures: (a) Table 6.1's success rates, measured vs thesis; (b) Fig. 6.1-like convergence — the
+reaching error per iteration is not recorded by the solver, so we plot the cost relative to the
+initial guess per iteration (for DS/WS the cost is dominated by the reaching term
+``c_re``); (c) Fig. 6.2-like solve time per target (batch wall time / number of targets) and
+iterations. Deviations: DS-MIP (casadi+Bonmin) is not run (see the report in the README);
+Crocoddyl's FDDP is replaced by the library's iLQR.
+
+``python -m experiments.push_ddp [--quick] [--out DIR] [--targets N] [--max-iter K]``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from control.pushing import DemoGuidedPushing, PushMethod, PushPlan, plan_push, pose_errors
+from experiments.common import experiment_parser, save_results, single_threaded, use_agg
+from experiments.push_demonstrator import DEMO_PATH, load_demos
+
+__all__ = ["THESIS", "sample_targets", "summarize", "main"]
+
+NAME = "push_ddp"
+#: Table 6.1 (x_err, y_err in cm, θ_err in rad: mean ± std; success rate).
+THESIS = {
+    "ds": {"x_cm": (0.24, 2.22), "y_cm": (0.96, 4.03), "theta_rad": (0.10, 0.34), "success": 0.74},
+    "dc": {"x_cm": (0.04, 1.33), "y_cm": (0.85, 1.91), "theta_rad": (0.02, 0.08), "success": 0.75},
+    "ws": {"x_cm": (0.11, 1.01), "y_cm": (0.56, 1.63), "theta_rad": (0.01, 0.07), "success": 0.84},
+}
+LABELS = {"ddp": "DDP (zero init)", "ds": "DS-DDP", "dc": "DC-DDP", "ws": "WS-DDP"}
+TASK_SPACE = (0.25, 0.25, math.pi)
+
+
+def sample_targets(n: int, seed: int = 0) -> torch.Tensor:
+    """``n`` targets uniform in the task space ``T`` of Section 6.1.6, ``(n, 3)`` float64."""
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    g = torch.Generator().manual_seed(seed)
+    return (2 * torch.rand(n, 3, generator=g, dtype=torch.float64) - 1) * torch.tensor(TASK_SPACE, dtype=torch.float64)
+
+
+def summarize(plan: PushPlan) -> dict:
+    """Per-axis error mean ± std (cm, cm, rad), success rate and per-target records."""
+    e = pose_errors(plan.x[:, -1, :3], plan.targets).numpy()  # (B, 3)
+    succ = (np.abs(e[:, 0]) < 0.01) & (np.abs(e[:, 1]) < 0.01) & (np.abs(e[:, 2]) < math.radians(5))
+    costs = torch.stack(plan.cost_history).numpy()  # (iters+1, B)
+    B = e.shape[0]
+    return {
+        "x_cm": (float(100 * e[:, 0].mean()), float(100 * e[:, 0].std())),
+        "y_cm": (float(100 * e[:, 1].mean()), float(100 * e[:, 1].std())),
+        "theta_rad": (float(e[:, 2].mean()), float(e[:, 2].std())),
+        "abs_median": {"x_cm": float(np.median(100 * np.abs(e[:, 0]))), "y_cm": float(np.median(100 * np.abs(e[:, 1]))),
+                       "theta_rad": float(np.median(np.abs(e[:, 2])))},  # fmt: skip
+        "success": float(succ.mean()),
+        "n_success": int(succ.sum()),
+        "time_s": plan.time_s,
+        "time_per_target_s": plan.time_s / B,
+        "iterations": plan.iterations,
+        "converged": float(plan.converged.double().mean()),
+        "errors": e.tolist(),
+        "succeeded": succ.tolist(),
+        "demo_index": plan.demo_index.tolist(),
+        "cost_history": costs.T.tolist(),  # (B, iters+1), stages concatenated
+    }
+
+
+def _figure(results: dict, methods: list[str], n_curves: int):
+    use_agg()
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    x = np.arange(len(methods))
+    meas = [100 * results[m]["success"] for m in methods]
+    ax[0].bar(x - 0.2, meas, 0.4, label="measured")
+    ax[0].bar(x + 0.2, [100 * THESIS[m]["success"] if m in THESIS else 0 for m in methods], 0.4,
+              label="thesis Table 6.1")  # fmt: skip
+    ax[0].set_xticks(x, [LABELS[m] for m in methods])
+    ax[0].set_ylabel("success rate [%]")
+    ax[0].set_title("(a) Table 6.1: success (|x|,|y| < 1 cm, |θ| < 5°)")
+    ax[0].legend()
+    colors = {"ddp": "gray", "ds": "C0", "dc": "C1", "ws": "C2"}
+    for m in methods:
+        h = np.asarray(results[m]["cost_history"])[:n_curves]  # (n, iters+1)
+        rel = h / h[:, :1]
+        for i, r in enumerate(rel):
+            ax[1].semilogy(r, color=colors[m], alpha=0.35, label=LABELS[m] if i == 0 else None)
+    ax[1].set_xlabel("iLQR iteration (WS: DC stage then DS stage)")
+    ax[1].set_ylabel("cost / initial cost")
+    ax[1].set_title(f"(b) Fig. 6.1-like convergence ({n_curves} targets)")
+    ax[1].legend()
+    t = [results[m]["time_per_target_s"] for m in methods]
+    ax[2].bar(x, t, 0.5, color=[colors[m] for m in methods], label="wall time / target")
+    for xi, m in zip(x, methods):
+        ax[2].text(xi, t[list(methods).index(m)], f"{results[m]['iterations']} it", ha="center", va="bottom")
+    ax[2].set_xticks(x, [LABELS[m] for m in methods])
+    ax[2].set_ylabel("solve time per target [s] (batched)")
+    ax[2].set_title("(c) Fig. 6.2-like solve time")
+    ax[2].legend()
+    fig.tight_layout()
+    return fig
+
+
+@single_threaded
+def main(argv: list[str] | None = None) -> dict:
+    parser = experiment_parser(NAME, __doc__)
+    parser.add_argument("--targets", type=int, default=None, help="number of random targets (100; quick 3)")
+    parser.add_argument("--max-iter", type=int, default=None, help="iLQR iterations per stage (30; quick 2)")
+    parser.add_argument("--max-line-search", type=int, default=None, help="backtracking steps (6; quick 3)")
+    parser.add_argument("--demos", default=str(DEMO_PATH), help="demonstration file")
+    parser.add_argument("--methods", default="ds,dc,ws,ddp", help="comma-separated subset of ddp,ds,dc,ws")
+    args = parser.parse_args(argv)
+    n = args.targets or (3 if args.quick else 100)
+    max_iter = args.max_iter or (2 if args.quick else 30)
+    max_ls = args.max_line_search or (3 if args.quick else 6)
+    methods = [PushMethod.parse(m).value for m in args.methods.split(",")]
+    demos = load_demos(args.demos)
+    prob = DemoGuidedPushing(demos)
+    targets = sample_targets(n, args.seed)
+    config = {"targets": targets.tolist(), "n_targets": n, "max_iter": max_iter, "max_line_search": max_ls,
+              "horizon": prob.T, "dt": prob.dt, "demo_final_poses": prob.keys.tolist(),
+              "demo_events": prob.events, "quick": args.quick, "methods": methods}  # fmt: skip
+    results: dict = {}
+    plans: dict[str, PushPlan] = {}
+    start = time.perf_counter()
+    from tqdm import tqdm
+
+    order = [m for m in ("ds", "dc", "ws", "ddp") if m in methods]
+    for m in tqdm(order, desc=NAME, disable=args.quick):
+        kw = {}
+        if m == "ws" and "dc" in plans:
+            kw["dc_plan"] = plans["dc"]
+        plans[m] = plan_push(targets, prob, m, max_iter=max_iter, max_line_search=max_ls, recursion="sequential", **kw)
+        results[m] = summarize(plans[m])
+        metrics = {"config": config, "results": results, "thesis": THESIS, "wall_s": time.perf_counter() - start}
+        save_results(args.out, NAME, metrics)  # partial results after every method
+    metrics["ordering_ws_ge_dc_ge_ds_gt_ddp"] = (
+        all(k in results for k in ("ws", "dc", "ds", "ddp"))
+        and results["ws"]["success"] >= results["dc"]["success"] >= results["ds"]["success"] > results["ddp"]["success"]
+    )
+    save_results(args.out, NAME, metrics, _figure(results, order, min(10, n)))
+    return metrics
+
+
+if __name__ == "__main__":
+    main()

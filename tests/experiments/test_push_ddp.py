@@ -1,0 +1,82 @@
+"""experiments.push_ddp --quick (Table 6.1 on 5 targets) and the pushing demonstrations."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from control.dynamics import pusher_slider_step
+from control.pushing import PUSHING_PARAMS, contact_events
+from experiments import push_ddp
+from experiments.push_demonstrator import DEMO_PATH, DEMO_TARGETS, _np_step, load_demos
+
+
+@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+def test_numpy_step_matches_the_torch_model():
+    """The demonstrator's fast NumPy step is the library's Eq. (A.3) step, in every mode/face."""
+    rng = np.random.default_rng(0)
+    r = PUSHING_PARAMS.r_s + PUSHING_PARAMS.r_p
+    for _ in range(300):
+        face = rng.integers(4)
+        a = face * math.pi / 2
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        q_f = R @ np.array([-r + rng.uniform(-0.002, 0.01), rng.uniform(-0.07, 0.07)])
+        v = rng.normal(0, 0.05, 2)
+        x = np.concatenate([rng.normal(0, 0.1, 2), rng.uniform(-3, 3, 1), q_f, v])
+        u = rng.normal(0, 0.3, 2)
+        ref = pusher_slider_step(torch.from_numpy(x), torch.from_numpy(u), 0.1, PUSHING_PARAMS).numpy()
+        np.testing.assert_allclose(_np_step(x, u, 0.1, PUSHING_PARAMS), ref, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+def test_committed_demonstrations():
+    demos = load_demos(DEMO_PATH)
+    assert len(demos) == 3 and len({d.horizon for d in demos}) == 1
+    with np.load(DEMO_PATH) as f:
+        faces, n_sw = f["faces"], f["n_switches"]
+    for d, (*tgt, ns), fc, k in zip(demos, DEMO_TARGETS, faces, n_sw):
+        ev = contact_events(d.x, PUSHING_PARAMS)
+        assert len(ev) == ns + 1 == k + 1  # N_s face switches
+        assert [f for _, f in ev] == [int(f) for f in fc if f >= 0]
+        e = d.final_pose.numpy() - np.array(tgt)
+        assert abs(e[0]) < 0.06 and abs(e[1]) < 0.06 and abs(math.remainder(e[2], 2 * math.pi)) < 0.5
+        assert float(d.x[-1, 5:].abs().max()) == 0.0  # ends at rest
+
+
+@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+def test_load_demos_rejects_bad_files(tmp_path):
+    p = tmp_path / "bad.npz"
+    np.savez(p, x=np.zeros((2, 5, 7)), dt=0.1)
+    with pytest.raises(ValueError, match="missing key 'u'"):
+        load_demos(p)
+    np.savez(p, x=np.zeros((2, 5, 6)), u=np.zeros((2, 4, 2)), dt=0.1)
+    with pytest.raises(ValueError, match="key 'x'"):
+        load_demos(p)
+
+
+@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+def test_quick_table_6_1_on_5_targets(tmp_path):
+    res = push_ddp.main(["--quick", "--targets", "5", "--out", str(tmp_path)])
+    assert (tmp_path / "push_ddp.json").exists() and (tmp_path / "push_ddp.png").exists()
+    data = json.loads((tmp_path / "push_ddp.json").read_text())
+    assert set(data["results"]) == {"ds", "dc", "ws", "ddp"}
+    for m, r in res["results"].items():
+        assert 0.0 <= r["success"] <= 1.0 and len(r["errors"]) == 5
+        assert r["n_success"] == sum(r["succeeded"])
+        e = np.abs(np.array(r["errors"]))
+        recount = (e[:, 0] < 0.01) & (e[:, 1] < 0.01) & (e[:, 2] < math.radians(5))
+        assert list(recount) == r["succeeded"]
+        h = np.array(r["cost_history"])
+        assert np.isfinite(h).all() and (h[:, -1] <= h[:, 0] * (1 + 1e-12)).all() if m != "ws" else True
+    assert data["config"]["n_targets"] == 5
+
+
+@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+def test_targets_in_task_space():
+    t = push_ddp.sample_targets(200, seed=1)
+    assert t.shape == (200, 3)
+    assert float(t[:, :2].abs().max()) <= 0.25 and float(t[:, 2].abs().max()) <= math.pi
+    with pytest.raises(ValueError, match="n must"):
+        push_ddp.sample_targets(0)
