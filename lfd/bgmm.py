@@ -111,6 +111,14 @@ class BayesianGMM(nn.Module):
         max_iter, tol, reg_covar, n_init, init_params, random_state: passed to scikit-learn.
         prune_below: components whose expected weight is below this are dropped after the fit
             and the remaining weights renormalised (0 keeps all K components, as scikit-learn does).
+        min_count: components supported by fewer than this many samples (effective count
+            ``N_k = ν_k − ν_0``) are dropped after the fit. Such prior-only components have
+            ``ν_k ≈ ν_0 = D`` under scikit-learn's default prior, so the predictive degrees of
+            freedom of a conditional (Eq. 7.8) are ≈ 2 + ε and their variance ``ν/(ν−2)`` explodes:
+            on 7 demonstrations (time-driven GMR, K = 10) the median predicted σ is then ~35× the
+            spread of the demonstrations, with ``min_count=1`` ~2× (``tests/lfd/test_bgmm_small_data.py``).
+            Default 0 keeps every component (scikit-learn's posterior, as the thesis uses it); use 1
+            for GMR on small datasets.
     """
 
     alpha: torch.Tensor
@@ -138,6 +146,7 @@ class BayesianGMM(nn.Module):
         init_params: str = "kmeans",
         random_state: int | None = None,
         prune_below: float = 0.0,
+        min_count: float = 0.0,
     ) -> None:
         super().__init__()
         if not isinstance(n_components, int) or n_components < 1:
@@ -146,6 +155,9 @@ class BayesianGMM(nn.Module):
             raise ValueError("give at most one of covariance_prior and prior_std")
         if not (0.0 <= prune_below < 1.0):
             raise ValueError(f"prune_below must be in [0, 1), got {prune_below!r}")
+        if not (isinstance(min_count, (int, float)) and 0.0 <= min_count):
+            raise ValueError(f"min_count must be a number >= 0, got {min_count!r}")
+        self.min_count = min_count
         self.n_components = n_components
         self.weight_prior = WeightPrior.parse(weight_prior)
         self.weight_concentration_prior = weight_concentration_prior
@@ -323,6 +335,12 @@ class BayesianGMM(nn.Module):
             log_w = torch.log(alpha)  # Eq. (7.2): π_k = α_k / Σ_j α_j
         log_w = log_w - torch.logsumexp(log_w, 0)
         keep = log_w.exp() >= self.prune_below
+        min_count = float(self.min_count)
+        if min_count > 0:
+            nu0 = float(getattr(skm, "degrees_of_freedom_prior_", m.shape[-1]))
+            support = nu - nu0  # N_k: the responsibilities summed over the samples (Bishop 10.63)
+            if bool((support >= min_count).any()):
+                keep = keep & (support >= min_count)
         if not bool(keep.any()):
             raise ValueError("prune_below removes every component")
         log_w = log_w[keep] - torch.logsumexp(log_w[keep], 0)
