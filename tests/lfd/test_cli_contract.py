@@ -435,3 +435,14 @@ def test_concurrent_adds_lose_nothing(sess, tmp_path):
 
 if sys.platform != "linux":  # pragma: no cover
     pytestmark = pytest.mark.skip("fork and flock semantics are tested on Linux")
+
+
+def test_demo_main_job_writes_curve_and_heatmap(tmp_path, capsys):
+    d = tmp_path / "demo"
+    assert main_active(["demo", str(d), "--dims", "1", "--iterations", "1", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    for name, label in (("learning_curve.png", "learning curve"), ("uncertainty.png", "uncertainty heatmap")):
+        assert f"{label}: {d / name}" in out and (d / name).stat().st_size > 0
+    assert json.loads((d / "session.json").read_text())["task"] == "pouring-db"
+    assert main_active(["demo", str(d), "--dims", "2", "--iterations", "1"]) == 2  # another session in d
+    assert "holds another session" in _err(capsys)
