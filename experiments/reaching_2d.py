@@ -148,6 +148,7 @@ BGMM_KWARGS: dict = {
     "n_init": 1,
     "init_params": "kmeans",
     "prune_below": 0.01,
+    "min_count": 0.0,  # keep every component the 1 % pruning keeps (the library may add such options)
 }
 
 
