@@ -81,6 +81,18 @@ def _one(args) -> dict:
             "spilled": o.spilled, "cpu": cpu}
 
 
+# How an episode is simulated, not what is simulated (PouringConfig's speed settings, issue 10):
+# a database recorded before they existed, or with other values, is still the same database.
+_SPEED_FIELDS = ("fast", "fast_solver_iterations", "fast_dt", "maximal_coordinates", "early_stop",
+                 "freeze_settled", "rest_speed")
+
+
+def _same_build(stored: dict, requested: dict) -> bool:
+    """Whether a stored database's meta describes the requested build, speed settings aside."""
+    strip = lambda m: {**m, "scene": {k: v for k, v in m.get("scene", {}).items() if k not in _SPEED_FIELDS}}  # noqa: E731
+    return strip(stored) == strip(requested)
+
+
 def build_database(path: str | Path, contexts: np.ndarray, *, scene: dict | None = None,
                    demonstrator: dict | None = None, seed: int = 0, n_samples: int = 60, workers: int = 1,
                    force: bool = False, progress: bool = True) -> dict:
@@ -100,7 +112,7 @@ def build_database(path: str | Path, contexts: np.ndarray, *, scene: dict | None
     if path.exists() and not force:
         try:
             db = load_database(path)
-            if db["meta"] == json.loads(json.dumps(meta)) and np.array_equal(db["contexts"], contexts):
+            if _same_build(db["meta"], json.loads(json.dumps(meta))) and np.array_equal(db["contexts"], contexts):
                 return db
         except ValueError:
             pass

@@ -2,6 +2,7 @@
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -235,3 +236,15 @@ def test_episode_does_not_depend_on_earlier_episodes(cfg):
         b = fresh.rollout_tilt(theta, 10, seed=3)
         np.testing.assert_array_equal(used.sphere_positions(), fresh.sphere_positions())
     assert (a.in_mug, a.in_pitcher, a.spilled, a.sim_steps) == (b.in_mug, b.in_pitcher, b.spilled, b.sim_steps)
+
+
+def test_committed_databases_stay_cached_under_the_speed_settings():
+    """The committed databases predate PouringConfig's speed fields: building them again with the
+    same request must reuse them (no hours-long rebuild), whatever the speed settings."""
+    from experiments.pouring.make_database import _same_build, load_database
+
+    for name in ("pouring_1d.npz", "pouring_2d.npz", "pouring_test.npz"):
+        meta = load_database(Path(__file__).resolve().parents[2] / "data" / name)["meta"]
+        requested = {**meta, "scene": {**meta["scene"], "fast": True, "rest_speed": 0.005, "fast_dt": None}}
+        assert _same_build(meta, requested)
+        assert not _same_build(meta, {**meta, "scene": {**meta["scene"], "radius": 0.009}})
