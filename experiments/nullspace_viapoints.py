@@ -312,10 +312,14 @@ def _plot(r52: dict, r53: dict, r56: dict):
     for name, X in r53["_trajs"].items():
         X = X.numpy()
         style = "k-" if name == "nullspace" else ("k:" if name == "primary" else "--")
-        ax.plot(X[:, 0], X[:, 1], style, lw=2 if name == "nullspace" else 1, label=name)
+        label = {"nullspace": "nullspace", "primary": "primary task only"}.get(name, name.replace("delta", "δ"))
+        ax.plot(X[:, 0], X[:, 1], style, lw=2 if name == "nullspace" else 1, label=label)
     s = r53["sigma"]
-    ax.add_patch(Ellipse(r53["goal"].numpy(), 2 * s, 2 * s, color="g", alpha=0.4))
-    ax.add_patch(Ellipse(r53["via"].numpy(), 2 * s, 2 * s, color="orange", alpha=0.4))
+    ax.add_patch(Ellipse(r53["goal"].numpy(), 2 * s, 2 * s, color="g", alpha=0.4, label="goal $G_T$ (σ circle)"))
+    ax.add_patch(Ellipse(r53["via"].numpy(), 2 * s, 2 * s, color="orange", alpha=0.4,
+                         label="viapoint $V_{T-k}$ (σ circle)"))  # fmt: skip
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     ax.set_aspect("equal")
     ax.legend(fontsize=7)
     ax.set_title("Fig. 5.3: nullspace vs δ-weighted")

@@ -20,11 +20,12 @@ object centre and zero velocity, *low* precision on z, so the grasp height is fr
 ``z = z_grasp + Δh`` (a correlation, ``Δh = 0`` for the same support height), zero velocity);
 upright orientation from the grasp on; joint-limit state driven to zero; small control cost.
 
-iSLS (Algorithm 5) plans at 12.5 Hz over 8 s (``N = 101``). The thesis runs iSLS at 50 Hz; with
-``N = 401`` the stacked matrices alone (``12431^2`` doubles each) exceed the memory of the machine
-this was written on, so the plan is coarser while the *execution* runs the memory controller
-``u = û + K (z - ẑ) + k`` at every plan step on the measured state and feeds the desired joint
-state/acceleration to a joint impedance (computed-torque) controller at 250 Hz in PyBullet.
+iSLS (Algorithm 5) plans at the thesis's 50 Hz over 8 s (``N = 401`` stacked 31-D states) with the
+structured solver (:mod:`control.sls_structured`, ``Q`` a :class:`control.sls.BlockPrecision`): no
+``(N*31)^2`` matrix is formed (the dense solver would need about 12 GB); the peak resident memory
+of the process (``resource.getrusage``) is written to the JSON. The *execution* runs the memory
+controller ``u = û + K (z - ẑ) + k`` at every plan step on the measured state and feeds the desired
+joint state/acceleration to a joint impedance (computed-torque) controller at 250 Hz in PyBullet.
 
 Shown: (1) 3 initial configurations near the nominal one give different grasp heights, each
 remembered at placing (``z_place - z_grasp ≈ Δh``); (2) pushes before grasping change the grasp
@@ -35,6 +36,7 @@ iSLS re-solve (goal <= 20 ms, a 50 Hz loop).
 
 from __future__ import annotations
 
+import resource
 import time
 
 import numpy as np
@@ -169,7 +171,7 @@ class PickPlaceTask:
         return terms
 
     def _precisions(self) -> tuple[torch.Tensor, torch.Tensor]:
-        Q, _ = build_precision(self.N, NX, self._terms(self.obj_xy, 0.0))
+        Q, _ = build_precision(self.N, NX, self._terms(self.obj_xy, 0.0), structured=True)  # BlockPrecision
         R = 1e-1 * self.dt * torch.eye(self.N * NU, dtype=D)
         return Q, R
 
@@ -177,7 +179,9 @@ class PickPlaceTask:
         """New place target (``Q`` unchanged: only the linear term ``q`` moves)."""
         self.place_xy = torch.as_tensor(place_xy, dtype=D)
         self.dh = float(dh)
-        _, self.q, self.const = build_precision(self.N, NX, self._terms(self.place_xy, self.dh), return_constant=True)
+        _, self.q, self.const = build_precision(
+            self.N, NX, self._terms(self.place_xy, self.dh), return_constant=True, structured=True
+        )
 
     def cost(self) -> QuadraticCost:
         return QuadraticCost(Q=self.Q, q=self.q, R=self.R, r=torch.zeros(self.N * NU, dtype=D), const=float(self.const))
@@ -279,17 +283,39 @@ def _summary(task: PickPlaceTask, zs: torch.Tensor, obj_final, place_xy=None, dh
     }
 
 
+def _resample_controls(u: torch.Tensor, N: int) -> torch.Tensor:
+    """Linear interpolation of controls ``(Nc, 7)`` on ``[0, duration]`` to ``N`` time steps."""
+    s = torch.linspace(0, u.shape[0] - 1, N, dtype=D)
+    i0 = s.floor().long().clamp(max=u.shape[0] - 2)
+    w = (s - i0).unsqueeze(-1)
+    return (1 - w) * u[i0] + w * u[i0 + 1]
+
+
 def main(argv=None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
+    parser.add_argument("--N", type=int, default=None, help="stacked time steps over 8 s (default 401: 50 Hz)")
+    parser.add_argument("--warm-start-N", type=int, default=101,
+                        help="solve iSLS on this coarser grid first and start from its controls (0: cold)")  # fmt: skip
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
-    N = 26 if args.quick else 101  # 8 s at 3.125 Hz (quick) or 12.5 Hz (full)
-    substeps = 40 if args.quick else 20  # 125 Hz (quick) or 250 Hz simulation and impedance loop
+    N = args.N or (26 if args.quick else 401)  # 8 s at 3.125 Hz (quick) or the thesis's 50 Hz (full)
+    if args.quick:
+        args.warm_start_N = 0
+    substeps = 40 if args.quick else max(1, round(250 * 8.0 / (N - 1)))  # 125 Hz (quick) or 250 Hz simulation
     model = Panda(ee_frame=EEFrame.GRASP, finger_width=0.04)
     task = PickPlaceTask(model, N=N)
     z0 = task.observe(model.q_neutral, torch.zeros(7, dtype=D)).detach()
     t0 = time.perf_counter()
-    res = isls(task.f, z0, torch.zeros(N, NU, dtype=D), task.cost(), max_iter=6 if args.quick else 30, tol=1e-6)
+    warm = None
+    u_init = torch.zeros(N, NU, dtype=D)
+    if args.warm_start_N and args.warm_start_N < N:  # multi-resolution warm start (same task, coarser grid)
+        coarse = PickPlaceTask(model, N=args.warm_start_N)
+        rc = isls(coarse.f, z0, torch.zeros(coarse.N, NU, dtype=D), coarse.cost(), max_iter=30, tol=1e-6)
+        u_init = _resample_controls(rc.u, N)
+        warm = {"N": coarse.N, "iterations": rc.iterations, "converged": rc.converged, "cost": rc.cost,
+                "time_s": time.perf_counter() - t0}  # fmt: skip
+        del rc, coarse
+    res = isls(task.f, z0, u_init, task.cost(), max_iter=6 if args.quick else 30, tol=1e-6)
     t_solve = time.perf_counter() - t0
     metrics: dict = {
         "N": N,
@@ -302,7 +328,10 @@ def main(argv=None) -> dict:
             "cost_history": res.history,
             "solve_time_s": t_solve,
             "iteration_time_s_mean": float(np.mean(res.times)) if res.times else None,
+            "solver": "structured (no (N*31)^2 matrices)",
+            "warm_start": warm,
         },
+        "peak_rss_gb_after_solve": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2,
         "nominal_plan": {
             "z_grasp": float(res.x[task.t_grasp, 16]),
             "z_place_minus_grasp": float(res.x[task.t_place, 16] - res.x[task.t_grasp, 16]),
@@ -358,6 +387,8 @@ def main(argv=None) -> dict:
     metrics["isls_full_solve_time_s"] = t_solve
     metrics["adaptation_speedup_vs_full_solve"] = t_solve / (1e-3 * float(np.median(adapt_ms)))
     metrics["thesis"] = {"plan_rate_hz": 50, "duration_s": 8, "state_dim": 31, "adaptation_goal_ms": 20}
+    metrics["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # whole run
+    metrics["memory_budget_gb"] = 4.0
 
     use_agg()
     import matplotlib.pyplot as plt
@@ -377,10 +408,11 @@ def main(argv=None) -> dict:
     axs[0].set_title("z: grasp heights differ, place = grasp + Δh")
     axs[1].plot(*task.obj_xy.tolist(), "ks", label="object")
     axs[1].plot(*task.place_xy.tolist(), "r^", label="place")
+    axs[1].plot([], [], "*", color="gray", ms=10, label="grasp point (t = 3 s), colour = run")
     axs[1].set_xlabel("x [m]")
     axs[1].set_ylabel("y [m]")
     axs[1].legend(fontsize=7)
-    axs[1].set_title("x-y paths (stars: grasp points)")
+    axs[1].set_title("end-effector x-y paths")
     axs[2].semilogy(range(len(res.history)), res.history, "o-")
     axs[2].set_xlabel("iSLS iteration")
     axs[2].set_ylabel("cost")

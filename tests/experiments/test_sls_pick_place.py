@@ -31,6 +31,7 @@ def test_sls_pick_place_quick(tmp_path):
     saved = json.loads((tmp_path / "sls_pick_place.json").read_text())
     assert (tmp_path / "sls_pick_place.png").exists()
     assert saved["state_dim"] == 31 and saved["control_dim"] == 7
+    assert 0 < saved["peak_rss_gb"] < 4.0 and saved["isls"]["solver"].startswith("structured")
     hist = m["isls"]["cost_history"]
     assert all(b < a for a, b in zip(hist, hist[1:]))
     # the plan grasps at the object and places at the target with z_place = z_grasp
