@@ -67,7 +67,7 @@ __all__ = [
 #: (the thesis gives none) and the uniform-pressure limit surface ``c = 0.383 · 2 r_s``.
 PUSHING_PARAMS = PusherSliderParams(r_s=0.06, r_p=0.005, mu_p=0.3, c=0.383 * 0.12)
 #: Time step of the explicit-Euler discretisation [s] (the thesis gives none).
-PUSHING_DT = 0.1
+PUSHING_DT = 0.05
 
 
 class PushMethod(Option):

@@ -3,7 +3,7 @@
 The thesis collected 3 human demonstrations through an interface, ending at ``[15, -10 cm, -π/2]``,
 ``[0, -20 cm, π/2]`` and ``[15, -15 cm, π/2]`` with ``N_s = 0, 1, 2`` face switches. We replace the
 person by a scripted teleoperation in the pusher-slider model (Appendix A.1,
-:data:`control.pushing.PUSHING_PARAMS`, ``dt = 0.1`` s), i.e. what a person would do with a
+:data:`control.pushing.PUSHING_PARAMS`, ``dt = 0.05`` s), i.e. what a person would do with a
 joystick that commands the pusher velocity in the slider frame:
 
 1. *transit* (separation): retreat from the current face to a stand-off square 1 cm outside the
@@ -59,14 +59,14 @@ VERSION = 1
 DEMO_PATH = Path(__file__).resolve().parents[1] / "data" / "pushing_demos.npz"
 #: Section 6.1.6: the 3 demonstrated final poses and their numbers of face switches.
 DEMO_TARGETS = ((0.15, -0.10, -math.pi / 2, 0), (0.0, -0.20, math.pi / 2, 1), (0.15, -0.15, math.pi / 2, 2))
-V_PUSH = 0.06  # pushing speed along the face normal [m/s]
-V_MOVE = 0.08  # transit speed [m/s]
+V_PUSH = 0.04  # pushing speed along the face normal [m/s]
+V_MOVE = 0.06  # transit speed [m/s]
 A_MAX = 0.4  # acceleration limit of the joystick [m/s²]
 GAP = 0.01  # stand-off distance of the transit square [m]
 HORIZON = None  # common horizon: the longest script plus REST steps at rest
 REST = 10
 MIN_PUSH = 0.5  # shortest push [s]
-MAX_PUSH = 4.0  # longest push [s] (keeps the horizon, hence the DDP cost, small)
+MAX_PUSH = math.inf  # longest push [s]
 
 
 @dataclass(frozen=True)
@@ -204,10 +204,8 @@ def script_rollout(
                     raise ValueError("approach did not reach the face")
         elif ph[0] == "push":
             v_cmd = _rot(ph[1].face) @ np.array([V_PUSH, ph[1].v_t])
-            n_full = int(ph[1].duration / dt)
-            for _ in range(n_full):
+            for _ in range(max(0, int(round(ph[1].duration / dt)))):
                 step(v_cmd)
-            step(v_cmd * (ph[1].duration / dt - n_full))  # the fraction of a step, continuous in duration
         else:  # stop
             while float(np.linalg.norm(x[5:7])) > 1e-9:
                 step(np.zeros(2))
@@ -276,9 +274,9 @@ def make_demos(
     """Fit the three scripts of :data:`DEMO_TARGETS` (face orders starting on the left face)."""
     scripts, faces_all, script_all, errs = [], [], [], []
     for i, (*tgt, ns) in enumerate(DEMO_TARGETS):
-        # face orders starting on the left face (where the pusher starts); the bottom-face
-        # variants never came within 4 cm in a first, wider search, so they are not tried
-        cands = [(0,)] if ns == 0 else [(0, 2), (0, 3)] if ns == 1 else [(0, 3, 0), (0, 3, 2)]
+        # face orders starting on the left face (where the pusher starts)
+        cands = [(0,)] if ns == 0 else [(0, f) for f in (1, 2, 3)] if ns == 1 else [
+            (0, f, g) for f in (1, 3) for g in (0, 2)]  # fmt: skip
         if orders is not None:
             cands = orders[i]
         best = None

@@ -32,7 +32,7 @@ import time
 import numpy as np
 import torch
 
-from control.pushing import PUSHING_PARAMS, DemoGuidedPushing, PushPlan, plan_push, trust_region_control
+from control.pushing import PUSHING_DT, PUSHING_PARAMS, DemoGuidedPushing, PushPlan, plan_push, trust_region_control
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 from experiments.scenes.pushing import PushingScene, PushingSceneConfig
@@ -54,7 +54,7 @@ def track(
     radius: float,
     amplitude: tuple[float, float, float] = (0.0, 0.0, 0.0),
     rng: np.random.Generator | None = None,
-    dt: float = 0.1,
+    dt: float = PUSHING_DT,
 ) -> dict:
     """Execute ``plan`` (first target) in ``scene`` with the trust-region law; returns the path, the
     final pose error and the fraction of steps inside the trust region."""

@@ -10,10 +10,9 @@ import torch
 from control.dynamics import pusher_slider_step
 from control.pushing import PUSHING_PARAMS, contact_events
 from experiments import push_ddp
-from experiments.push_demonstrator import DEMO_PATH, DEMO_TARGETS, _np_step, load_demos
+from experiments.push_demonstrator import DEMO_PATH, DEMO_TARGETS, Push, _np_step, load_demos, script_rollout
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 def test_numpy_step_matches_the_torch_model():
     """The demonstrator's fast NumPy step is the library's Eq. (A.3) step, in every mode/face."""
     rng = np.random.default_rng(0)
@@ -30,7 +29,6 @@ def test_numpy_step_matches_the_torch_model():
         np.testing.assert_allclose(_np_step(x, u, 0.1, PUSHING_PARAMS), ref, rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 def test_committed_demonstrations():
     demos = load_demos(DEMO_PATH)
     assert len(demos) == 3 and len({d.horizon for d in demos}) == 1
@@ -45,7 +43,18 @@ def test_committed_demonstrations():
         assert float(d.x[-1, 5:].abs().max()) == 0.0  # ends at rest
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+def test_stored_scripts_reproduce_the_demonstrations():
+    """The committed file is what the demonstrator's scripts produce (the stored fit parameters)."""
+    with np.load(DEMO_PATH) as f:
+        x, u, faces, script = f["x"], f["u"], f["faces"], f["script"]
+    for i in range(x.shape[0]):
+        fc = [int(v) for v in faces[i] if v >= 0]
+        pushes = [Push(fc[j], *script[i, 3 * j : 3 * j + 3]) for j in range(len(fc))]
+        xs, us = script_rollout(pushes, horizon=u.shape[1], fast=True)
+        np.testing.assert_allclose(xs.numpy(), x[i], atol=1e-12)
+        np.testing.assert_allclose(us.numpy(), u[i], atol=1e-12)
+
+
 def test_load_demos_rejects_bad_files(tmp_path):
     p = tmp_path / "bad.npz"
     np.savez(p, x=np.zeros((2, 5, 7)), dt=0.1)
@@ -73,7 +82,6 @@ def test_quick_table_6_1_on_5_targets(tmp_path):
     assert data["config"]["n_targets"] == 5
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 def test_targets_in_task_space():
     t = push_ddp.sample_targets(200, seed=1)
     assert t.shape == (200, 3)
