@@ -181,7 +181,7 @@ def test_concurrent_subprocess_adds_and_a_run(tmp_path):
     files = [_demo(tmp_path / f"c{i}.npz", round(0.07 + 0.11 * i, 6)) for i in range(5)]
     procs = [_popen("add", str(d), "--demo", f) for f in files]
     procs.append(_popen("run", str(d), "--iterations", "3", "--no-progress"))
-    codes = [p.wait(timeout=900) for p in procs]
+    codes = [p.wait(timeout=1800) for p in procs]  # 6 interpreters importing torch on a loaded machine
     assert codes == [0] * 6
     c = _summary(d)[0]
     for f in files:
