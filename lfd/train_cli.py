@@ -4,9 +4,31 @@
 
     lfd-train promp --data FILE.npz --out MODEL.pt [--weight-model bgmm] [--n-basis 20] ...
 
+    lfd-train bgmm --data FILE.npz --out MODEL.pt [--n-components 5] [--dt DT] [--device cpu]
+    lfd-train finetune --model MODEL.pt --kind promp|bgmm --out DIR [--controller lqt|esls|ilqr]
+                       [--viapoint PHASE V ...] [--box-lower V ...] [--box-upper V ...]
+                       [--steps 100] [--lr 0.01] [--kl-weight 1.0] [--data FILE.npz] [--device cpu]
+
 ``promp`` fits a ProMP (Gaussian, GMM or BGMM weights, with contexts if the file has them) to
 ``trajectories`` (N, T, D) [``contexts`` (N, D_s)] and saves its state dict (load with
 ``torch.load(..., weights_only=True)`` into ``ProMP(D, n_basis)``).
+
+``bgmm`` fits a state-feedback policy p(u | x) (Section 7.2.1): a Bayesian GMM on the pairs
+``[x_t, u_t]`` of every demonstration, with ``x_t`` the trajectory samples and ``u_t`` the
+file's optional ``actions`` (N, T, D_u) or, without it, the velocities ``(x_{t+1} − x_t)/dt``
+(``dt`` from the file, ``--dt``, or ``1/(T−1)``). It saves the state dict of a
+:class:`lfd.trainable.TrainableBGMMPolicy` (load with ``TrainableBGMMPolicy.from_state_dict``).
+
+``finetune`` trains a saved model through a controller on a task loss plus a term that keeps it
+near the demonstrations (:mod:`lfd.training`): ``--kind promp`` (a ``promp`` output without
+contexts): the controller (``lqt``, ``esls`` or ``ilqr``) tracks the ProMP's mean on a chain of
+double integrators, the task loss is evaluated on the executed positions, the regulariser is
+``KL(q ‖ p₀)`` of the weight distribution from the fitted one. ``--kind bgmm`` (a ``bgmm``
+output): the policy's mean action drives ``x_{t+1} = x_t + dt·u`` from each demonstration's start
+(``--data`` needed); the regulariser is the negative mean log-likelihood of the demonstrations'
+state-action pairs. The task is a via-point (``--viapoint PHASE V_1 … V_D``) and/or a workspace
+box (``--box-lower``/``--box-upper``). It writes ``DIR/model.pt``, ``DIR/history.json``,
+``DIR/loss.png`` and ``DIR/checkpoint.pt``; rerunning the same command resumes from the checkpoint.
 
 Errors in the input (bad files, bad arguments, a model that would not be finite) print
 ``error: ...`` and exit with status 2 without writing the output.
@@ -127,6 +149,225 @@ def _cmd_promp(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------ device
+def _device(name: str):
+    import torch
+
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError) as exc:
+        raise CLIError(f"--device {name!r} is not a torch device: {exc}") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise CLIError(f"--device {name}: CUDA is not available")
+    return dev
+
+
+# ------------------------------------------------------------------------------ bgmm
+def _state_actions(Y: np.ndarray, A: np.ndarray | None, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    if A is not None:
+        if A.ndim != 3 or A.shape[:2] != Y.shape[:2]:
+            raise CLIError(f"'actions' must be (N, T, D_u) with (N, T) = {Y.shape[:2]}, got {A.shape}")
+        return Y.reshape(-1, Y.shape[2]), A.reshape(-1, A.shape[2])
+    vel = (Y[:, 1:] - Y[:, :-1]) / dt  # (N, T-1, D)
+    return Y[:, :-1].reshape(-1, Y.shape[2]), vel.reshape(-1, Y.shape[2])
+
+
+def _demo_dt(d: dict, T: int, dt: float | None) -> float:
+    if dt is not None:
+        if not (dt > 0 and np.isfinite(dt)):
+            raise CLIError(f"--dt must be positive, got {dt}")
+        return float(dt)
+    if "dt" in d:
+        return float(np.asarray(d["dt"]).reshape(()))
+    return 1.0 / (T - 1)
+
+
+def _cmd_bgmm(args) -> int:
+    import torch
+
+    from lfd.policies import BGMMPolicy
+    from lfd.trainable import TrainableBGMMPolicy
+
+    _check_positive("--n-components", args.n_components)
+    out = _check_out(args.out)
+    dev = _device(args.device)
+    path = Path(args.data)
+    d = _load_npz(path, ["trajectories"], ["actions", "dt"])
+    Y = d["trajectories"]
+    if Y.ndim != 3 or Y.shape[0] < 1 or Y.shape[1] < 3:
+        raise CLIError(f"{path}: 'trajectories' must be (N, T, D) with T >= 3, got {Y.shape}")
+    dt = _demo_dt(d, Y.shape[1], args.dt)
+    X, U = _state_actions(Y, d.get("actions"), dt)
+    try:
+        pol = BGMMPolicy.fit(torch.as_tensor(X), torch.as_tensor(U), n_components=args.n_components,
+                             n_demos=int(Y.shape[0]), random_state=args.seed)  # fmt: skip
+        tp = TrainableBGMMPolicy(pol).to(dev)
+    except (TypeError, ValueError, torch.linalg.LinAlgError) as exc:
+        raise CLIError(f"cannot fit the BGMM policy: {exc}") from exc
+    _check_model_finite(tp)
+    _save_state(out, {k: v.cpu() if torch.is_tensor(v) else v for k, v in tp.state_dict().items()})
+    print(json.dumps({"out": str(out), "n_pairs": int(X.shape[0]), "dim_x": tp.dim_x, "dim_u": tp.dim_u,
+                      "n_components": int(tp.loc.shape[0]), "dt": dt}))  # fmt: skip
+    return 0
+
+
+# ------------------------------------------------------------------------------ finetune
+def _task_loss(args, D: int):
+    import torch
+
+    from lfd.training import box_loss, viapoint_loss
+
+    terms = []
+    if args.viapoint is not None:
+        if len(args.viapoint) != D + 1:
+            raise CLIError(f"--viapoint needs PHASE and {D} values, got {len(args.viapoint)} numbers")
+        phase, point = float(args.viapoint[0]), torch.tensor(args.viapoint[1:], dtype=torch.float64)
+        if not 0 <= phase <= 1:
+            raise CLIError(f"--viapoint PHASE must lie in [0, 1], got {phase}")
+        terms.append(("viapoint", lambda traj: viapoint_loss(traj, phase, point.to(traj))))
+    if args.box_lower is not None or args.box_upper is not None:
+        lo = args.box_lower if args.box_lower is not None else [-np.inf] * D
+        hi = args.box_upper if args.box_upper is not None else [np.inf] * D
+        if len(lo) != D or len(hi) != D:
+            raise CLIError(f"--box-lower/--box-upper need {D} values each")
+        terms.append(("box", lambda traj: box_loss(traj, lo, hi)))
+    if not terms:
+        raise CLIError("give a task: --viapoint and/or --box-lower/--box-upper")
+
+    def task(traj):
+        parts = {name: fn(traj) for name, fn in terms}
+        return sum(parts.values()), parts
+
+    return task
+
+
+def _plot_history(path: Path, hist) -> None:
+    import matplotlib
+
+    from lfd.io import atomic_write_bytes
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    steps = np.arange(1, len(hist.loss) + 1)
+    ax.semilogy(steps, np.maximum(hist.loss, 1e-16), label="total")
+    for k, v in hist.parts.items():
+        ax.semilogy(steps, np.maximum(v, 1e-16), label=k, lw=1)
+    ax.set_xlabel("optimisation step")
+    ax.set_ylabel("loss (task units²)")
+    ax.legend(fontsize=7)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _cmd_finetune(args) -> int:
+    import torch
+
+    from lfd.io import atomic_write_bytes, to_jsonable
+    from lfd.training import promp_kl, rollout_policy, track_reference, train
+
+    _check_positive("--steps", args.steps)
+    if not (args.lr > 0 and args.kl_weight >= 0):
+        raise CLIError(f"need --lr > 0 and --kl-weight >= 0, got {args.lr}, {args.kl_weight}")
+    dev = _device(args.device)
+    outdir = Path(args.out)
+    if outdir.exists() and not outdir.is_dir():
+        raise CLIError(f"--out {outdir} must be a directory")
+    mpath = Path(args.model)
+    if not mpath.exists():
+        raise CLIError(f"model file {mpath} does not exist")
+    try:
+        state = torch.load(mpath, weights_only=True)
+    except Exception as exc:
+        raise CLIError(f"{mpath} is not a readable model file: {exc}") from exc
+    if args.controller is None:
+        args.controller = "lqt" if args.kind == "promp" else "policy"
+    if args.kind == "bgmm" and args.controller != "policy":
+        raise CLIError(f"--kind bgmm runs the policy itself (--controller policy), got {args.controller!r}")
+    report: dict[str, Any] = {"kind": args.kind, "controller": args.controller}
+    if args.kind == "promp":
+        from lfd.promp import ProMP
+        from lfd.trainable import TrainableProMP
+
+        try:
+            cfg = state["_extra_state"]
+            promp = ProMP(int(cfg["n_dims"]), int(cfg["n_basis"]))
+            promp.load_state_dict(state)
+            model = TrainableProMP(promp).to(dev)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise CLIError(f"{mpath} is not a ProMP state dict (from `lfd-train promp`): {exc}") from exc
+        if model.n_context:
+            raise CLIError("finetune needs a ProMP without contexts (fit with --no-contexts)")
+        if args.controller not in ("lqt", "esls", "ilqr"):
+            raise CLIError(f"--controller must be lqt, esls or ilqr for a ProMP, got {args.controller!r}")
+        m0, C0 = (t.detach() for t in model.weight_gaussian())
+        D, T = model.n_dims, args.n_steps
+        task = _task_loss(args, D)
+        dt = 1.0 / (T - 1)
+
+        def executed(mdl):
+            return track_reference(mdl(T), args.controller, dt=dt)
+
+        def loss_fn(mdl):
+            t_loss, parts = task(executed(mdl))
+            kl = promp_kl(mdl, m0, C0)
+            return t_loss + args.kl_weight * kl, {"task": t_loss, "kl": kl, **parts}
+    elif args.kind == "bgmm":
+        from lfd.trainable import TrainableBGMMPolicy
+
+        try:
+            model = TrainableBGMMPolicy.from_state_dict(state).to(dev)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise CLIError(f"{mpath} is not a BGMM policy state dict (from `lfd-train bgmm`): {exc}") from exc
+        if args.data is None:
+            raise CLIError("--kind bgmm needs --data (the demonstrations: starts and likelihood term)")
+        d = _load_npz(Path(args.data), ["trajectories"], ["actions", "dt"])
+        Y = d["trajectories"]
+        if Y.ndim != 3 or Y.shape[2] != model.dim_x:
+            raise CLIError(f"'trajectories' must be (N, T, {model.dim_x}), got {Y.shape}")
+        if model.dim_u != model.dim_x:
+            raise CLIError("--kind bgmm fine-tunes velocity policies (dim_u = dim_x)")
+        dt = _demo_dt(d, Y.shape[1], args.dt)
+        Xd, Ud = (torch.as_tensor(a, device=dev) for a in _state_actions(Y, d.get("actions"), dt))
+        starts = torch.as_tensor(Y[:, 0], device=dev)
+        D, T = model.dim_x, Y.shape[1]
+        task = _task_loss(args, D)
+        eye = torch.eye(D, dtype=torch.float64, device=dev)
+
+        def executed(mdl):
+            return torch.stack([rollout_policy(mdl, eye, dt * eye, s, T - 1)[0] for s in starts])
+
+        def loss_fn(mdl):
+            trajs = executed(mdl)
+            parts_all = [task(tr) for tr in trajs]
+            t_loss = sum(p[0] for p in parts_all) / len(parts_all)
+            nll = -mdl.log_prob(Xd, Ud).mean()
+            return t_loss + args.kl_weight * nll, {"task": t_loss, "nll": nll}
+    else:  # pragma: no cover - argparse choices
+        raise CLIError(f"unknown --kind {args.kind}")
+    with torch.no_grad():
+        before, before_parts = loss_fn(model)
+    outdir.mkdir(parents=True, exist_ok=True)
+    try:
+        hist = train(model, loss_fn, args.steps, lr=args.lr, checkpoint=outdir / "checkpoint.pt",
+                     checkpoint_every=args.checkpoint_every, progress=not args.no_progress)  # fmt: skip
+    except FloatingPointError as exc:
+        raise CLIError(str(exc)) from exc
+    with torch.no_grad():
+        after, after_parts = loss_fn(model)
+    _check_model_finite(model)
+    _save_state(outdir / "model.pt", {k: v.cpu() if torch.is_tensor(v) else v for k, v in model.state_dict().items()})
+    _plot_history(outdir / "loss.png", hist)
+    report.update(steps=hist.step, before={"loss": before, **before_parts}, after={"loss": after, **after_parts})
+    atomic_write_bytes(outdir / "history.json", json.dumps(to_jsonable({**report, "history": hist.as_dict()}),
+                                                           indent=1).encode())  # fmt: skip
+    print(json.dumps(to_jsonable(report)))
+    return 0
+
+
 # ------------------------------------------------------------------------------ parser
 def _train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lfd-train", description="Train movement models from demonstration files.")
@@ -142,6 +383,32 @@ def _train_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-contexts", action="store_true", help="ignore 'contexts' in the file")
     q.add_argument("--seed", type=int, default=0)
     q.set_defaults(func=_cmd_promp)
+    q = sub.add_parser("bgmm", help="fit a state-feedback BGMM policy p(u | x) (Section 7.2.1)")
+    q.add_argument("--data", required=True, help=".npz with 'trajectories' (N, T, D) [and 'actions' (N, T, D_u)]")
+    q.add_argument("--out", required=True, help="output state dict (.pt) of a TrainableBGMMPolicy")
+    q.add_argument("--n-components", type=int, default=5)
+    q.add_argument("--dt", type=float, default=None, help="sampling period for velocity actions")
+    q.add_argument("--device", default="cpu")
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=_cmd_bgmm)
+    q = sub.add_parser("finetune", help="fine-tune a ProMP or BGMM policy through a controller")
+    q.add_argument("--model", required=True, help="a state dict from `lfd-train promp` or `lfd-train bgmm`")
+    q.add_argument("--kind", required=True, choices=["promp", "bgmm"])
+    q.add_argument("--out", required=True, help="output directory (model.pt, history.json, loss.png, checkpoint.pt)")
+    q.add_argument("--controller", default=None, help="lqt (default) | esls | ilqr for promp; policy for bgmm")
+    q.add_argument("--data", default=None, help="demonstrations (.npz), needed for --kind bgmm")
+    q.add_argument("--viapoint", type=float, nargs="+", default=None, metavar="V", help="PHASE V_1 ... V_D")
+    q.add_argument("--box-lower", type=float, nargs="+", default=None)
+    q.add_argument("--box-upper", type=float, nargs="+", default=None)
+    q.add_argument("--steps", type=int, default=100)
+    q.add_argument("--lr", type=float, default=0.01)
+    q.add_argument("--kl-weight", type=float, default=1.0)
+    q.add_argument("--n-steps", type=int, default=50, help="time steps of the executed ProMP trajectory")
+    q.add_argument("--dt", type=float, default=None)
+    q.add_argument("--checkpoint-every", type=int, default=10)
+    q.add_argument("--device", default="cpu")
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=_cmd_finetune)
     return p
 
 

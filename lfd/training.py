@@ -207,8 +207,11 @@ def track_reference(
     def f(x, u):
         return x @ A.T + u @ B.T
 
+    steps = torch.arange(T - 1, device=dev)
+
     def lt(x, u, t):
-        e = x - xd[t]
+        sel = (t[..., None] == steps).to(dtp)  # one-hot of t (vmap-safe indexing), (..., T-1)
+        e = x - sel @ xd[:-1]
         return ((e @ Qd) * e).sum(-1) + r * (u**2).sum(-1)
 
     def lT(x):
