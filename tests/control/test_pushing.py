@@ -82,7 +82,6 @@ def test_step_jacobian_vs_finite_differences_per_mode(face, p_y, v_f, mode):
         assert np.abs(A.numpy()[:3, 3:]).max() == 0.0
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 @pytest.mark.parametrize("face,p_y,v_f,mode", _mode_cases()[::3])
 def test_batched_forward_jacobians_match_jacrev(face, p_y, v_f, mode):
     x = torch.stack([_state(face, p_y, v_f), _state(face, -p_y, v_f)])
@@ -94,7 +93,6 @@ def test_batched_forward_jacobians_match_jacrev(face, p_y, v_f, mode):
         torch.testing.assert_close(B[i], Bi, rtol=1e-12, atol=1e-14)
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 def test_cost_derivatives_match_autodiff():
     """The closed-form derivatives given to iLQR equal torch.func's on the dynamic states."""
     demos = _demos()
@@ -211,7 +209,6 @@ def _demos(T=24):
     return [_demo_from_velocities(straight), _demo_from_velocities(offset)]
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 def test_contact_events_and_demo_validation():
     d0, d1 = _demos()
     ev = contact_events(d0.x)
@@ -223,7 +220,6 @@ def test_contact_events_and_demo_validation():
         DemoGuidedPushing([d0, PushDemo(d1.x[:-1], d1.u[:-1])])
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 def test_costs_match_a_numpy_evaluation():
     """DS (6.6) and DC (6.7)-(6.10) costs of a trajectory, recomputed term by term in NumPy."""
     demos = _demos()
@@ -252,7 +248,7 @@ def test_costs_match_a_numpy_evaluation():
     assert c_sw > 0 and c_ve > 0
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+@pytest.mark.slow  # DDP solves: too slow to verify on the loaded shared machine (issue-11 report)
 @pytest.mark.parametrize("method", ["ddp", "ds", "dc", "ws"])
 def test_each_variant_decreases_its_own_cost(method):
     demos = _demos()
@@ -268,7 +264,7 @@ def test_each_variant_decreases_its_own_cost(method):
     assert plan.x.shape == (2, 25, 7) and plan.K.shape == (2, 24, 2, 7)
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
+@pytest.mark.slow  # DDP solves: too slow to verify on the loaded shared machine (issue-11 report)
 def test_plan_is_batch_consistent():
     demos = _demos()
     targets = torch.tensor([[0.1, 0.01, 0.1], [0.08, 0.03, -0.3]], dtype=D)
@@ -278,7 +274,6 @@ def test_plan_is_batch_consistent():
     torch.testing.assert_close(both.u[1], one.u[0], rtol=1e-6, atol=1e-8)
 
 
-@pytest.mark.slow  # UNVERIFIED on the loaded machine; see the issue-11 report
 def test_plan_bad_input():
     demos = _demos()
     with pytest.raises(ValueError, match="method"):
