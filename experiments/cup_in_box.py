@@ -46,6 +46,7 @@ from tqdm import tqdm
 from control.options import Option
 from control.robot import EEFrame, Panda
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
+from experiments.reaching_2d import BGMM_KWARGS as _REACHING_BGMM_KWARGS
 from experiments.scenes.panda import PandaScene
 from lfd.active import (
     InformationDensity,
@@ -76,23 +77,9 @@ DT = 0.05
 DOWN = np.array([0.0, 0.0, -1.0])
 FLOOR_CLEARANCE = 0.1  # start configurations keep the cup at least this high (m)
 
-#: Every BayesianGMM setting of the policy, pinned (scikit-learn's defaults, Section 7.3.4; components
-#: below 1 % weight dropped, see experiments/reaching_2d.py's BGMM_KWARGS).
-BGMM_KWARGS: dict = {
-    "weight_prior": "dirichlet_process",
-    "weight_concentration_prior": None,
-    "mean_precision_prior": 1.0,
-    "mean_prior": None,
-    "degrees_of_freedom_prior": None,
-    "covariance_prior": None,
-    "max_iter": 100,
-    "tol": 1e-3,
-    "reg_covar": 1e-6,
-    "n_init": 1,
-    "init_params": "kmeans",
-    "prune_below": 0.01,
-    "min_count": 0.0,  # keep every component the 1 % pruning keeps (the library may add such options)
-}
+#: Every BayesianGMM setting of the policy, pinned: the same as the 2D reaching experiment's
+#: (scikit-learn's defaults, Section 7.3.4; components below 1 % weight dropped).
+BGMM_KWARGS: dict = dict(_REACHING_BGMM_KWARGS)
 
 
 class QueryTarget(Option):

@@ -140,7 +140,7 @@ def test_isls_structured_equals_dense_and_adapts():
 
     terms = [
         Viapoint(N - 1, torch.tensor([np.pi / 2, 0.0], dtype=D), 100.0 * torch.eye(2, dtype=D)),
-        Correlation(10, 20, 10.0 * torch.eye(2, dtype=D), c=torch.tensor([0.3, 0.0], dtype=D)),
+        Correlation(10, 15, 10.0 * torch.eye(2, dtype=D), c=torch.tensor([0.3, 0.0], dtype=D)),
     ]
     Qs, q = build_precision(N, 2, terms, structured=True)
     R = 1e-2 * torch.eye(N, dtype=D)
