@@ -200,7 +200,7 @@ class BGMMContextModel(ContextModel):
         # this model (the thesis: scikit-learn's defaults, Section 7.4.1).
         bg = BayesianGMM(self.n_components, weight_prior="dirichlet_process",
                          mean_precision_prior=self.mean_precision_prior, prior_std=prior_std, max_iter=100, tol=1e-3,
-                         reg_covar=1e-6, n_init=1, init_params="kmeans", random_state=int(seed))
+                         reg_covar=1e-6, n_init=1, init_params="kmeans", random_state=int(seed), min_count=0.0)
         bg.fit(_as_t(Z), n_demos=Z.shape[0])
         if self.setup is not ModelSetup.THESIS:
             bg = _affine_bgmm(bg, _as_t(scale), _as_t(shift))
