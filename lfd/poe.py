@@ -22,7 +22,7 @@ from lfd.distributions import Gaussian, GaussianMixture
 from lfd.linalg import check_finite, safe_cholesky, sym
 from lfd.policies import BGMMPolicy, MixturePolicy
 
-__all__ = ["LQTExpert", "PoEPolicy", "product_of_experts"]
+__all__ = ["LQTExpert", "PoEPolicy", "product_of_experts", "check_lqt_tensors"]
 
 
 def product_of_experts(gmm: GaussianMixture, expert: Gaussian) -> GaussianMixture:
@@ -32,6 +32,17 @@ def product_of_experts(gmm: GaussianMixture, expert: Gaussian) -> GaussianMixtur
     if not isinstance(expert, Gaussian):
         raise TypeError(f"expert must be a Gaussian, got {type(expert).__name__}")
     return gmm.product(expert)
+
+
+def check_lqt_tensors(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor,
+                      target: torch.Tensor) -> None:
+    """Tensors, finite, A (nx, nx) and B (nx, nu): the checks every LQT expert's arguments share."""
+    for name, t in (("A", A), ("B", B), ("Q", Q), ("R", R), ("target", target)):
+        if not torch.is_tensor(t):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        check_finite(t, name)
+    if A.dim() != 2 or B.dim() != 2 or A.shape[0] != A.shape[1] or B.shape[0] != A.shape[0]:
+        raise ValueError(f"A must be (nx, nx) and B (nx, nu), got {tuple(A.shape)}, {tuple(B.shape)}")
 
 
 class LQTExpert(nn.Module):
@@ -54,12 +65,7 @@ class LQTExpert(nn.Module):
         temperature: float = 1.0,
     ) -> None:
         super().__init__()
-        for name, t in (("A", A), ("B", B), ("Q", Q), ("R", R), ("target", target)):
-            if not torch.is_tensor(t):
-                raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-            check_finite(t, name)
-        if A.dim() != 2 or B.dim() != 2 or A.shape[0] != A.shape[1] or B.shape[0] != A.shape[0]:
-            raise ValueError(f"A must be (nx, nx) and B (nx, nu), got {tuple(A.shape)}, {tuple(B.shape)}")
+        check_lqt_tensors(A, B, Q, R, target)
         if target.shape != (A.shape[0],):
             raise ValueError(f"target must have shape ({A.shape[0]},), got {tuple(target.shape)}")
         if not temperature > 0:

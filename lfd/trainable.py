@@ -36,8 +36,8 @@ from torch.nn.utils import parametrize
 
 from control.lqt import stationary_lqt
 from lfd.distributions import Gaussian, GaussianMixture, StudentTMixture
-from lfd.linalg import check_finite, safe_cholesky, sym
-from lfd.poe import product_of_experts
+from lfd.linalg import safe_cholesky, sym
+from lfd.poe import check_lqt_tensors, product_of_experts
 from lfd.policies import BGMMPolicy, MixturePolicy
 from lfd.promp import ProMP, WeightModel
 
@@ -253,12 +253,7 @@ class TrainableBGMMPolicy(MixturePolicy):
         """The joint predictive p(x, u) (batch ``()``)."""
         return StudentTMixture(torch.log_softmax(self.logits, -1), self.loc, self.df, scale=self.scale, validate=False)
 
-    def _check_x(self, x: torch.Tensor) -> None:
-        if not torch.is_tensor(x):
-            raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
-        if x.dim() < 1 or x.shape[-1] != self.dim_x:
-            raise ValueError(f"x must have shape (*S, {self.dim_x}), got {tuple(x.shape)}")
-        check_finite(x, "x")
+    _check_x = BGMMPolicy._check_x  # the same state check as the fitted policy
 
     def distribution(self, x: torch.Tensor) -> StudentTMixture:
         """p(u | x) at states x (*S, dim_x): a Student-t mixture with batch ``*S`` (Eq. 7.6)."""
@@ -305,12 +300,7 @@ class TrainableLQTExpert(nn.Module):
         temperature: float = 1.0,
     ) -> None:
         super().__init__()
-        for name, t in (("A", A), ("B", B), ("Q", Q), ("R", R), ("target", target)):
-            if not torch.is_tensor(t):
-                raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-            check_finite(t, name)
-        if A.dim() != 2 or B.dim() != 2 or A.shape[0] != A.shape[1] or B.shape[0] != A.shape[0]:
-            raise ValueError(f"A must be (nx, nx) and B (nx, nu), got {tuple(A.shape)}, {tuple(B.shape)}")
+        check_lqt_tensors(A, B, Q, R, target)
         nx, nu = B.shape
         if Q.shape != (nx, nx) or R.shape != (nu, nu) or target.shape != (nx,):
             raise ValueError(f"need Q ({nx}, {nx}), R ({nu}, {nu}), target ({nx},); got {tuple(Q.shape)}, "
