@@ -38,6 +38,10 @@ device="cpu")`` (a ``RobotModel``)
 ``class URDFRobot(urdf, ee_link, fixed_joints=None, base_link=None, ...)`` (a ``RobotModel``)
     the same kinematics/dynamics for any serial-chain URDF (your own robot), see
     :mod:`control.urdf_robot`.
+``panda_hand_position(q) -> (*B, 3)``
+    the ``panda_hand`` position from the Panda's published (modified) Denavit–Hartenberg table:
+    plain tensor maths, so ``torch.func.vmap``/``hessian`` work through it (pytorch-kinematics'
+    chains do not vmap); equal to ``Panda().position(q)`` to ~1e-7 m (tested).
 ``class PointMass(dim=2, mass=1.0)`` (a ``RobotModel``)
     ``M = m I``, ``C = 0``, ``g = 0``; also ``mass_matrix_and_bias``; dtype/device follow ``q``.
 
@@ -112,6 +116,7 @@ __all__ = [
     "Panda",
     "PointMass",
     "URDFRobot",
+    "panda_hand_position",
 ]
 
 PANDA_URDF: Path = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
@@ -597,6 +602,57 @@ class PointMass:
         q = self._q(q)
         _same_batch(q, self._q(dq, "dq"), "dq")
         return _same_batch(q, self._q(tau, "tau"), "tau") / self.mass
+
+
+
+
+# ----------------------------------------------------------------------------- functional FK
+# Franka's modified (Craig) DH parameters (a_{i-1}, d_i, alpha_{i-1}) of joints 1..7; the flange
+# (link8, where panda_hand sits, rotated about z only) is 0.107 m along joint 7's z axis.
+_PANDA_DH = (
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -math.pi / 2),
+    (0.0, 0.316, math.pi / 2),
+    (0.0825, 0.0, math.pi / 2),
+    (-0.0825, 0.384, -math.pi / 2),
+    (0.0, 0.0, math.pi / 2),
+    (0.088, 0.0, math.pi / 2),
+)
+_PANDA_FLANGE = 0.107
+
+
+def panda_hand_position(q: torch.Tensor) -> torch.Tensor:
+    """Position ``(*B, 3)`` of the Panda's ``panda_hand`` frame at joint angles ``q (*B, 7)``.
+
+    Modified DH: ``T_i = Rot_x(α_{i−1}) Trans_x(a_{i−1}) Rot_z(q_i) Trans_z(d_i)``. Written with
+    elementwise tensor operations only (no data-dependent control flow, no ``.item()``) so that
+    ``torch.func`` transforms (``vmap``, ``jacrev``, ``hessian``) apply, e.g. inside
+    :func:`control.implicit.ilqr_differentiable`'s vmapped second derivatives.
+    """
+    if not isinstance(q, torch.Tensor):
+        raise TypeError(f"q must be a torch.Tensor, got {type(q).__name__}")
+    if not q.is_floating_point():
+        raise TypeError(f"q must be floating point, got {q.dtype}")
+    if q.shape[-1:] != (7,):
+        raise ValueError(f"q must be (*B, 7), got {tuple(q.shape)}")
+    R = None
+    p = torch.zeros(*q.shape[:-1], 3, dtype=q.dtype, device=q.device)
+    for i, (a, d, al) in enumerate(_PANDA_DH):
+        ca, sa = math.cos(al), math.sin(al)
+        ct, st = torch.cos(q[..., i]), torch.sin(q[..., i])
+        zero = torch.zeros_like(ct)
+        # Rot_x(α) Rot_z(θ): columns x, y, z of the joint frame in its parent's frame.
+        Ri = torch.stack(
+            [torch.stack([ct, -st, zero], -1), torch.stack([st * ca, ct * ca, zero - sa], -1),
+             torch.stack([st * sa, ct * sa, zero + ca], -1)], -2,
+        )  # fmt: skip
+        ti = torch.stack([zero + a, zero - sa * d, zero + ca * d], -1)
+        if R is None:
+            R, p = Ri, ti
+        else:
+            p = p + (R @ ti.unsqueeze(-1)).squeeze(-1)
+            R = R @ Ri
+    return p + _PANDA_FLANGE * R[..., :, 2]
 
 
 from control.urdf_robot import URDFRobot  # noqa: E402  (any URDF; imports this module lazily)

@@ -379,3 +379,26 @@ def test_bad_input(panda):
         PointMass(mass=-1.0)
     with pytest.raises(ValueError, match="tau must have shape"):
         PointMass(2).forward_dynamics(torch.zeros(2), torch.zeros(2), torch.zeros(3))
+
+
+# --------------------------------------------------------------------- functional (DH) FK
+def test_panda_hand_position_matches_pytorch_kinematics_and_vmaps():
+    from torch.func import hessian, vmap
+
+    from control.robot import Panda, panda_hand_position
+
+    pa = Panda()
+    g = torch.Generator().manual_seed(3)
+    q = pa.q_min + (pa.q_max - pa.q_min) * torch.rand(16, 7, generator=g, dtype=torch.float64)
+    # pytorch-kinematics (URDF) is the independent reference; its float32 rpy parsing limits the match.
+    assert torch.allclose(panda_hand_position(q), pa.position(q), atol=1e-6)
+    assert torch.allclose(panda_hand_position(q[0]), pa.position(q[0]), atol=1e-6)
+    # The point of this function: torch.func transforms apply; the Hessian matches autograd's.
+    f = lambda qq: (panda_hand_position(qq) ** 2).sum()  # noqa: E731
+    H = vmap(hessian(f))(q[:3])
+    H_ref = torch.stack([torch.autograd.functional.hessian(f, qi) for qi in q[:3]])
+    assert torch.allclose(H, H_ref, atol=1e-10)
+    with pytest.raises(ValueError, match="q"):
+        panda_hand_position(torch.zeros(6, dtype=torch.float64))
+    with pytest.raises(TypeError, match="q"):
+        panda_hand_position([0.0] * 7)
