@@ -117,8 +117,10 @@ class BayesianGMM(nn.Module):
             freedom of a conditional (Eq. 7.8) are ≈ 2 + ε and their variance ``ν/(ν−2)`` explodes:
             on 7 demonstrations (time-driven GMR, K = 10) the median predicted σ is then ~35× the
             spread of the demonstrations, with ``min_count=1`` ~2× (``tests/lfd/test_bgmm_small_data.py``).
-            Default 0 keeps every component (scikit-learn's posterior, as the thesis uses it); use 1
-            for GMR on small datasets.
+            Default 1 (issue 14, item 12: the default must work on small real datasets); 0 keeps
+            every component, i.e. scikit-learn's posterior exactly (the sklearn-parity tests and the
+            pinned Section 7.4.1 context models use it). Pruning only removes components that no
+            sample supports, so with enough data per component both settings agree.
     """
 
     alpha: torch.Tensor
@@ -146,7 +148,7 @@ class BayesianGMM(nn.Module):
         init_params: str = "kmeans",
         random_state: int | None = None,
         prune_below: float = 0.0,
-        min_count: float = 0.0,
+        min_count: float = 1.0,
     ) -> None:
         super().__init__()
         if not isinstance(n_components, int) or n_components < 1:

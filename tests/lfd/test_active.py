@@ -33,7 +33,8 @@ f64 = torch.float64
 # scikit-learn's defaults, pinned so that a change of the library's BayesianGMM defaults cannot
 # desynchronise the model from the scikit-learn reference below
 SK_DEFAULTS = {"weight_prior": "dirichlet_process", "mean_precision_prior": 1.0, "max_iter": 100, "tol": 1e-3,
-               "reg_covar": 1e-6, "n_init": 1, "init_params": "kmeans", "prune_below": 0.0}
+               "reg_covar": 1e-6, "n_init": 1, "init_params": "kmeans", "prune_below": 0.0,
+               "min_count": 0.0}  # scikit-learn's posterior exactly (no pruning of prior-only components)
 
 
 def _data(seed: int = 0) -> np.ndarray:

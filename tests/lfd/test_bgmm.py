@@ -60,7 +60,7 @@ def data() -> np.ndarray:
 
 @pytest.fixture(scope="module", params=[p.value for p in WeightPrior])
 def fitted(request, data):
-    model = BayesianGMM(5, weight_prior=request.param, random_state=0).fit(torch.from_numpy(data))
+    model = BayesianGMM(5, weight_prior=request.param, random_state=0, min_count=0).fit(torch.from_numpy(data))
     skm = _sk(data, request.param)
     return model, skm
 
@@ -101,7 +101,7 @@ def test_predictive_density_vs_reference(fitted, data):
 def test_predictive_integrates_to_one_in_1d():
     rng = np.random.default_rng(3)
     X = np.concatenate([rng.normal(-2, 0.5, 30), rng.normal(1, 0.3, 30)])[:, None]
-    model = BayesianGMM(3, random_state=0).fit(X)
+    model = BayesianGMM(3, random_state=0, min_count=0).fit(X)
     grid = torch.linspace(-30, 30, 200001, dtype=torch.float64)[:, None]
     p = model.predictive().log_prob(grid).exp()
     total = torch.trapezoid(p, grid[:, 0]).item()
@@ -158,7 +158,7 @@ def test_decompose_closed_form_single_component():
     """K = 1 closed form: S, δ², ν from the predictive's own numpy parameters."""
     rng = np.random.default_rng(5)
     X = rng.multivariate_normal([0, 0, 0], [[1, 0.5, 0.2], [0.5, 1, 0.3], [0.2, 0.3, 0.5]], 40)
-    model = BayesianGMM(1, random_state=0).fit(X)
+    model = BayesianGMM(1, random_state=0, min_count=0).fit(X)
     skm = _sk(X, "dirichlet_process", k=1)
     _, loc, shape, df = _reference_components(skm)
     L, m, nu = shape[0], loc[0], df[0]
@@ -206,7 +206,7 @@ def test_state_dict_round_trip(fitted, data):
     buf = io.BytesIO()
     torch.save(model.state_dict(), buf)
     buf.seek(0)
-    fresh = BayesianGMM(5, weight_prior=model.weight_prior)
+    fresh = BayesianGMM(5, weight_prior=model.weight_prior, min_count=0)
     assert not fresh.is_fitted
     fresh.load_state_dict(torch.load(buf, weights_only=True))
     x = torch.from_numpy(data[:5])
@@ -222,27 +222,27 @@ def test_component_cap_rule():
     assert effective_components(5, 1) == 1
     assert effective_components(3, 4) == 3
     X = _data(60)
-    assert BayesianGMM(5, random_state=0).fit(X[:4]).n_fitted_components == 3  # 4 demos → 3
-    assert BayesianGMM(5, random_state=0).fit(X, n_demos=3).n_fitted_components == 2  # 60 samples, 3 demos
-    assert BayesianGMM(5, random_state=0).fit(X, n_demos=8).n_fitted_components == 5
-    info = BayesianGMM(5, random_state=0).fit(X, n_demos=3).fit_info
+    assert BayesianGMM(5, random_state=0, min_count=0).fit(X[:4]).n_fitted_components == 3  # 4 demos → 3
+    assert BayesianGMM(5, random_state=0, min_count=0).fit(X, n_demos=3).n_fitted_components == 2  # 60 samples, 3 demos
+    assert BayesianGMM(5, random_state=0, min_count=0).fit(X, n_demos=8).n_fitted_components == 5
+    info = BayesianGMM(5, random_state=0, min_count=0).fit(X, n_demos=3).fit_info
     assert info.n_components == 2 and info.n_samples == 60 and info.n_demos == 3
 
 
 def test_diagonal_covariance_prior_goes_to_sklearn():
     X = _data(60)
     std = np.array([0.1, 0.1, 1.0])
-    model = BayesianGMM(4, prior_std=std, random_state=0).fit(X)
+    model = BayesianGMM(4, prior_std=std, random_state=0, min_count=0).fit(X)
     skm = _sk(X, "dirichlet_process", k=4, covariance_prior=np.diag(std**2))
     np.testing.assert_allclose(model.m.numpy(), skm.means_, rtol=1e-10)
     np.testing.assert_allclose(model.weights.numpy(), skm.weights_, rtol=1e-10)
-    model2 = BayesianGMM(4, covariance_prior=std**2, random_state=0).fit(X)
+    model2 = BayesianGMM(4, covariance_prior=std**2, random_state=0, min_count=0).fit(X)
     torch.testing.assert_close(model2.W, model.W)
 
 
 def test_dtype_follows_input():
     X = torch.from_numpy(_data(60)).float()
-    model = BayesianGMM(3, random_state=0).fit(X)
+    model = BayesianGMM(3, random_state=0, min_count=0).fit(X)
     assert model.m.dtype == torch.float32
     assert model.condition(X[:4, :2], [0, 1]).loc.dtype == torch.float32
 
@@ -269,7 +269,7 @@ def test_bad_input():
         BayesianGMM(3, covariance_prior=np.ones((2, 2))).fit(X)
     with pytest.raises(RuntimeError, match="not fitted"):
         BayesianGMM(3).predictive()
-    model = BayesianGMM(3, random_state=0).fit(X)
+    model = BayesianGMM(3, random_state=0, min_count=0).fit(X)
     xq = torch.zeros(4, 2, dtype=torch.float64)
     with pytest.raises(ValueError, match="x_in must have shape"):
         model.condition(torch.zeros(4, 3, dtype=torch.float64), [0, 1])
@@ -291,11 +291,11 @@ def test_decompose_rejects_infinite_covariance():
     # 1-D input with an empty component: conditional dof 1 + 1 = 2 → infinite covariance.
     rng = np.random.default_rng(0)
     X = np.concatenate([rng.normal(0, 1, (30, 1)), rng.normal(0, 1, (30, 1))], 1)
-    model = BayesianGMM(5, random_state=0).fit(X)
+    model = BayesianGMM(5, random_state=0, min_count=0).fit(X)
     if bool(((model.nu + 1 - 2 + 1) <= 2).any()):
         with pytest.raises(ValueError, match="degrees of freedom"):
             model.decompose(torch.zeros(3, 1, dtype=torch.float64), [0])
-    pruned = BayesianGMM(5, random_state=0, prune_below=0.05).fit(X)
+    pruned = BayesianGMM(5, random_state=0, prune_below=0.05, min_count=0).fit(X)
     assert pruned.n_fitted_components < 5
     ale, epi = pruned.decompose(torch.zeros(3, 1, dtype=torch.float64), [0])
     assert bool(torch.isfinite(epi.covs).all())

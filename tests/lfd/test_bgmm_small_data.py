@@ -35,12 +35,12 @@ def _median_sigma(bg, t):
 def test_time_driven_gmr_uncertainty_has_the_scale_of_the_demonstrations():
     Y, t, X = _subset()
     spread = float(np.median(Y[..., 0].std(0, ddof=1)))  # numpy reference, rad
-    fitted = BayesianGMM(10, random_state=0, min_count=1).fit(torch.tensor(X), n_demos=7)
+    fitted = BayesianGMM(10, random_state=0).fit(torch.tensor(X), n_demos=7)  # the default (min_count=1)
     assert bool((fitted.nu - 2 >= 1 - 1e-9).all())  # no prior-only component left (nu_0 = D = 2)
     sigma = _median_sigma(fitted, t)
     assert 0.3 * spread < sigma < 3.0 * spread, (sigma, spread)
-    # The default keeps scikit-learn's posterior with its prior-only components: the reported failure.
-    legacy = BayesianGMM(10, random_state=0).fit(torch.tensor(X), n_demos=7)
+    # min_count=0 keeps scikit-learn's posterior with its prior-only components: the reported failure.
+    legacy = BayesianGMM(10, random_state=0, min_count=0).fit(torch.tensor(X), n_demos=7)
     assert legacy.n_fitted_components == 10 and _median_sigma(legacy, t) > 10 * spread
     long = BayesianGMM(10, random_state=0, max_iter=300, min_count=1).fit(torch.tensor(X), n_demos=7)
     assert _median_sigma(long, t) < 3.0 * spread
@@ -48,7 +48,7 @@ def test_time_driven_gmr_uncertainty_has_the_scale_of_the_demonstrations():
 
 def test_min_count_validation_and_no_op_when_every_component_is_supported():
     _, _, X = _subset()
-    a = BayesianGMM(3, random_state=0).fit(torch.tensor(X), n_demos=7)
+    a = BayesianGMM(3, random_state=0, min_count=0).fit(torch.tensor(X), n_demos=7)
     b = BayesianGMM(3, random_state=0, min_count=1).fit(torch.tensor(X), n_demos=7)
     if bool((a.nu - 2 >= 1).all()):
         for k in ("m", "W", "nu", "log_weights"):

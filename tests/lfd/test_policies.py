@@ -24,7 +24,7 @@ def _demos(seed: int = 0):
 @pytest.fixture(scope="module")
 def setup():
     x, u = _demos()
-    pol = BGMMPolicy.fit(torch.from_numpy(x), torch.from_numpy(u), n_components=4, random_state=0)
+    pol = BGMMPolicy.fit(torch.from_numpy(x), torch.from_numpy(u), n_components=4, random_state=0, min_count=0)
     skm = BayesianGaussianMixture(n_components=4, random_state=0).fit(np.concatenate([x, u], 1))
     return pol, skm
 
