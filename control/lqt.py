@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from control.validation import check_tensor
+from control.validation import check_same_dtype, check_tensor
 
 __all__ = [
     "transfer_matrices",
@@ -244,10 +244,7 @@ def batch_lqt(
         raise ValueError(
             f"R must have shape (..., {T * nu}, {T * nu}) (stacked u_0..u_(T-1)), got {tuple(R.shape)}"
         )
-    named = {"A": At, "B": Bt, "x0": x0, "x_d": x_d, "Q": Q, "R": R, **({} if u_d is None else {"u_d": u_d})}
-    if len({t.dtype for t in named.values()}) > 1:  # torch would raise a raw matmul RuntimeError
-        raise TypeError("A, B, x0, x_d, Q, R and u_d must share one dtype, got "
-                        + ", ".join(f"{k} {t.dtype}" for k, t in named.items()))
+    check_same_dtype(A=At, B=Bt, x0=x0, x_d=x_d, Q=Q, R=R, u_d=u_d)
     u_d = _control_reference(u_d, x_d, T, nu)
     if validate:
         check_psd("Q", Q)

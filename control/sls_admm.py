@@ -22,6 +22,7 @@ from control.sls_core import (
     stacked_transfer_matrices,
     trailing_cholesky,
 )
+from control.validation import check_same_dtype, check_tensor
 
 __all__ = ["project_chance_box", "sls_admm", "lqt_admm", "RobustSLSResult", "LQTADMMResult"]
 
@@ -240,10 +241,19 @@ def lqt_admm(
     Returns:
         :class:`LQTADMMResult`.
     """
-    if not u_min < u_max:
-        raise ValueError(f"u_min must be < u_max, got {u_min}, {u_max}")
-    nu = B.shape[-1]
+    for name, t in (("A", A), ("B", B), ("Q", Q), ("R", R), ("x_d", x_d), ("x0", x0)):
+        check_tensor(name, t)  # a NaN x0 would otherwise surface as "u_d contains NaN" at iteration 2
+    check_same_dtype(A=A, B=B, Q=Q, R=R, x_d=x_d, x0=x0)
+    if not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+    nx, nu = B.shape[-2], B.shape[-1]
     T = horizon
+    for name, t, shape in (("A", A, (nx, nx)), ("Q", Q, (T, nx, nx)), ("R", R, (T, nu, nu)), ("x_d", x_d, (T, nx)),
+                           ("x0", x0, (nx,))):  # fmt: skip
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(t.shape)}")
+    if not (math.isfinite(u_min) and math.isfinite(u_max) and u_min < u_max):
+        raise ValueError(f"u_min must be < u_max (both finite), got {u_min}, {u_max}")
     eye = torch.eye(nu, dtype=R.dtype, device=R.device)
     Rp = R + 0.5 * rho * eye
     z = x0.new_zeros(T, nu)

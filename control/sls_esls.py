@@ -25,6 +25,7 @@ from control.sls_core import (
 )
 from control.sls_precision import BlockPrecision, Precision, precision_matmul
 from control.sls_structured import structured_esls
+from control.validation import check_same_dtype
 
 __all__ = ["esls", "ESLSResult", "SLSMethod"]
 
@@ -260,6 +261,7 @@ def esls(
     """
     At, Bt, N = _dynamics(A, B, horizon)
     nx, nu = Bt.shape[-2], Bt.shape[-1]
+    check_same_dtype(A=At, B=Bt, Q=Q.diag if isinstance(Q, BlockPrecision) else Q, R=R, x_d=x_d, u_d=u_d, q=q, r=r)
     method = SLSMethod.parse(method, "method")
     structured = method is SLSMethod.STRUCTURED or (method is SLSMethod.AUTO and isinstance(Q, BlockPrecision))
     if isinstance(Q, BlockPrecision):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["check_tensor"]
+__all__ = ["check_tensor", "check_same_dtype"]
 
 
 def check_tensor(name: str, t: object, min_ndim: int = 0) -> torch.Tensor:
@@ -22,3 +22,17 @@ def check_tensor(name: str, t: object, min_ndim: int = 0) -> torch.Tensor:
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} contains NaN or Inf")
     return t
+
+
+def check_same_dtype(**named: torch.Tensor | None) -> torch.dtype:
+    """The common dtype of the named tensors (``None`` entries skipped).
+
+    Raises ``TypeError`` listing every argument's dtype when they differ (torch would otherwise
+    raise a raw matmul/solve ``RuntimeError`` deep inside the solver).
+    """
+    given = {k: t for k, t in named.items() if t is not None}
+    dtypes = {t.dtype for t in given.values()}
+    if len(dtypes) > 1:
+        raise TypeError(", ".join(given) + " must share one dtype, got "
+                        + ", ".join(f"{k} {t.dtype}" for k, t in given.items()))  # fmt: skip
+    return next(iter(dtypes)) if dtypes else torch.get_default_dtype()
