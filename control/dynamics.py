@@ -264,12 +264,12 @@ def _push_frames(x: torch.Tensor, params: PusherSliderParams):
     return cf, sf, p_x, p_y, v_n, v_t
 
 
-def _mode_from(p_x, p_y, v_n, v_t, params: PusherSliderParams) -> torch.Tensor:
+def _mode_from(p_x, p_y, v_n, v_t, params: PusherSliderParams, cone=None) -> torch.Tensor:
     # Table A.1. Face-frame convention: x points from the pusher into the slider, so the pusher
     # centre touches the face at p_x = -(r_s + r_p) (the thesis writes |p_x| = r_s + r_p) and
     # v_nf > 0 moves the pusher towards the slider (the set φ).
     touching = (-p_x <= params.r_s + params.r_p + params.contact_tol) & (p_y.abs() <= params.r_s)  # ψ
-    g_up, g_dn = motion_cone(p_y, params)
+    g_up, g_dn = motion_cone(p_y, params) if cone is None else cone
     contact = touching & (v_n > 0)  # φ; v_n = 0 (no push) is separation
     # v_t / v_n ≤ γ_up and ≥ γ_dn, multiplied through by v_n > 0 to avoid dividing by zero.
     up = v_t > g_up * v_n
@@ -324,15 +324,17 @@ def pusher_slider_xdot(
     """
     _check_push(x, u)
     params = params or PusherSliderParams()
-    batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    x, u = x.expand(*batch, 7), u.expand(*batch, 2)
+    if x.shape[:-1] != u.shape[:-1]:  # (torch.broadcast_shapes is slow; this runs 640× per rollout)
+        batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        x, u = x.expand(*batch, 7), u.expand(*batch, 2)
     cf, sf, p_x, p_y, v_n, v_t = _push_frames(x, params)
-    mode = _mode_from(p_x.detach(), p_y.detach(), v_n.detach(), v_t.detach(), params)  # (...)
+    g_up, g_dn = motion_cone(p_y, params)
+    cone = (g_up.detach(), g_dn.detach())
+    mode = _mode_from(p_x.detach(), p_y.detach(), v_n.detach(), v_t.detach(), params, cone)  # (...)
     stick, up, dn = mode == PushMode.STICKING, mode == PushMode.SLIDING_UP, mode == PushMode.SLIDING_DOWN
     c2, xc = params.c**2, -params.r_s
     yc = p_y.clamp(-params.r_s, params.r_s)
     den = c2 + xc**2 + yc**2
-    g_up, g_dn = motion_cone(p_y, params)
     # Effective contact-point velocity w = P_j v_f: v_f (sticking), (v_n, γ v_n) on a cone edge
     # (sliding up/down), 0 in separation (P_4 = 0).
     w_n = torch.where(stick | up | dn, v_n, torch.zeros_like(v_n))

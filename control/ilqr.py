@@ -252,6 +252,7 @@ def ilqr(
     u_upper: Tensor | float | None = None,
     jacobians: Jacobians | None = None,
     recursion: str = "auto",
+    line_search: str = "auto",
 ) -> ILQRResult:
     """Solve Eqs. (6.1)–(6.2) with iLQR (control-bounded DDP with bounds) and return Eq. (6.3).
 
@@ -280,11 +281,21 @@ def ilqr(
         u_lower, u_upper: control bounds broadcastable to ``(*B, T, m)`` (scalars allowed), or None.
         jacobians: optional ``(x (*, n), u (*, m)) -> (A (*, n, n), B (*, n, m))``.
         recursion: ``"auto"``, ``"scan"`` or ``"sequential"`` (see the module docstring).
+        line_search: ``"sequential"`` (one closed-loop rollout per step length, stopping at the
+            first accepted), ``"parallel"`` (α = 1 alone, then every shorter step in one rollout of
+            ``max_line_search − 1`` times as many problems: for nonlinear dynamics whose rollout
+            cost is per-step overhead, e.g. long horizons, this replaces up to ``max_line_search``
+            sequential rollouts by two; ``dynamics`` and the costs then see a batch of that size,
+            so they must not close over per-problem tensors) or ``"auto"`` (parallel when the
+            rollouts are linear scans, else sequential). The accepted step is the same in all
+            modes: the longest one that passes the Armijo test.
 
     Returns:
         :class:`ILQRResult`.
     """
     _check_inputs(x0, u_init)
+    if line_search not in ("auto", "sequential", "parallel"):
+        raise ValueError(f"line_search must be 'auto', 'sequential' or 'parallel', got {line_search!r}")
     for name, v in (("max_iter", max_iter), ("max_line_search", max_line_search)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -303,6 +314,7 @@ def ilqr(
         bounds = tuple(b.reshape(-1, T, m) for b in bounds)
     graph = torch.is_grad_enabled()
     p = _Problem(dynamics, running_cost, terminal_cost, jacobians, terminal_vmap, bounds, scan)
+    p.parallel_ls = line_search == "parallel" or (line_search == "auto" and p.linear and p.scan)
     with torch.no_grad():
         res = _solve(p, x0.detach().reshape(-1, n), u_init.detach().reshape(-1, T, m), max_iter, tol, rtol,
                      mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search)  # fmt: skip
@@ -417,6 +429,16 @@ class _Problem:
             uc = torch.minimum(torch.maximum(u + a * du, self.bounds[0]), self.bounds[1])  # (S, N, T, m)
             xs = affine_recursion(A, uc @ B.mT, x[:, 0].expand(S, *x[:, 0].shape))
             return torch.cat([x[:, :1].expand(S, *x[:, :1].shape), xs], 2), uc
+        if S > 1 and getattr(self, "parallel_ls", False):
+            # all step lengths in one rollout of S·N problems (ilqr's line_search="parallel")
+            N = x.shape[0]
+
+            def rep(v):
+                return v.unsqueeze(0).expand(S, *v.shape).reshape(S * N, *v.shape[1:])
+
+            bounds = None if self.bounds is None else tuple(rep(b.expand(N, *b.shape[1:])) for b in self.bounds)
+            xi, ui = _forward(self.f, rep(x), rep(u), rep(K), rep(k), alpha.reshape(S * N), bounds)
+            return xi.reshape(S, N, *xi.shape[1:]), ui.reshape(S, N, *ui.shape[1:])
         xs, us = [], []
         for i in range(S):
             xi, ui = _forward(self.f, x, u, K, k, alpha[i], self.bounds)
@@ -663,7 +685,7 @@ def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_
         searching = active.clone()
         x_new, u_new, J_new = x, u, J
         accepted_alpha = nan.clone()
-        batched = p.linear and p.scan
+        batched = p.parallel_ls
         chunks = [alphas[:1], alphas[1:]] if batched else [alphas[i : i + 1] for i in range(max_line_search)]
         for a in chunks:
             if a.numel() == 0:

@@ -525,6 +525,10 @@ def plan_push(
     z0 = prob.augment(x0, targets, demo_index)
     u_demo = prob.U[demo_index]  # (B, T, 2)
     ilqr_kwargs.setdefault("jacobians", prob.jacobians)
+    # The rollouts (640 Euler steps of the hybrid model) are per-step overhead bound: one batched
+    # rollout of every shorter step length instead of up to max_line_search sequential ones. The
+    # dynamics and costs read everything per problem from the augmented state, so they batch.
+    ilqr_kwargs.setdefault("line_search", "parallel")
 
     def solve(cost, u0):
         with torch.no_grad():

@@ -343,3 +343,33 @@ def test_bounds_validation():
         ilqr(f, lt, lT, x0, u0, u_lower=torch.zeros(3, dtype=D))
     with pytest.raises(ValueError, match="recursion"):
         ilqr(f, lt, lT, x0, u0, recursion="parallel")
+
+
+def test_parallel_line_search_accepts_the_same_steps_as_sequential():
+    # A swing-up (terminal cost only), nonlinear enough that the line search backtracks.
+    dt, T = 0.1, 30
+
+    def f(x, u):
+        th, om = x[..., 0], x[..., 1]
+        return torch.stack([th + dt * om, om + dt * (-9.81 * torch.sin(th) - 0.1 * om + u[..., 0])], -1)
+
+    def lt(x, u, t):
+        return 0.01 * u[..., 0] ** 2
+
+    def lT(x):
+        return 100 * (x[..., 0] - 3.1) ** 2 + 10 * x[..., 1] ** 2
+
+    x0 = torch.tensor([[0.0, 0.0], [0.3, -0.5], [-0.2, 1.0]], dtype=D)
+    u0 = torch.zeros(3, T, 1, dtype=D)
+    for bounds in ({}, {"u_lower": -6.0, "u_upper": 6.0}):
+        seq = ilqr(f, lt, lT, x0, u0, tol=1e-10, line_search="sequential", **bounds)
+        par = ilqr(f, lt, lT, x0, u0, tol=1e-10, line_search="parallel", **bounds)
+        np.testing.assert_allclose(par.u.numpy(), seq.u.numpy(), atol=1e-12)
+        np.testing.assert_allclose(par.K.numpy(), seq.K.numpy(), atol=1e-10)
+        assert par.iterations == seq.iterations
+        for hs, hp in zip(seq.history, par.history):
+            np.testing.assert_array_equal(hs["alpha"].numpy(), hp["alpha"].numpy())
+        assert bool((par.n_f >= seq.n_f).all())  # the parallel search rolls out every shorter step at once
+        assert any(bool((h["alpha"] < 1).any()) for h in seq.history[1:])  # backtracking happened
+    with pytest.raises(ValueError, match="line_search"):
+        ilqr(f, lt, lT, x0, u0, line_search="fast")
