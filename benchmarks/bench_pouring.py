@@ -11,6 +11,9 @@ and once with the default (fast) settings, both with the database's geometry, an
 * episodes/s (CPU time of this process, i.e. per core, and wall) for each and the ratio, over all
   contexts and over the 100-sphere ones;
 * the outcome check: max over contexts of |in_mug(fast) - in_mug(reference)|, pass if <= 2;
+* the scene's noise floor: the same statistics for the reference against itself with every sphere
+  started 1 µm away (``PouringConfig.packing_shift``): the chaotic granular flow moves the count by
+  this much under a change no speed setting can avoid, so the <= 2 check is read against it;
 * the same for ``rollout_pose`` on the 100-sphere contexts (the database tilt turned into a hand
   trajectory with :func:`ee_pose_from_tilt`, grasps 0.2 and 0.8).
 
@@ -64,11 +67,21 @@ def _summary(rows: list[dict], label: str) -> dict:
         "n_delta_gt_2": int(sum(x > 2 for x in d)),
         "outcome_check_pass": bool(max(d) <= 2),
     }
+    if all("ref_shifted_in_mug" in r for r in rows):
+        # The scene's noise floor: the reference against itself with every sphere started 1 µm away.
+        f = [abs(r["ref_shifted_in_mug"] - r["ref_in_mug"]) for r in rows]
+        out.update({"floor_max_abs_delta_in_mug": int(max(f)), "floor_mean_abs_delta_in_mug": float(np.mean(f)),
+                    "floor_n_delta_gt_2": int(sum(x > 2 for x in f)),
+                    # fast differs from the reference no more than the reference from itself
+                    "within_noise_floor": bool(np.mean(d) <= np.mean(f) and max(d) <= max(f))})  # fmt: skip
     print(
         f"{label:<28} {len(rows):>3} ep | reference {out['ref_episodes_per_cpu_s']:.3f} ep/s/core | fast "
         f"{out['fast_episodes_per_cpu_s']:.3f} ep/s/core | ratio {out['ratio_cpu']:.2f}x (wall "
         f"{out['ratio_wall']:.2f}x) | max|d in_mug| {out['max_abs_delta_in_mug']} "
         f"({'pass' if out['outcome_check_pass'] else 'FAIL'}, <= 2)"
+        + (f" | noise floor (reference vs 1 µm-shifted reference) max {out['floor_max_abs_delta_in_mug']}, "
+           f"mean {out['floor_mean_abs_delta_in_mug']:.2f} vs fast mean {out['mean_abs_delta_in_mug']:.2f}"
+           if "floor_max_abs_delta_in_mug" in out else "")
     )
     return out
 
@@ -84,7 +97,9 @@ def _scenes(dims: int):
 
         db = load_database(ROOT / "data" / f"pouring_{dims}d.npz")
         fast_cfg = PouringConfig(**db["meta"]["scene"])  # what PouringTask builds: the fast defaults
-        _CACHE[dims] = (db, PouringScene(fast_cfg.as_reference()), PouringScene(fast_cfg))
+        ref_cfg = fast_cfg.as_reference()
+        _CACHE[dims] = (db, PouringScene(ref_cfg), PouringScene(fast_cfg),
+                        PouringScene(replace(ref_cfg, packing_shift=1e-6)))  # fmt: skip
     return _CACHE[dims]
 
 
@@ -94,7 +109,7 @@ def _job(job: tuple) -> dict:
     from experiments.scenes.pouring import ee_pose_from_tilt
 
     kind, dims, i, grasp, task_seed = job
-    db, ref, fast = _scenes(dims)
+    db, ref, fast, shifted = _scenes(dims)
     cfg = fast.config
     s = db["contexts"][i]
     theta = db["trajectories"][i][:, 0]
@@ -104,17 +119,20 @@ def _job(job: tuple) -> dict:
         seed = context_seed(task_seed + 1, s)  # PouringTask.execute
         o_r, c_r, w_r = _timed(ref.rollout_tilt, theta, n, seed=seed)
         o_f, c_f, w_f = _timed(fast.rollout_tilt, theta, n, seed=seed)
+        o_s = shifted.rollout_tilt(theta, n, seed=seed)
     else:  # the 3D study's hand trajectory: the database tilt at grasp height ``grasp``
         n = cfg.n_full
         ee = ee_pose_from_tilt(theta, grasp, cfg)
         seed = context_seed(task_seed + 1, np.r_[s, grasp])
         o_r, c_r, w_r = _timed(ref.rollout_pose, ee, n, grasp, seed=seed)
         o_f, c_f, w_f = _timed(fast.rollout_pose, ee, n, grasp, seed=seed)
+        o_s = shifted.rollout_pose(ee, n, grasp, seed=seed)
         row["grasp"] = grasp
     for o in (o_r, o_f):
         if o.in_mug + o.in_pitcher + o.spilled != n:
             raise AssertionError(f"spheres lost at context {s}: {o}")
     row.update({"n_spheres": n, "ref_in_mug": o_r.in_mug, "fast_in_mug": o_f.in_mug,
+                "ref_shifted_in_mug": o_s.in_mug,
                 "ref_in_pitcher": o_r.in_pitcher, "fast_in_pitcher": o_f.in_pitcher,
                 "ref_spilled": o_r.spilled, "fast_spilled": o_f.spilled,
                 "ref_steps": o_r.sim_steps, "fast_steps": o_f.sim_steps,

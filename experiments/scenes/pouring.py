@@ -93,6 +93,10 @@ class PouringConfig:
     early_stop: bool = True
     freeze_settled: bool = False
     rest_speed: float = 0.005  # m/s: a sphere slower than this is at rest
+    # A perturbation, not a setting: every sphere's initial position is shifted by this along the
+    # pitcher's x axis (m). 0 in every study; bench_pouring uses 1e-6 to measure how far the
+    # scene's own outcome moves under a 1 µm change of the initial state (its noise floor).
+    packing_shift: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("radius", "dt", "duration", "pitcher_half", "pitcher_height", "mug_half", "mug_height"):
@@ -360,8 +364,9 @@ class PouringScene:
                 p.GEOM_SPHERE, radius=r, rgbaColor=[0.2, 0.4, 1.0, 1], physicsClientId=c
             )
         self._spheres = []
+        shift = np.array([cfg.packing_shift, 0.0, 0.0])
         for local in _random_packing(n_spheres, cfg, rng):
-            pos = pitcher_pos + pitcher_R @ local
+            pos = pitcher_pos + pitcher_R @ (local + shift)
             b = p.createMultiBody(
                 cfg.sphere_mass, sphere_col, sphere_vis, basePosition=list(pos), useMaximalCoordinates=maximal,
                 physicsClientId=c,
