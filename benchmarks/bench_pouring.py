@@ -17,7 +17,8 @@ and once with the default (fast) settings, both with the database's geometry, an
 * the same for ``rollout_pose`` on the 100-sphere contexts (the database tilt turned into a hand
   trajectory with :func:`ee_pose_from_tilt`, grasps 0.2 and 0.8).
 
-Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_pouring.py [--quick] [--workers N] [--out DIR]``
+Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_pouring.py [--quick] [--workers N] [--out DIR]
+[--fast-dt S] [--fast-iterations N] [--freeze-settled]`` (the last three try candidate fast settings)
 (writes ``DIR/bench_pouring.json``, default ``results/``, after every episode pair; each worker process
 times its own episodes in CPU seconds, so the ratio does not depend on ``--workers``).
 """
@@ -89,27 +90,31 @@ def _summary(rows: list[dict], label: str) -> dict:
 _CACHE: dict = {}
 
 
-def _scenes(dims: int):
-    """(database, reference scene, fast scene) for a database, built once per process."""
-    if dims not in _CACHE:
+def _scenes(dims: int, changes: tuple = ()):
+    """(database, reference, fast, shifted reference) scenes for a database, built once per process.
+
+    ``changes``: ``((field, value), ...)`` applied to the fast scene's config (``--fast-dt`` …)."""
+    key = (dims, changes)
+    if key not in _CACHE:
         from experiments.pouring.make_database import load_database
         from experiments.scenes.pouring import PouringConfig, PouringScene
 
         db = load_database(ROOT / "data" / f"pouring_{dims}d.npz")
         fast_cfg = PouringConfig(**db["meta"]["scene"])  # what PouringTask builds: the fast defaults
         ref_cfg = fast_cfg.as_reference()
-        _CACHE[dims] = (db, PouringScene(ref_cfg), PouringScene(fast_cfg),
+        fast_cfg = replace(fast_cfg, **dict(changes))
+        _CACHE[key] = (db, PouringScene(ref_cfg), PouringScene(fast_cfg),
                         PouringScene(replace(ref_cfg, packing_shift=1e-6)))  # fmt: skip
-    return _CACHE[dims]
+    return _CACHE[key]
 
 
 def _job(job: tuple) -> dict:
-    """One context, reference then fast: ``(kind, dims, index, grasp, task_seed)``."""
+    """One context, reference then fast: ``(kind, dims, index, grasp, task_seed, fast_changes)``."""
     from experiments.pouring.task import context_seed
     from experiments.scenes.pouring import ee_pose_from_tilt
 
-    kind, dims, i, grasp, task_seed = job
-    db, ref, fast, shifted = _scenes(dims)
+    kind, dims, i, grasp, task_seed, changes = job
+    db, ref, fast, shifted = _scenes(dims, changes)
     cfg = fast.config
     s = db["contexts"][i]
     theta = db["trajectories"][i][:, 0]
@@ -155,7 +160,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="task seed (PouringTask's seed; executions use seed + 1)")
     parser.add_argument("--workers", type=int, default=1, help="processes; times are CPU seconds per process")
     parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser.add_argument("--fast-dt", type=float, default=None, help="physics step of the fast scene (s)")
+    parser.add_argument("--fast-iterations", type=int, default=None, help="solver iterations of the fast scene")
+    parser.add_argument("--freeze-settled", action="store_true", help="fast scene: freeze spheres at rest")
     args = parser.parse_args(argv)
+    changes = tuple(sorted({**({"fast_dt": args.fast_dt} if args.fast_dt else {}),
+                            **({"fast_solver_iterations": args.fast_iterations} if args.fast_iterations else {}),
+                            **({"freeze_settled": True} if args.freeze_settled else {})}.items()))  # fmt: skip
     if args.quick:
         args.contexts, args.pose = 3, 1
 
@@ -163,15 +174,16 @@ def main(argv=None) -> dict:
     fast_cfg = None
     for dims in (1, 2):
         db = load_database(ROOT / "data" / f"pouring_{dims}d.npz")
-        fast_cfg = PouringConfig(**db["meta"]["scene"])
-        jobs += [("tilt", dims, int(i), None, args.seed) for i in _contexts(db, args.contexts)]
+        fast_cfg = replace(PouringConfig(**db["meta"]["scene"]), **dict(changes))
+        jobs += [("tilt", dims, int(i), None, args.seed, changes) for i in _contexts(db, args.contexts)]
         full = [i for i in range(db["contexts"].shape[0])
                 if round(float(db["contexts"][i, 0]) * fast_cfg.n_full) == fast_cfg.n_full]
         if full and args.pose > 0:
             pick = sorted({full[j] for j in np.linspace(0, len(full) - 1, args.pose).round().astype(int)})
-            jobs += [("pose", dims, int(i), g, args.seed) for i in pick for g in (0.2, 0.8)]
+            jobs += [("pose", dims, int(i), g, args.seed, changes) for i in pick for g in (0.2, 0.8)]
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "bench_pouring.json"
+    suffix = "".join(f"_{k}{v}" for k, v in changes)  # candidate settings do not overwrite the default's file
+    path = args.out / f"bench_pouring{suffix}.json"
     done: dict[int, dict] = {}
 
     def write(final: bool) -> dict:
@@ -191,6 +203,7 @@ def main(argv=None) -> dict:
             "complete": final,
             "fast_config": asdict(fast_cfg),
             "reference_config": asdict(replace(fast_cfg, fast=False)),
+            "fast_changes": dict(changes),
             "rollout_tilt": tilt,
             "rollout_pose": pose,
             "quick": bool(args.quick),
