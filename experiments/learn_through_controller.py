@@ -119,10 +119,66 @@ def make_setup(n_demos: int = 20, n_steps: int = 41, seed: int = 0, kl_weight: f
 
 
 # ----------------------------------------------------------------------------- controllers
-class _JointILQR:
-    """Joint-space iLQR tracking a Cartesian reference on the Panda; warm-started from one fixed plan."""
+class _TrackingCost:
+    """``w_p ‖FK(q) − p̂_t‖² + w_v ‖q̇‖² + w_q ‖q − q_n‖² [+ r ‖u‖²]`` of the joint-space iLQR.
 
-    w_p, w_v, w_q, r = 1e3, 1e-2, 1e-3, 1e-3
+    ``ref (T, 3)``: a running cost ``(x, u, t)``; ``ref (3,)``: the terminal cost ``(x)`` (no
+    posture or control term). ``derivatives`` gives the exact gradient and the Gauss–Newton Hessian
+    (``2 w_p JᵀJ``, FK's second derivatives dropped) that the iLQR iterations use: the minimiser is
+    the same, each iteration is ~5× cheaper than the vmapped exact Hessians and the ill-conditioned
+    redundant directions converge faster. The implicit gradient at the solution
+    (:func:`control.implicit.ilqr_implicit`) differentiates ``__call__`` itself, exact Hessians included.
+    """
+
+    def __init__(self, ilqr: _JointILQR, ref: Tensor) -> None:
+        self.c, self.ref = ilqr, ref
+        self.terminal = ref.dim() == 1
+        self.steps = torch.arange(ref.shape[0]) if not self.terminal else None
+
+    def _target(self, t):
+        if self.terminal:
+            return self.ref
+        sel = (t[..., None] == self.steps).to(self.ref.dtype)  # one-hot of t (vmap-safe indexing)
+        return sel @ self.ref
+
+    def __call__(self, x, u=None, t=None):
+        c = self.c
+        e = c.fk(x[..., :7]) - self._target(t)
+        val = c.w_p * (e**2).sum(-1) + c.w_v * (x[..., 7:] ** 2).sum(-1)
+        if not self.terminal:
+            val = val + c.w_q * ((x[..., :7] - c.setup.q0) ** 2).sum(-1) + c.r * (u**2).sum(-1)
+        return val
+
+    def derivatives(self, x, u=None, t=None):
+        from torch.func import jacrev, vmap
+
+        c = self.c
+        q, dq = x[..., :7], x[..., 7:]
+        lead = x.shape[:-1]
+        qf = q.reshape(-1, 7)
+        J = vmap(jacrev(c.fk))(qf).reshape(*lead, 3, 7)
+        e = c.fk(q) - self._target(t)
+        eye7 = torch.eye(7, dtype=x.dtype)
+        gq = 2 * c.w_p * (J.mT @ e.unsqueeze(-1)).squeeze(-1)
+        Hq = 2 * c.w_p * J.mT @ J
+        if not self.terminal:
+            gq = gq + 2 * c.w_q * (q - c.setup.q0)
+            Hq = Hq + 2 * c.w_q * eye7
+        lx = torch.cat([gq, 2 * c.w_v * dq], -1)
+        Hx = x.new_zeros(*lead, 14, 14)
+        Hx[..., :7, :7] = Hq
+        Hx[..., 7:, 7:] = 2 * c.w_v * eye7
+        if self.terminal:
+            return lx, Hx
+        Huu = (2 * c.r * torch.eye(7, dtype=x.dtype)).expand(*lead, 7, 7)
+        return lx, 2 * c.r * u, Hx, x.new_zeros(*lead, 7, 14), Huu
+
+
+class _JointILQR:
+    """Joint-space iLQR tracking a Cartesian reference on the Panda, warm-started from the last solution."""
+
+    w_p, w_v, w_q, r = 1e3, 1e-1, 1e-1, 1e-3
+    tol = 1e-7  # iLQR's expected-decrease tolerance (the tests tighten it for finite differences)
 
     def __init__(self, setup: Setup) -> None:
         from control.dynamics import double_integrator
@@ -140,33 +196,31 @@ class _JointILQR:
         self.u_init = torch.diff(torch.cat([torch.zeros(1, 7, dtype=torch.float64), dq]), dim=0) / setup.dt
         self.solves = 0
         self.last = None
-        with torch.no_grad():  # every evaluation starts from the plan of the fitted ProMP
+        with torch.no_grad():  # the plan of the fitted ProMP
             self.u_init = self.solve(setup.reference(setup.theta0))[1].detach()
         self.solves = 0
 
     def solve(self, ref: Tensor) -> tuple[Tensor, Tensor]:
         from control.implicit import ilqr_differentiable
 
-        A, B, fk, qn = self.A, self.B, self.fk, self.setup.q0
-        T = self.setup.T
-        steps = torch.arange(T - 1)
+        A, B = self.A, self.B
+        lt, lT = _TrackingCost(self, ref[:-1]), _TrackingCost(self, ref[-1])
 
         def f(x, u):
             return x @ A.T + u @ B.T
 
-        def lt(x, u, t):
-            sel = (t[..., None] == steps).to(ref.dtype)  # one-hot of t (vmap-safe indexing)
-            e = fk(x[..., :7]) - sel @ ref[:-1]
-            return (self.w_p * (e**2).sum(-1) + self.w_v * (x[..., 7:] ** 2).sum(-1)
-                    + self.w_q * ((x[..., :7] - qn) ** 2).sum(-1) + self.r * (u**2).sum(-1))  # fmt: skip
+        def jac(x, u):
+            return A.expand(*x.shape[:-1], *A.shape), B.expand(*x.shape[:-1], *B.shape)
 
-        def lT(x):
-            e = fk(x[..., :7]) - ref[-1]
-            return self.w_p * (e**2).sum(-1) + self.w_v * (x[..., 7:] ** 2).sum(-1)
-
-        sol = ilqr_differentiable(f, lt, lT, self.x0, self.u_init, params=(ref,), tol=1e-9, max_iter=200)
+        sol = ilqr_differentiable(f, lt, lT, self.x0, self.u_init, params=(ref,), tol=self.tol, max_iter=200,
+                                  jacobians=jac)  # fmt: skip
         self.solves += 1
         self.last = sol
+        if bool(sol.converged.all()):
+            # Warm start the next solve here: consecutive evaluations (gradient steps, CMA-ES
+            # generations) have nearby references, and a converged solve does not depend on its
+            # start (up to tol), so the loss stays a function of θ.
+            self.u_init = sol.u.detach().clone()
         return sol.x, sol.u
 
 

@@ -51,13 +51,14 @@ def test_loss_gradient_through_linear_controllers_matches_finite_differences(set
 @pytest.mark.slow  # ~6 iLQR solves of the 7-DOF arm
 def test_loss_gradient_through_joint_ilqr_matches_finite_differences(setup):
     solver = ltc._JointILQR(setup)
+    solver.tol = 1e-12  # converge tightly: the implicit gradient assumes a stationary point
     run = ltc.controller_path(setup, "ilqr", solver)
     th = setup.theta0.clone().requires_grad_(True)
     out = setup.task(run(th))[0]
     out.backward()
     g = th.grad
     v = torch.as_tensor(np.random.default_rng(3).normal(size=th.numel()))
-    eps = 1e-5
+    eps = 1e-4
     with torch.no_grad():
         fd = (setup.task(run(th + eps * v))[0] - setup.task(run(th - eps * v))[0]) / (2 * eps)
     assert math.isclose(float(g @ v), float(fd), rel_tol=1e-3)
