@@ -52,7 +52,8 @@ def study_settings(dims: int, quick: bool, proxy: bool = False) -> dict[str, Any
     task = "experiments.pouring.task:PouringTask"
     if quick:
         if dims == 1:
-            kw = {"dims": 1, "database": str(_DATA / "pouring_test.npz"), "test": [[0.43], [1.0]]}
+            # one test context (43 spheres): under a minute on a loaded 2-core machine (issue 14)
+            kw = {"dims": 1, "database": str(_DATA / "pouring_test.npz"), "test": [[0.43]]}
             return {"task": task, "task_kwargs": kw, "reps": 1, "iterations": 2, "loop": {"eval_at": (0, 1, 2)}}
         test = [[1.0, 0.5]] if dims == 2 else [[1.0, 0.5, 0.2]]
         kw = {"dims": dims, "quick": True, "test": test, "n_entropy": 4 if dims == 2 else 3}
