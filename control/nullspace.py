@@ -848,6 +848,7 @@ def bilevel_hierarchical_ilqr(
     max_line_search: int = 30,
     merit: Merit | str = "kkt_l1",
     second_order_correction: bool = True,
+    lagrangian_hessian: bool = False,
 ) -> BilevelILQRResult:
     """Bilevel hierarchical iLQR (Section 5.5).
 
@@ -879,6 +880,15 @@ def bilevel_hierarchical_ilqr(
         second_order_correction: when a trial point is rejected, also try it followed by the
             Gauss–Newton restoration step ``-∇g_1^† g_1`` evaluated there (Nocedal & Wright 18.3)
             before halving the step; it leaves the quadratic case (one exact step) unchanged.
+        lagrangian_hessian: add the primary task's curvature ``½ ∇²(λᵀ g_1)`` (least-squares
+            multipliers ``λ = −∇g_1^†ᵀ ∇sec``) to the nullspace Hessian of (5.25) — an SQP step on
+            (5.19) instead of the thesis's Gauss–Newton step (falls back to (5.25) where the projected
+            Hessian is not positive semi-definite). Without it the step ignores how the primary
+            task bends inside its nullspace: when the tasks conflict strongly (large λ) the step is too
+            long by a large factor and the line search settles at α ≈ 1/32 for every iteration
+            (linear convergence: the arm example of ``experiments.nullspace_agents`` needs ~150
+            iterations with either merit; with it, about 20). Used only once ``‖g_1‖² ≤ 1e-8 (1 + sec)``
+            (the multipliers mean something on the primary's solution set); before, (5.25).
         max_iter, tol, ftol, max_line_search: stopping parameters: converged when an accepted step
             has ``‖u_{k+1} - u_k‖_∞ < tol`` or changes the merit by at most ``ftol (1 + |M|)``.
 
@@ -936,6 +946,23 @@ def bilevel_hierarchical_ilqr(
         du1 = -(J1p @ r1.unsqueeze(-1)).squeeze(-1)  # Eq. (5.22)
         N1 = _nullspace_from_pinv(J1, J1p)  # (*B, M, M)
         H = N1 @ (J2.mT @ J2 + Rb) @ N1
+        if lagrangian_hessian:
+            gs = 2.0 * ((J2.mT @ r2.unsqueeze(-1)).squeeze(-1) + (Rb @ u.unsqueeze(-1)).squeeze(-1))  # ∇sec
+            lam = -(J1p.mT @ gs.unsqueeze(-1)).squeeze(-1)  # (*B, m1): ∇sec + ∇g_1ᵀ λ = 0 in least squares
+
+            def lag_grad(v, lam=lam):  # per-sample ∇_u (λᵀ g_1) (g_1 acts sample-wise)
+                return torch.func.grad(lambda w: (lam * g1(w)).sum())(v)
+
+            _, Hc = _value_and_jacobian(lag_grad, u, "g1")  # (*B, M, M)
+            n_j += 1
+            Hl = H + N1 @ (0.5 * (Hc + Hc.mT)) @ N1  # the model is in units of sec: ½ ∇²L
+            psd = torch.linalg.eigvalsh(Hl).amin(-1) >= -1e-10 * torch.linalg.matrix_norm(Hl, 2).clamp(min=1.0)
+            # λ is only meaningful on the primary's solution set: far from it the curvature term can
+            # steer to a poor stationary point (measured: a 3-link arm from rest ends at cost 142.7
+            # instead of 6.8), so the Gauss–Newton step of (5.25) is kept until ‖g_1‖² is small.
+            sec_now = (r2 * r2).sum(-1) + _quad(u, Rb)
+            near = (r1 * r1).sum(-1) <= 1e-8 * (1.0 + sec_now)
+            H = torch.where((psd & near)[..., None, None], Hl, H)
         g = (J2.mT @ ((J2 @ du1.unsqueeze(-1)).squeeze(-1) + r2).unsqueeze(-1)).squeeze(-1) + (
             Rb @ (du1 + u).unsqueeze(-1)
         ).squeeze(-1)
@@ -952,6 +979,14 @@ def bilevel_hierarchical_ilqr(
         pred = stat0 - violation(r1 + (J1 @ du.unsqueeze(-1)).squeeze(-1), J1)
         tiny = torch.finfo(u.dtype).tiny
         need = torch.where(pred > 0, model / (0.5 * pred.clamp(min=tiny)), torch.zeros_like(mu))
+        if merit is Merit.KKT_L1:
+            # An ℓ1 merit is exact only when μ exceeds the multipliers' ∞-norm (Nocedal & Wright,
+            # Theorem 17.3): for (5.20), h(u) = ∇g_1ᵀ g_1 = 0 with ∇h ≈ ∇g_1ᵀ∇g_1 (Gauss–Newton), the
+            # least-squares multipliers are ν = −(∇g_1ᵀ∇g_1)^† ∇sec. Near a feasible point the
+            # predicted decrease above vanishes, μ stayed small and the merit's minimiser drifted
+            # off the constraint: the iterates crawled with α ≈ 1/32 (arm example, 150 iterations).
+            nu = (J1p @ (J1p.mT @ grad_sec.unsqueeze(-1))).squeeze(-1)  # (∇g_1ᵀ∇g_1)^† = ∇g_1^† ∇g_1^†ᵀ
+            need = torch.maximum(need, 1.1 * nu.abs().amax(-1))
         mu = torch.minimum(torch.maximum(mu, need), mu.new_full((), _MAX_PENALTY))
         m0 = sec0 + mu * stat0
         alpha = u.new_ones(batch)

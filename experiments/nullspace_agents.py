@@ -228,13 +228,18 @@ def planar_arm(
     u0 = torch.zeros(T * nu, dtype=DT)
     ee = lambda X, t: planar_arm_fk(X[t, :4], lengths)  # noqa: E731
     ilqr_out, ilqr_X = {}, {}
-    for merit in ("kkt_l1", "penalty"):
+    # "kkt_l1"/"penalty": the SQP step (primary curvature λᵀ∇²g_1 in the nullspace Hessian);
+    # "*_gauss_newton": the thesis's step (5.25) as printed (crawls at α ≈ 1/32 here, see
+    # control.nullspace.bilevel_hierarchical_ilqr's lagrangian_hessian).
+    for key, merit, lag in (("kkt_l1", "kkt_l1", True), ("penalty", "penalty", True),
+                            ("kkt_l1_gauss_newton", "kkt_l1", False), ("penalty_gauss_newton", "penalty", False)):
         t0 = time.perf_counter()
-        il = bilevel_hierarchical_ilqr(g1, g2, u0, R_il, max_iter=ilqr_iters, ftol=1e-8, merit=merit)
+        il = bilevel_hierarchical_ilqr(g1, g2, u0, R_il, max_iter=ilqr_iters, ftol=1e-8, merit=merit,
+                                       lagrangian_hessian=lag)  # fmt: skip
         ilqr_time = time.perf_counter() - t0
         X3 = torch.cat([x0, states(il.u).reshape(-1)]).reshape(T + 1, nx)
-        ilqr_X[merit] = X3
-        ilqr_out[merit] = {
+        ilqr_X[key] = X3
+        ilqr_out[key] = {
             "iterations": il.iterations, "converged": bool(il.converged), "time_s": ilqr_time,
             "primary_cost": float(il.primary_cost), "secondary_cost": float(il.secondary_cost),
             "pick_error": float((ee(X3, tm) - cup_pick).norm()),
@@ -242,7 +247,8 @@ def planar_arm(
             "with_secondary": angle_stats(X3),
         }  # fmt: skip
     # the same iLQR without the secondary task (empty g2) as a reference for the primary-only motion
-    il0 = bilevel_hierarchical_ilqr(g1, lambda u: u[..., :0], u0, R_il, max_iter=ilqr_iters, ftol=1e-8)
+    il0 = bilevel_hierarchical_ilqr(g1, lambda u: u[..., :0], u0, R_il, max_iter=ilqr_iters, ftol=1e-8,
+                                    lagrangian_hessian=True)  # fmt: skip
     X0 = torch.cat([x0, states(il0.u).reshape(-1)]).reshape(T + 1, nx)
     X3 = ilqr_X["kkt_l1"]
     return {
@@ -336,7 +342,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
     ra = two_agents(T=30 if args.quick else 50)
-    rb = planar_arm(T=30 if args.quick else 60, ilqr_iters=15 if args.quick else 150)
+    rb = planar_arm(T=30 if args.quick else 60, ilqr_iters=30 if args.quick else 150)
     metrics = {
         "fig5_4": {k: v for k, v in ra.items() if not k.startswith("_")},
         "fig5_5": {k: v for k, v in rb.items() if not k.startswith("_")},

@@ -641,3 +641,39 @@ def test_bilevel_ilqr_bad_input():
         bilevel_hierarchical_ilqr(lambda u: u, lambda u: u, torch.zeros(3, dtype=DT), R, merit="l2")
     with pytest.raises(ValueError, match="g1 must return shape"):
         bilevel_hierarchical_ilqr(lambda u: u.sum(), lambda u: u, torch.zeros(3, dtype=DT), R)
+
+
+def test_bilevel_ilqr_sqp_step_converges_with_the_kkt_merit_on_a_conflicting_arm():
+    # Three-link arm, joint-velocity controls over 4 steps: reach a target (primary) while holding a
+    # posture that conflicts with it (secondary). From rest, the SQP option (curvature of the primary
+    # in the nullspace once it is met) converges with the KKT merit to the point scipy's SLSQP finds
+    # (not to a poorer stationary point), in no more iterations than the Gauss-Newton step.
+    lengths = _t([1.0, 0.8, 0.6])
+    q0 = _t([0.3, 0.5, -0.2])
+    target = _t([0.4, 1.9])
+    dt = 0.5
+
+    def qs(u):
+        return q0 + dt * torch.cumsum(u.reshape(*u.shape[:-1], 4, 3), -2)
+
+    def g1(u):
+        return 30.0 * (planar_fk_torch(qs(u)[..., -1, :], lengths) - target)
+
+    def g2(u):
+        return 3.0 * (qs(u) - _t([1.2, -0.8, 0.9])).reshape(*u.shape[:-1], -1)
+
+    R = 0.05 * torch.eye(12, dtype=DT)
+    u0 = torch.zeros(12, dtype=DT)
+    sqp = bilevel_hierarchical_ilqr(g1, g2, u0, R, max_iter=60, merit="kkt_l1", lagrangian_hessian=True)
+    gn = bilevel_hierarchical_ilqr(g1, g2, u0, R, max_iter=60, merit="kkt_l1")
+    assert bool(sqp.converged) and float(sqp.primary_cost) < 1e-12
+    assert sqp.iterations <= gn.iterations
+
+    def fun(u):
+        return float((g2(_t(u)) ** 2).sum() + _t(u) @ R @ _t(u))
+
+    ref = scipy.optimize.minimize(fun, np.zeros(12), method="SLSQP",
+                                  constraints=[{"type": "eq", "fun": lambda u: g1(_t(u)).numpy()}],
+                                  options={"ftol": 1e-14, "maxiter": 500})  # fmt: skip
+    assert ref.success
+    np.testing.assert_allclose(sqp.u.numpy(), ref.x, atol=1e-5)

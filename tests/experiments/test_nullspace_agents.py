@@ -28,7 +28,11 @@ def test_nullspace_agents_quick(tmp_path):
     # held only where it does not conflict with the pick and place states
     assert lqt["with_secondary"]["error_first_hold_step_deg"] > 5.0
     il = b["bilevel_ilqr"]
-    for merit, tol in (("kkt_l1", 1e-3), ("penalty", 2e-2)):  # 15 iterations in --quick
+    # With the SQP option the KKT merit converges within --quick's 30 iterations (the Gauss-Newton
+    # step of (5.25) as printed does not; it needs ~150 on the full problem).
+    assert il["kkt_l1"]["converged"] and not il["kkt_l1_gauss_newton"]["converged"]
+    assert il["kkt_l1"]["iterations"] < il["kkt_l1_gauss_newton"]["iterations"]
+    for merit, tol in (("kkt_l1", 1e-3), ("penalty", 2e-2)):  # 30 iterations in --quick
         assert il[merit]["pick_error"] < tol and il[merit]["place_error"] < tol
         mid = il[merit]["with_secondary"]["mean_abs_error_middle_half_deg"]
         assert mid < 0.2 * il["without_secondary"]["mean_abs_error_middle_half_deg"]
