@@ -152,6 +152,13 @@ class Gaussian:
                 raise TypeError(f"mean ({mean.dtype}) and {mname} ({mat.dtype}) must share a dtype")
             check_finite(mean, "mean")
             check_finite(mat, mname)
+            try:
+                torch.broadcast_shapes(mean.shape[:-1], mat.shape[:-2])
+            except RuntimeError:
+                raise ValueError(
+                    f"mean batch shape {tuple(mean.shape[:-1])} and {mname} batch shape {tuple(mat.shape[:-2])} "
+                    "do not broadcast"
+                ) from None
         batch = torch.broadcast_shapes(mean.shape[:-1], mat.shape[:-2])
         D = mean.shape[-1]
         self._mean = mean.expand(*batch, D)

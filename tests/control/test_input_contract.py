@@ -51,3 +51,4 @@ def test_lqt_admm_nan_x0_dtype_and_shapes(lq):
         lqt_admm(A, B, Qb, Rb, xd, x0, 1.0, -1.0, T)
     res = lqt_admm(A, B, Qb, Rb, xd + 1.0, x0, -0.5, 0.5, T)
     assert res.converged and float(res.u.abs().max()) <= 0.5 + 1e-6
+

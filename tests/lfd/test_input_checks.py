@@ -42,3 +42,10 @@ def test_batch_lqt_dtype_mix_is_a_type_error():
     with pytest.raises(TypeError, match="x0 torch.float32"):
         batch_lqt(A, B, torch.zeros(2), **args)
     assert batch_lqt(A, B, torch.zeros(2, dtype=f64), **args).u.shape == (3, 1)
+
+
+def test_gaussian_batch_mismatch_names_both_arguments():
+    from lfd.distributions import Gaussian
+
+    with pytest.raises(ValueError, match=r"mean batch shape \(2,\) and cov batch shape \(4,\)"):
+        Gaussian(torch.zeros(2, 3, dtype=torch.float64), torch.eye(3, dtype=torch.float64).expand(4, 3, 3))
