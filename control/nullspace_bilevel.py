@@ -184,9 +184,10 @@ def bilevel_hierarchical_ilqr(
         du1 = -(J1p @ r1.unsqueeze(-1)).squeeze(-1)  # Eq. (5.22)
         N1 = _nullspace_from_pinv(J1, J1p)  # (*B, M, M)
         H = N1 @ (J2.mT @ J2 + Rb) @ N1
+        sec0, stat0 = merit_parts(u, r1, J1, r2)
+        grad_sec = 2.0 * ((J2.mT @ r2.unsqueeze(-1)).squeeze(-1) + (Rb @ u.unsqueeze(-1)).squeeze(-1))  # ∇sec
         if lagrangian_hessian:
-            gs = 2.0 * ((J2.mT @ r2.unsqueeze(-1)).squeeze(-1) + (Rb @ u.unsqueeze(-1)).squeeze(-1))  # ∇sec
-            lam = -(J1p.mT @ gs.unsqueeze(-1)).squeeze(-1)  # (*B, m1): ∇sec + ∇g_1ᵀ λ = 0 in least squares
+            lam = -(J1p.mT @ grad_sec.unsqueeze(-1)).squeeze(-1)  # (*B, m1): ∇sec + ∇g_1ᵀ λ = 0 in least squares
 
             def lag_grad(v, lam=lam):  # per-sample ∇_u (λᵀ g_1) (g_1 acts sample-wise)
                 return torch.func.grad(lambda w: (lam * g1(w)).sum())(v)
@@ -198,8 +199,7 @@ def bilevel_hierarchical_ilqr(
             # λ is only meaningful on the primary's solution set: far from it the curvature term can
             # steer to a poor stationary point (measured: a 3-link arm from rest ends at cost 142.7
             # instead of 6.8), so the Gauss–Newton step of (5.25) is kept until ‖g_1‖² is small.
-            sec_now = (r2 * r2).sum(-1) + _quad(u, Rb)
-            near = (r1 * r1).sum(-1) <= 1e-8 * (1.0 + sec_now)
+            near = (r1 * r1).sum(-1) <= 1e-8 * (1.0 + sec0)
             H = torch.where((psd & near)[..., None, None], Hl, H)
         g = (J2.mT @ ((J2 @ du1.unsqueeze(-1)).squeeze(-1) + r2).unsqueeze(-1)).squeeze(-1) + (
             Rb @ (du1 + u).unsqueeze(-1)
@@ -207,11 +207,9 @@ def bilevel_hierarchical_ilqr(
         y = -(pinv(H, rtol=rtol) @ g.unsqueeze(-1)).squeeze(-1)  # Eq. (5.25)
         du = du1 + (N1 @ y.unsqueeze(-1)).squeeze(-1)  # Eq. (5.26)
         du = torch.where(converged.unsqueeze(-1), torch.zeros_like(du), du)
-        sec0, stat0 = merit_parts(u, r1, J1, r2)
         # "ρ chosen large enough" (Section 5.1, [104]): the merit weight must dominate the model
         # change of the upper objective along Δu, μ ≥ (∇secᵀΔu + ΔuᵀHΔu) / (½ pred) with ``pred``
         # the decrease of the violation predicted by the linearisation (Nocedal & Wright, (18.36)).
-        grad_sec = 2.0 * ((J2.mT @ r2.unsqueeze(-1)).squeeze(-1) + (Rb @ u.unsqueeze(-1)).squeeze(-1))
         J2du = (J2 @ du.unsqueeze(-1)).squeeze(-1)
         model = (grad_sec * du).sum(-1) + (J2du * J2du).sum(-1) + _quad(du, Rb)
         pred = stat0 - violation(r1 + (J1 @ du.unsqueeze(-1)).squeeze(-1), J1)
@@ -240,28 +238,27 @@ def bilevel_hierarchical_ilqr(
             nJ1 = torch.where(w.unsqueeze(-1), e[1], nJ1)
             nJ2 = torch.where(w.unsqueeze(-1), e[3], nJ2)
 
-        for _ in range(max_line_search):
-            trial = u_old + alpha.unsqueeze(-1) * du
-            ev = evaluate(trial)
+        def attempt(pt, mu=mu, m0=m0):
+            """Evaluate ``pt``, take it where the merit does not increase; the evaluation."""
+            nonlocal n_f, n_j, accepted
+            e = evaluate(pt)
             n_f += 1
             n_j += 1
-            sec, stat = merit_parts(trial, ev[0], ev[1], ev[2])
-            ok = (sec + mu * stat <= m0 + 1e-12 * m0.abs()) & ~accepted
-            take(ok, trial, ev)
+            sec_t, stat_t = merit_parts(pt, e[0], e[1], e[2])
+            ok = (sec_t + mu * stat_t <= m0 + 1e-12 * m0.abs()) & ~accepted
+            take(ok, pt, e)
             accepted = accepted | ok
+            return e
+
+        for _ in range(max_line_search):
+            trial = u_old + alpha.unsqueeze(-1) * du
+            ev = attempt(trial)
             if second_order_correction and not bool(accepted.all()):
                 # second-order correction (Nocedal & Wright, Section 18.3): a Gauss–Newton restoration
                 # step on g_1 at the trial point repairs the curvature of the primary task that the
                 # nullspace step ignored (the Maratos effect), before the step size is reduced.
                 soc = -(pinv(ev[1], damping=damping, rtol=rtol) @ ev[0].unsqueeze(-1)).squeeze(-1)
-                trial_c = trial + soc
-                ev_c = evaluate(trial_c)
-                n_f += 1
-                n_j += 1
-                sec_c, stat_c = merit_parts(trial_c, ev_c[0], ev_c[1], ev_c[2])
-                ok_c = (sec_c + mu * stat_c <= m0 + 1e-12 * m0.abs()) & ~accepted
-                take(ok_c, trial_c, ev_c)
-                accepted = accepted | ok_c
+                attempt(trial + soc)
             if bool(accepted.all()):
                 break
             alpha = torch.where(accepted, alpha, 0.5 * alpha)
