@@ -194,11 +194,9 @@ class _JointILQR:
         q_ik = torch.as_tensor(_ik_path(setup.reference(setup.theta0).detach().numpy(), setup.q0.numpy()))
         dq = torch.diff(q_ik, dim=0) / setup.dt
         self.u_init = torch.diff(torch.cat([torch.zeros(1, 7, dtype=torch.float64), dq]), dim=0) / setup.dt
-        self.solves = 0
-        self.last = None
+        self.last = None  # the last DifferentiableSolution (for inspection)
         with torch.no_grad():  # the plan of the fitted ProMP
             self.u_init = self.solve(setup.reference(setup.theta0))[1].detach()
-        self.solves = 0
 
     def solve(self, ref: Tensor) -> tuple[Tensor, Tensor]:
         from control.implicit import ilqr_differentiable
@@ -214,7 +212,6 @@ class _JointILQR:
 
         sol = ilqr_differentiable(f, lt, lT, self.x0, self.u_init, params=(ref,), tol=self.tol, max_iter=200,
                                   jacobians=jac)  # fmt: skip
-        self.solves += 1
         self.last = sol
         if bool(sol.converged.all()):
             # Warm start the next solve here: consecutive evaluations (gradient steps, CMA-ES
@@ -240,17 +237,10 @@ def controller_path(setup: Setup, name: str, ilqr: _JointILQR | None = None) -> 
 
         def run_ilqr(theta: Tensor) -> Tensor:
             x, _ = solver.solve(setup.reference(theta))
-            return setup_fk(x[:, :7])
+            return solver.fk(x[:, :7])
 
         return run_ilqr
     raise ValueError(f"controller must be one of {CONTROLLERS}, got {name!r}")
-
-
-def setup_fk(q: Tensor) -> Tensor:
-    """Hand positions ``(T, 3)`` of joint angles ``(T, 7)``."""
-    from control.robot import panda_hand_position
-
-    return panda_hand_position(q)
 
 
 # ----------------------------------------------------------------------------- optimisers
