@@ -116,11 +116,15 @@ class PouringTask:
         seed: base seed of the demonstrator's variation and of the executions.
         with_robot: show/follow with the Panda (IK), default off for speed.
         test: explicit test contexts (M, D_s) instead of the ``n_test`` grid.
+        execution: ``"kinematic"`` (the thesis: the pitcher follows the trajectory exactly) or
+            ``"lqt"`` (issue 15: the torque-controlled Panda, side grasp, executes the hand trajectory
+            through a joint-space LQT with computed torque,
+            :mod:`experiments.scenes.pouring_robot`; 1D/2D tilts become hand trajectories at grasp 0.5).
     """
 
     def __init__(self, dims: int = 1, database: str | Path | None = None, n_test: int = 5, n_entropy: int = 10,
                  quick: bool = False, seed: int = 0, with_robot: bool = False, gui: bool = False,
-                 test: list | None = None, physics: bool = True) -> None:
+                 test: list | None = None, physics: bool = True, execution: str = "kinematic") -> None:
         from experiments.pouring.demonstrator import TiltDemonstrator
         from experiments.scenes.pouring import PouringConfig, PouringScene
 
@@ -144,6 +148,13 @@ class PouringTask:
             cfg = PouringConfig(n_full=30, mug_full=15, duration=3.0, tail=0.5, with_robot=False)
         else:
             cfg = PouringConfig(with_robot=with_robot)
+        if execution not in ("kinematic", "lqt"):
+            raise ValueError(f"execution must be 'kinematic' or 'lqt', got {execution!r}")
+        self.execution = execution
+        if execution == "lqt":
+            from dataclasses import replace
+
+            cfg = replace(cfg, robot_grasp="side", with_robot=False)
         if not physics and self.db is None:
             raise ValueError("physics=False needs a database (its demonstrations are the reference)")
         self.physics = bool(physics)
@@ -190,6 +201,14 @@ class PouringTask:
         if not self.physics:
             return np.asarray(trajectory, dtype=np.float64)
         seed = context_seed(self.seed + 1, s)
+        if self.execution == "lqt":
+            from experiments.scenes.pouring import ee_pose_from_tilt
+            from experiments.scenes.pouring_robot import JointLQTTracker, TrackedPanda, joint_reference
+
+            ee = trajectory if self.dims == 3 else ee_pose_from_tilt(np.asarray(trajectory)[:, 0], 0.5, self.config)
+            tracker = JointLQTTracker(joint_reference(ee, self.grasp(s), self.config), 1.0 / self.config.control_hz)
+            drive = TrackedPanda(tracker, self.grasp(s), self.config)
+            return self.scene.rollout_driven(drive, self.n_spheres(s), self.grasp(s), seed=seed)
         if self.dims == 3:
             return self.scene.rollout_pose(trajectory, self.n_spheres(s), self.grasp(s), seed=seed)
         return self.scene.rollout_tilt(np.asarray(trajectory)[:, 0], self.n_spheres(s), seed=seed)

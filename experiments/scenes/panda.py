@@ -14,6 +14,8 @@ Public API
 ----------
 ``connect(gui: bool = False) -> int``
     a private PyBullet client (DIRECT, or GUI when ``gui``); never the global default client.
+``load_torque_panda(client, base_position=(0, 0, 0), finger_width=0.0) -> int``
+    the Panda as set up below, loaded into an existing client (e.g. the pouring scene's).
 ``class PandaScene(gui=False, seed=0, dt=1/240, gravity=9.81, plane=True, q0=None,
     joint_damping=0.0, joint_friction=0.0, finger_width=0.0, ee_frame="panda_hand")``
     context manager (``with PandaScene() as scene:``) that disconnects on exit; attributes
@@ -49,7 +51,7 @@ import torch
 
 from control.robot import PANDA_URDF, EEFrame, Panda, RobotModel
 
-__all__ = ["connect", "PandaScene", "joint_impedance", "computed_torque"]
+__all__ = ["connect", "load_torque_panda", "PandaScene", "joint_impedance", "computed_torque"]
 
 _ARM_JOINTS = list(range(7))
 _FINGER_JOINTS = [9, 10]
@@ -62,6 +64,34 @@ def connect(gui: bool = False) -> int:
     if client < 0:
         raise RuntimeError("could not start a PyBullet client")
     return client
+
+
+def load_torque_panda(
+    client: int, base_position: Sequence[float] = (0.0, 0.0, 0.0), finger_width: float = 0.0
+) -> int:
+    """Load the Panda into ``client`` as a torque-controlled plant matching :class:`control.robot.Panda`.
+
+    Inertias from the URDF (``URDF_USE_INERTIA_FROM_FILE``), PyBullet's default link damping removed,
+    the fingers held at ``finger_width`` by a stiff position motor and the 7 arm velocity motors off
+    (force 0), so the arm moves only under the torques commanded with ``TORQUE_CONTROL``. Returns
+    the body id.
+    """
+    robot = p.loadURDF(
+        str(PANDA_URDF), list(base_position), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+        physicsClientId=client,
+    )
+    for link in range(-1, p.getNumJoints(robot, physicsClientId=client)):
+        p.changeDynamics(robot, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
+    for j in _FINGER_JOINTS:
+        p.resetJointState(robot, j, finger_width, 0.0, physicsClientId=client)
+        p.setJointMotorControl2(
+            robot, j, p.POSITION_CONTROL, targetPosition=finger_width, force=100.0, physicsClientId=client
+        )
+    p.setJointMotorControlArray(
+        robot, _ARM_JOINTS, p.VELOCITY_CONTROL, targetVelocities=[0.0] * 7, forces=[0.0] * 7,
+        physicsClientId=client,
+    )
+    return robot
 
 
 def _per_joint(x: Any, name: str) -> np.ndarray:
@@ -135,20 +165,7 @@ class PandaScene:
             p.setGravity(0.0, 0.0, -float(gravity), physicsClientId=cid)
             p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
             self.plane = p.loadURDF("plane.urdf", physicsClientId=cid) if plane else None
-            self.robot = p.loadURDF(
-                str(PANDA_URDF),
-                useFixedBase=True,
-                flags=p.URDF_USE_INERTIA_FROM_FILE,
-                physicsClientId=cid,
-            )
-            for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
-                p.changeDynamics(self.robot, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
-            for j in _FINGER_JOINTS:
-                p.resetJointState(self.robot, j, self.model.finger_width, 0.0, physicsClientId=cid)
-                p.setJointMotorControl2(
-                    self.robot, j, p.POSITION_CONTROL, targetPosition=self.model.finger_width,
-                    force=100.0, physicsClientId=cid,
-                )
+            self.robot = load_torque_panda(cid, finger_width=self.model.finger_width)
             self.set_perturbation(joint_damping, joint_friction)
             self.reset(q0)
         except Exception:

@@ -51,6 +51,10 @@ __all__ = [
 ]
 
 
+# The Panda's IK rest posture per grasp (PouringConfig.robot_grasp).
+REST_POSTURES = {"behind": (0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.8), "side": (0.0, 0.0, 0.0, -2.0, 0.0, 2.0, 0.8)}
+
+
 @dataclass(frozen=True)
 class PouringConfig:
     """Geometry and simulation settings of the pouring scene.
@@ -97,6 +101,17 @@ class PouringConfig:
     # pitcher's x axis (m). 0 in every study; bench_pouring uses 1e-6 to measure how far the
     # scene's own outcome moves under a 1 µm change of the initial state (its noise floor).
     packing_shift: float = 0.0
+    # Where the Panda stands relative to its nominal base (x, y in m). 0 everywhere except the
+    # learning-through-controller pouring variant, whose new requirement is a moved robot.
+    robot_base_offset: tuple[float, float] = (0.0, 0.0)
+    # How the hand holds the handle: "behind" (the thesis-scene default: approach along the pitcher's
+    # +x, so a tilt is a pitch of the hand about its finger axis) or "side" (approach along the tilt
+    # axis y, so a tilt is a roll of the wrist). With the robot at ``robot_base`` the "behind" grasp
+    # of the database's tilts needs joints 5 and 6 beyond their limits (measured: by up to 0.2 and
+    # 0.95 rad) and joint speeds up to 11 rad/s -- fine for the kinematic mode (joints reset every
+    # step), not for a torque-controlled arm; "side" stays inside every limit
+    # (experiments.scenes.pouring_robot).
+    robot_grasp: str = "behind"
 
     def __post_init__(self) -> None:
         for name in ("radius", "dt", "duration", "pitcher_half", "pitcher_height", "mug_half", "mug_height"):
@@ -106,6 +121,8 @@ class PouringConfig:
             raise ValueError("PouringConfig.n_full and mug_full must be >= 1")
         if 2 * self.radius >= self.pitcher_half:
             raise ValueError("PouringConfig.radius too large for the pitcher")
+        if self.robot_grasp not in ("behind", "side"):
+            raise ValueError(f"PouringConfig.robot_grasp must be 'behind' or 'side', got {self.robot_grasp!r}")
 
     @classmethod
     def reference(cls, **changes) -> PouringConfig:
@@ -125,6 +142,22 @@ class PouringConfig:
     def lip_height(self) -> float:
         """World z of the pitcher lip (the tilt axis) when upright."""
         return self.mug_height + self.wall + self.lip_clearance + self.wall + self.pitcher_height
+
+    @property
+    def robot_base(self) -> np.ndarray:
+        """World position of the Panda's base, (3,), plus ``robot_base_offset``: 0.52 m behind the
+        pitcher's handle ("behind" grasp) or 0.5 m beside it (-y) and one pitcher half-width behind it
+        ("side")."""
+        if self.robot_grasp == "side":
+            x, y = self.lip_x - 3 * self.pitcher_half - self.wall - self.handle_offset, -0.5
+        else:
+            x, y = self.lip_x - 2 * self.pitcher_half - self.handle_offset - 0.52, 0.0
+        return np.array([x + self.robot_base_offset[0], y + self.robot_base_offset[1], 0.0])
+
+    @property
+    def grasp_rotation(self) -> np.ndarray:
+        """The hand's orientation in the pitcher frame, (3, 3) (see ``robot_grasp``)."""
+        return _R_GRASP if self.robot_grasp == "behind" else _R_SIDE
 
     @property
     def lip_position(self) -> np.ndarray:
@@ -151,6 +184,7 @@ class PouringOutcome:
     poured_curve: np.ndarray = field(repr=False)
     joint_trajectory: np.ndarray | None = field(default=None, repr=False)
     sim_steps: int = 0  # physics steps simulated (settle + trajectory + tail, less what an early stop saved)
+    tracking: dict | None = field(default=None, repr=False)  # a driven episode's controller statistics
 
 
 def _ry(theta: float) -> np.ndarray:
@@ -186,6 +220,10 @@ def pitcher_pose_from_tilt(theta: float, config: PouringConfig) -> tuple[np.ndar
 # The hand's nominal orientation in the pitcher frame: approach (hand z) along the pitcher's +x,
 # fingers (hand y) along the pitcher's y, so hand x = -z_pitcher; R_y(pi/2).
 _R_GRASP = _ry(math.pi / 2)
+# The side grasp: approach (hand z) along the pitcher's +y, fingers (hand y) along its -x, hand x
+# down (of the two hand roll choices, the one whose IK keeps every joint >= 0.2 rad inside its
+# limits over the database's tilts, measured).
+_R_SIDE = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
 
 
 def _grasp_local(grasp: float, config: PouringConfig) -> np.ndarray:
@@ -381,14 +419,13 @@ class PouringScene:
         if cfg.with_robot:
             import pybullet_data
 
-            base = [cfg.lip_x - 2 * cfg.pitcher_half - cfg.handle_offset - 0.52, 0.0, 0.0]
             self._robot = p.loadURDF(
-                pybullet_data.getDataPath() + "/franka_panda/panda.urdf", base, useFixedBase=True,
+                pybullet_data.getDataPath() + "/franka_panda/panda.urdf", list(cfg.robot_base), useFixedBase=True,
                 physicsClientId=c,
             )
             for j in range(-1, p.getNumJoints(self._robot, physicsClientId=c)):
                 p.setCollisionFilterGroupMask(self._robot, j, 0, 0, physicsClientId=c)
-            self._rest = [0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.8]
+            self._rest = list(REST_POSTURES[cfg.robot_grasp])
             for j, qj in enumerate(self._rest):
                 p.resetJointState(self._robot, j, qj, physicsClientId=c)
 
@@ -450,7 +487,8 @@ class PouringScene:
         return np.asarray(q[:7])
 
     def _episode(
-        self, n_spheres: int, seed: int, pose_at, grasp: float, controller=None, t_const: float | None = None
+        self, n_spheres: int, seed: int, pose_at, grasp: float, controller=None, t_const: float | None = None,
+        drive=None,
     ) -> PouringOutcome:
         """Run an episode; ``pose_at(t_s) -> (pos, R)`` gives the pitcher pose at time ``t_s``.
 
@@ -460,6 +498,12 @@ class PouringScene:
         scene) the episode ends at the first control step from then on at which every sphere's
         class is decided (:meth:`_all_decided`), and the counts are taken there. A closed-loop
         episode can only stop early in the tail.
+
+        ``drive`` (optional, see :meth:`rollout_driven`): the pitcher hangs from a torque-controlled
+        robot instead of the commanded constraint; ``drive.attach(scene)`` runs after the bodies are
+        built, ``drive.before_step(t_s)`` before every physics step (settle phase: ``t_s < 0``) and
+        ``drive.joints()`` at the control steps; ``pose_at`` is then only the reference the early stop
+        compares with.
         """
         cfg = self.config
         if not (isinstance(n_spheres, (int, np.integer)) and n_spheres >= 0):
@@ -474,12 +518,20 @@ class PouringScene:
         self._slow = np.zeros(len(self._spheres), dtype=bool)
 
         def hand_of(pos, R):
-            return np.concatenate([pos + R @ g_local, (R @ _R_GRASP).reshape(-1)])
+            return np.concatenate([pos + R @ g_local, (R @ cfg.grasp_rotation).reshape(-1)])
 
         dt = cfg.step_dt
-        n_settle = int(round(cfg.settle / dt))
-        for _ in range(n_settle):
+        if drive is not None:
+            drive.attach(self)
+
+        def step(t_s: float) -> None:
+            if drive is not None:
+                drive.before_step(t_s)
             p.stepSimulation(physicsClientId=c)
+
+        n_settle = int(round(cfg.settle / dt))
+        for i in range(n_settle):
+            step((i - n_settle) * dt)
         n_steps = int(round(cfg.duration / dt))
         n_tail = int(round(cfg.tail / dt))
         every = max(1, int(round(1.0 / (cfg.control_hz * dt))))
@@ -495,7 +547,7 @@ class PouringScene:
                 if controller is not None:
                     controller(t_s, self)
                 pos, R = pose_at(t_s)
-                qj = self._command(pos, R, hand_of(pos, R))
+                qj = self._command(pos, R, hand_of(pos, R)) if drive is None else drive.joints()
                 if qj is not None:
                     joints.append(qj)
                 if freeze:
@@ -505,7 +557,7 @@ class PouringScene:
                     if decided_run >= 2:
                         stopped = True
                         break
-            p.stepSimulation(physicsClientId=c)
+            step(t_s)
             if (controller is not None and k % every == 0) or k == n_steps - 1:
                 poured[k] = n_spheres - self.count()[1]
             elif k > 0:
@@ -524,7 +576,7 @@ class PouringScene:
                         decided_run = decided_run + 1 if self._all_decided(pos, R) else 0
                         if decided_run >= 2:
                             break
-                p.stepSimulation(physicsClientId=c)
+                step(cfg.duration + j * dt)
                 steps += 1
         in_mug, in_pit, other = self.count()
         return PouringOutcome(
@@ -643,6 +695,18 @@ class PouringScene:
             n_spheres, seed, lambda t: pitcher_pose_from_tilt(state["theta"], self.config), grasp, controller=ctrl
         )
         return out, np.asarray(thetas)
+
+    def rollout_driven(self, drive, n_spheres: int, grasp: float, *, seed: int = 0) -> PouringOutcome:
+        """Pour with the pitcher held by a robot that a controller drives (issue 15; not in the thesis).
+
+        ``drive`` (e.g. :class:`experiments.scenes.pouring_robot.TrackedPanda`) provides
+        ``pose_at(t_s) -> (pos, R)`` (the pitcher pose its reference implies), ``t_const`` (the time
+        from which the reference is constant), ``attach(scene)``, ``before_step(t_s)`` and
+        ``joints()``; the outcome's ``joint_trajectory`` is the measured joints at the control steps and
+        its ``tracking`` the drive's ``summary()`` when it has one.
+        """
+        out = self._episode(n_spheres, seed, drive.pose_at, grasp, t_const=drive.t_const, drive=drive)
+        return replace(out, tracking=drive.summary()) if hasattr(drive, "summary") else out
 
     def with_config(self, **changes) -> PouringScene:
         """A new scene (new client) with some config fields changed."""
