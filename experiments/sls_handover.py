@@ -263,10 +263,14 @@ def main(argv=None) -> dict:
         axs[0].plot(tt, zs[:, ZA].numpy(), color=f"C{j}", label=f"{name}: arm A")
         axs[0].plot(tt, zs[:, ZB].numpy(), "--", color=f"C{j}", label=f"{name}: arm B")
         for arm, off in ((0, 0), (1, NX)):
-            axs[1].plot(zs[:, off + 14].numpy(), zs[:, off + 15].numpy(), ["-", "--"][arm], color=f"C{j}")
-        axs[1].plot(float(zs[task.t_grasp, 14]), float(zs[task.t_grasp, 15]), "*", color=f"C{j}", ms=12)
-    for tv in (task.t_grasp, task.t_hand):
-        axs[0].axvline(tv * task.dt, color="gray", ls=":")
+            axs[1].plot(zs[:, off + 14].numpy(), zs[:, off + 15].numpy(), ["-", "--"][arm], color=f"C{j}",
+                        label=f"{name}: arm {'AB'[arm]} hand path")
+        axs[1].plot(float(zs[task.t_grasp, 14]), float(zs[task.t_grasp, 15]), "*", color=f"C{j}", ms=12,
+                    label=f"{name}: arm A's grasp")
+        axs[1].plot(float(zs[task.t_hand, 14]), float(zs[task.t_hand, 15]), "P", color=f"C{j}", ms=9,
+                    label=f"{name}: handover point")
+    for tv, lab in ((task.t_grasp, "grasp (2.5 s)"), (task.t_hand, "handover (5 s)")):
+        axs[0].axvline(tv * task.dt, color="gray", ls=":", label=lab)
     axs[0].set_xlabel("t [s]")
     axs[0].set_ylabel("hand z [m]")
     axs[0].legend(fontsize=6)
@@ -276,8 +280,8 @@ def main(argv=None) -> dict:
     axs[1].plot(*new_xy, "ys", label="new target")
     axs[1].set_xlabel("x [m]")
     axs[1].set_ylabel("y [m]")
-    axs[1].legend(fontsize=7)
-    axs[1].set_title("x-y paths (solid A, dashed B; stars: grasp)")
+    axs[1].legend(fontsize=6, ncol=2)
+    axs[1].set_title("x-y hand paths (solid A, dashed B), grasp and handover points")
     fig.suptitle("Section 4.4.3 / Fig. 4.6: two-arm handover with a 62-D iSLS memory controller")
     save_results(args.out, NAME, metrics, fig)
     return metrics

@@ -147,3 +147,23 @@ def test_driven_episode_tracks_the_plan_and_conserves_the_spheres():
     assert out.tracking["hand_error_mean_mm"] < 10.0
     assert out.tracking["joint_limit_margin_rad"] > 0.0
     assert out.joint_trajectory.shape[1] == 7
+
+
+def test_task_rejects_unknown_execution():
+    from experiments.pouring.task import PouringTask
+
+    with pytest.raises(ValueError, match="execution"):
+        PouringTask(dims=3, quick=True, execution="teleport")
+
+
+@pytest.mark.slow
+def test_pouring_controlled_quick(tmp_path):
+    import json
+
+    from experiments.pouring_controlled import main
+
+    main(["--quick", "--out", str(tmp_path)])
+    data = json.loads((tmp_path / "pouring_controlled.json").read_text())
+    row = data["rows"][0]
+    assert row["hand_error_mean_mm"] < 10.0 and row["joint_limit_margin_rad"] > 0.0
+    assert (tmp_path / "pouring_controlled.png").stat().st_size > 0
