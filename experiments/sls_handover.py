@@ -269,8 +269,8 @@ def main(argv=None) -> dict:
                     label=f"{name}: arm A's grasp")
         axs[1].plot(float(zs[task.t_hand, 14]), float(zs[task.t_hand, 15]), "P", color=f"C{j}", ms=9,
                     label=f"{name}: handover point")
-    for tv, lab in ((task.t_grasp, "grasp (2.5 s)"), (task.t_hand, "handover (5 s)")):
-        axs[0].axvline(tv * task.dt, color="gray", ls=":", label=lab)
+    for tv, lab, ls in ((task.t_grasp, "grasp (2.5 s)", ":"), (task.t_hand, "handover (5 s)", "-.")):
+        axs[0].axvline(tv * task.dt, color="gray", ls=ls, label=lab)
     axs[0].set_xlabel("t [s]")
     axs[0].set_ylabel("hand z [m]")
     axs[0].legend(fontsize=6)
