@@ -291,23 +291,25 @@ def _plot(r52: dict, r53: dict, r56: dict):
         X = r52["_trajs"][key].numpy()
         c, d = r52["line_point"].numpy(), r52["line_dir"].numpy()
         ang = math.degrees(math.atan2(d[1], d[0]))
-        ax.add_patch(Ellipse(c, 4.0, 0.03, angle=ang, color="k", alpha=0.3))
-        ax.add_patch(Ellipse(r52["V2"].numpy(), 0.1, 0.1, color="tab:pink", alpha=0.6))
+        ax.add_patch(Ellipse(c, 4.0, 0.03, angle=ang, color="k", alpha=0.3, label="V1: line viapoint at T/2"))
+        ax.add_patch(Ellipse(r52["V2"].numpy(), 0.1, 0.1, color="tab:pink", alpha=0.6, label="V2 at t"))
         if key in "bc":
-            ax.add_patch(Ellipse(r52["V3"].numpy(), 0.1, 0.1, color="tab:purple", alpha=0.6))
+            ax.add_patch(Ellipse(r52["V3"].numpy(), 0.1, 0.1, color="tab:purple", alpha=0.6, label="V3 at t+1"))
         if key == "c":
-            ax.add_patch(Ellipse(r52["V4"].numpy(), 0.1, 0.1, color="c", alpha=0.6))
+            ax.add_patch(Ellipse(r52["V4"].numpy(), 0.1, 0.1, color="c", alpha=0.6, label="V4 at t+1"))
         p = r52["projection_V2_on_line"].numpy()
-        ax.plot([r52["V2"][0], p[0]], [r52["V2"][1], p[1]], "--", color="gray")
-        ax.plot(X[:, 0], X[:, 1], "k.-", ms=3, lw=1)
+        ax.plot([r52["V2"][0], p[0]], [r52["V2"][1], p[1]], "--", color="gray", label="V2 projected on V1")
+        ax.plot(X[:, 0], X[:, 1], "k.-", ms=3, lw=1, label="nullspace LQT path")
         ax.plot(X[t, 0], X[t, 1], "o", mfc="none", mec="tab:red", ms=8, label="$p_t$")
         ax.plot(X[t + 1, 0], X[t + 1, 1], "s", mfc="none", mec="tab:blue", ms=8, label="$p_{t+1}$")
-        ax.plot(0, 0, "kx", ms=10)
+        ax.plot(0, 0, "kx", ms=10, label="start")
         g = r52["goal"].numpy()
-        ax.plot(g[0], g[1], "g*", ms=12)
+        ax.plot(g[0], g[1], "g*", ms=12, label="goal")
         ax.set_title(f"Fig. 5.2{title}")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
         ax.set_aspect("equal")
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="upper left", fontsize=6)
     ax = axes[1, 0]
     for name, X in r53["_trajs"].items():
         X = X.numpy()
@@ -326,16 +328,20 @@ def _plot(r52: dict, r53: dict, r56: dict):
     for ax, key in zip(axes[1, 1:], ("primary", "nullspace")):
         X = r56["_trajs"][key].numpy()
         for i in range(X.shape[0]):
-            ax.plot(X[i, :, 0], X[i, :, 1], color="tab:orange" if key == "primary" else "k", lw=0.8, alpha=0.8)
+            ax.plot(X[i, :, 0], X[i, :, 1], color="tab:orange" if key == "primary" else "k", lw=0.8, alpha=0.8,
+                    label=f"{key} controller runs" if i == 0 else None)  # fmt: skip
         tg = r56["targets"]
-        for n_, c_ in (
-            ("green40", "g"),
-            ("green70", "g"),
-            ("goal", "g"),
-            ("purple30", "m"),
-            ("purple70", "m"),
+        for n_, c_, lab in (
+            ("green40", "g", "primary: viapoints t = 40, 70 and goal t = 100"),
+            ("green70", "g", None),
+            ("goal", "g", None),
+            ("purple30", "m", "secondary: viapoints t = 30, 70"),
+            ("purple70", "m", None),
         ):
-            ax.plot(tg[n_][0], tg[n_][1], "x", color=c_, ms=12, mew=3)
+            ax.plot(tg[n_][0], tg[n_][1], "x", color=c_, ms=12, mew=3, label=lab)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.legend(fontsize=6, loc="lower left")
         ax.set_aspect("equal")
         ax.set_title(f"Fig. 5.6: {key} controller, {X.shape[0]} runs")
     fig.tight_layout()
