@@ -257,7 +257,7 @@ def main(argv=None) -> dict:
     use_agg()
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(1, 2, figsize=(12, 4.3))
+    fig, axs = plt.subplots(1, 2, figsize=(14, 4.6))
     tt = np.arange(N) * task.dt
     for j, (name, zs) in enumerate(trajs.items()):
         axs[0].plot(tt, zs[:, ZA].numpy(), color=f"C{j}", label=f"{name}: arm A")
@@ -280,7 +280,7 @@ def main(argv=None) -> dict:
     axs[1].plot(*new_xy, "ys", label="new target")
     axs[1].set_xlabel("x [m]")
     axs[1].set_ylabel("y [m]")
-    axs[1].legend(fontsize=6, ncol=2)
+    axs[1].legend(fontsize=6, loc="center left", bbox_to_anchor=(1.02, 0.5))
     axs[1].set_title("x-y hand paths (solid A, dashed B), grasp and handover points")
     fig.suptitle("Section 4.4.3 / Fig. 4.6: two-arm handover with a 62-D iSLS memory controller")
     save_results(args.out, NAME, metrics, fig)
