@@ -122,13 +122,38 @@ def two_agents(T: int = 50, dt: float = 0.1, r: float = 1e-2, prec: float = 1e3)
         }
 
     s_nom, s_pert, s_prim = stats(nominal), stats(perturbed), stats(primary_only)
+
+    # The same hierarchy by the bilevel hierarchical iLQR (5.19-5.26), KKT merit, from zero
+    # controls: residuals of the stacked linear rollout, primary = both goals at rest at T,
+    # secondary = the meeting at T/2, the same R. Quadratic costs, so it should stop after one
+    # full step at the nullspace solution (up to how each method weighs R at the primary level).
+    w = math.sqrt(prec)
+    xs0 = Sx[:, :nx] @ x0  # Sx maps the stacked disturbance [x_0, w_1, ...]; here only x_0
+
+    def g1(u):
+        return w * ((xs0 + u @ Su.mT)[..., T * nx :] - mu1[T * nx :])
+
+    def g2(u):
+        X = xs0 + u @ Su.mT
+        return w * (X[..., tm * nx : tm * nx + 2] - X[..., tm * nx + 2 : tm * nx + 4])
+
+    t1 = time.perf_counter()
+    il = bilevel_hierarchical_ilqr(g1, g2, torch.zeros(N * nu, dtype=DT), R, max_iter=50, ftol=1e-10, merit="kkt_l1")
+    il_time = time.perf_counter() - t1
+    X_il = (xs0 + Su @ il.u).reshape(N, nx)
+    bilevel = {"converged": bool(il.converged), "iterations": il.iterations, "time_s": il_time,
+               "primary_cost": float(il.primary_cost), "secondary_cost": float(il.secondary_cost),
+               **{f"{k}": v for k, v in stats(X_il).items() if k != "meeting_point"},
+               "max_abs_position_difference_to_nullspace_sls_nominal":
+                   float((X_il[:, :4] - nominal[:, :4]).abs().max())}  # fmt: skip
     return {
         "T": T, "dt": dt, "r": r, "prec": prec, "obstacles": [(c, rad) for c, rad in obstacles],
         "n_pushes": n_push, "controller_solve_time_s": solve_time,
         "nominal": s_nom, "perturbed": s_pert, "primary_controller_perturbed": s_prim,
         "meeting_point_shift": float((s_pert["meeting_point"] - s_nom["meeting_point"]).norm()),
         "expected_primary_cost": {"primary": float(res.primary_cost_1), "nullspace": float(res.primary_cost)},
-        "_trajs": {"nominal": nominal, "perturbed": perturbed, "primary_only": primary_only},
+        "bilevel_ilqr_kkt_l1": bilevel,
+        "_trajs": {"nominal": nominal, "perturbed": perturbed, "primary_only": primary_only, "bilevel_ilqr": X_il},
     }  # fmt: skip
 
 
@@ -287,8 +312,17 @@ def _plot(ra: dict, rb: dict):
         ax.plot(X[:, 0], X[:, 1], style, color="k", lw=lw, label=f"agent a, {name}")
         ax.plot(X[:, 2], X[:, 3], style, color="tab:red", lw=lw, label=f"agent b, {name}")
         ax.plot([X[tm, 0], X[tm, 2]], [X[tm, 1], X[tm, 3]], "o", color="tab:blue" if name != "nominal" else "gray")
-    for c, rad in ra["obstacles"]:
-        ax.add_patch(Circle(c.numpy(), rad, color="tab:brown", alpha=0.4))
+    X = ra["_trajs"]["bilevel_ilqr"].numpy()
+    ax.plot(X[:, 0], X[:, 1], "-.", color="tab:green", lw=1,
+            label="agents a, b: bilevel iLQR (KKT merit), no obstacles")
+    ax.plot(X[:, 2], X[:, 3], "-.", color="tab:green", lw=1)
+    ax.plot([], [], "o", color="gray", label="positions at T/2 (nominal)")
+    ax.plot([], [], "o", color="tab:blue", label="positions at T/2 (pushed runs)")
+    for i, (c, rad) in enumerate(ra["obstacles"]):
+        ax.add_patch(Circle(c.numpy(), rad, color="tab:brown", alpha=0.4,
+                            label="obstacle (pushes)" if i == 0 else None))
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     ax.set_aspect("equal")
     ax.legend(fontsize=6)
     ax.set_title("Fig. 5.4: meeting at T/2 (secondary) under obstacle pushes")

@@ -26,10 +26,12 @@ Euler, the same ``dt`` and horizon) and exactly DS-DDP's cost (6.6)
   (k-NN, Eq. 6.4), as DS-DDP's ``u⁰ = ũ``.
 
 Bonmin's B-BB (NLP-based branch and bound, Ipopt relaxations) runs with a wall-clock limit per
-target (``--time-limit``; it bounds the branch and bound, not the root relaxation, which Ipopt
-solves to the end: measured ≈ 400 s at T = 640 on the loaded 2-core machine); the result is the best integer-feasible point it found (or none), its
-final-pose error, and the time. The same targets are solved by DS-DDP (the library's iLQR,
-:func:`control.pushing.plan_push`) in the same run.
+target (``--time-limit``). Bonmin checks the limit only now and then: measured on the loaded 2-core
+machine at T = 30, 298 s for a 20 s limit, the root relaxation alone (Ipopt) 3.3 s. The result is
+the best integer-feasible point it found (or none), its final-pose error, and the time. Bonmin's
+default B-Hyb (outer approximation, exact only for convex MINLPs) reports this nonconvex problem
+infeasible although the DS initial guess is feasible (measured), so B-BB is used. The same
+targets are solved by DS-DDP (the library's iLQR, :func:`control.pushing.plan_push`) in the same run.
 
 Run: ``python -m experiments.push_mip [--quick] [--out DIR] [--targets 10] [--time-limit S]``
 (needs ``pip install -e ".[peers]"`` for casadi); writes ``DIR/push_mip.json`` and ``.png``.
@@ -234,8 +236,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--time-limit", type=float, default=600.0, help="Bonmin wall-clock limit per target (s)")
     parser.add_argument("--ddp-iters", type=int, default=30, help="DS-DDP iLQR iterations (push_ddp's 30)")
     parser.add_argument("--horizon", type=int, default=None,
-                        help="truncate the demonstrations to their first H steps and aim 1 cm / 1 cm / 3 deg "
-                             "beyond where demonstration 0 is then (a small smoke-test problem; --quick: 4)")  # fmt: skip
+                        help="truncate the demonstrations to their first H steps and aim 1 cm / 1 cm / 3 "
+                             "deg beyond where demonstration 0 is then (a small smoke test; --quick: 4)")  # fmt: skip
     args = parser.parse_args(argv)
     if args.quick:
         args.targets, args.time_limit, args.ddp_iters, args.horizon = 1, 10.0, 3, args.horizon or 4

@@ -31,7 +31,8 @@ def test_moved_robot_shifts_the_predicted_pitcher_by_the_offset(setup):
     with torch.no_grad():
         p_moved, R_moved = setup.predicted_pitcher(setup.theta0)
         p_taught, R_taught = setup.predicted_pitcher(setup.theta0, setup.taught)
-    torch.testing.assert_close(p_moved - p_taught, torch.tensor([-0.04, 0.03, 0.0], dtype=torch.float64).expand_as(p_moved))
+    shift = torch.tensor([-0.04, 0.03, 0.0], dtype=torch.float64).expand_as(p_moved)
+    torch.testing.assert_close(p_moved - p_taught, shift)
     torch.testing.assert_close(R_moved, R_taught)
 
 

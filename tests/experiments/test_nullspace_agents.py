@@ -17,6 +17,11 @@ def test_nullspace_agents_quick(tmp_path):
     assert a["meeting_point_shift"] > 0.1  # the meeting position moves instead of the meeting failing
     for key in ("goal_error_a", "goal_error_b"):
         assert a["perturbed"][key] < 1e-2
+    bi = a["bilevel_ilqr_kkt_l1"]  # the bilevel iLQR (KKT merit) on the same LQ hierarchy
+    assert bi["converged"] and bi["iterations"] <= 3
+    assert bi["meeting_distance"] < 1e-6 and bi["goal_error_a"] < 1e-6 and bi["goal_error_b"] < 1e-6
+    # the independent nullspace SLS (finite primary precision) reaches the same paths
+    assert bi["max_abs_position_difference_to_nullspace_sls_nominal"] < 1e-3
     e = a["expected_primary_cost"]
     assert abs(e["nullspace"] - e["primary"]) < 1e-8 * (1 + e["primary"])
     b = m["fig5_5"]
