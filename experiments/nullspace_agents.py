@@ -324,7 +324,7 @@ def _plot(ra: dict, rb: dict):
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal")
-    ax.legend(fontsize=6)
+    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.28), ncol=2)
     ax.set_title("Fig. 5.4: meeting at T/2 (secondary) under obstacle pushes")
     axes[0, 1].axis("off")
     txt = (
@@ -350,8 +350,12 @@ def _plot(ra: dict, rb: dict):
             pts = planar_arm_fk(X[t, :4], lengths, all_links=True).numpy()
             col = plt.cm.viridis(t / T)
             ax.plot(pts[:, 0], pts[:, 1], "-o", color=col, ms=2, lw=1.2, alpha=0.8)
-        for cup in (rb["cup_pick"], rb["cup_place"]):
-            ax.plot(cup[0], cup[1], "s", color="tab:orange", ms=10)
+        for i, cup in enumerate((rb["cup_pick"], rb["cup_place"])):
+            ax.plot(cup[0], cup[1], "s", color="tab:orange", ms=10, label="cup pick / place" if i == 0 else None)
+        ax.plot([], [], "-o", color=plt.cm.viridis(0.5), ms=2, label="arm every T/10 (dark → light: time)")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.legend(fontsize=6, loc="lower left")
         ax.set_aspect("equal")
         ax.set_title(f"Fig. 5.5{title}")
     ax = axes[1, 2]
@@ -362,8 +366,8 @@ def _plot(ra: dict, rb: dict):
         ax.plot(ts, X[:, 3] * 180 / math.pi, style, color="tab:green", label=f"q4 {key}")
     ax.axhline(90, color="gray", lw=0.5)
     ax.axvspan(T // 2, T, color="gray", alpha=0.1)
-    ax.set_xlabel("time step")
-    ax.set_ylabel("joint angle (deg)")
+    ax.set_xlabel(f"time step (dt = {rb['dt']} s)")
+    ax.set_ylabel("joint angle [deg]")
     ax.legend(fontsize=6)
     ax.set_title("last two joints (secondary window shaded)")
     fig.tight_layout()
