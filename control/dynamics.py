@@ -26,6 +26,7 @@ __all__ = [
     "pusher_slider_mode",
     "pusher_slider_xdot",
     "pusher_slider_step",
+    "contact_motion",
 ]
 
 
@@ -332,37 +333,37 @@ def pusher_slider_xdot(
     cone = (g_up.detach(), g_dn.detach())
     mode = _mode_from(p_x.detach(), p_y.detach(), v_n.detach(), v_t.detach(), params, cone)  # (...)
     stick, up, dn = mode == PushMode.STICKING, mode == PushMode.SLIDING_UP, mode == PushMode.SLIDING_DOWN
-    c2, xc = params.c**2, -params.r_s
     yc = p_y.clamp(-params.r_s, params.r_s)
-    den = c2 + xc**2 + yc**2
     # Effective contact-point velocity w = P_j v_f: v_f (sticking), (v_n, γ v_n) on a cone edge
     # (sliding up/down), 0 in separation (P_4 = 0).
     w_n = torch.where(stick | up | dn, v_n, torch.zeros_like(v_n))
     w_t = torch.where(
         stick, v_t, torch.where(up, g_up * v_n, torch.where(dn, g_dn * v_n, torch.zeros_like(v_t)))
     )
-    # Slider twist in F_f: [v; ω] = [Q w; b_j v_f]. With w, every b_j equals [-y_c, x_c] w / den
-    # (b_2 v_f = (-y_c + γ_up x_c) v_n / den, etc.), and b_4 = 0 since w = 0.
-    vs_n = ((c2 + xc**2) * w_n + xc * yc * w_t) / den  # Q w
-    vs_t = (xc * yc * w_n + (c2 + yc**2) * w_t) / den
-    om = (-yc * w_n + xc * w_t) / den
-    # Pusher motion relative to the slider, [d_j; c_j] v_f = v_f - w: 0 (sticking),
-    # (0, v_t - γ v_n) (sliding), v_f (separation).
-    pd_n, pd_t = v_n - w_n, v_t - w_t
-    # Rotate to the world frame: R_θ R_θf (vs_n, vs_t); q̇_f = R_θf (pd_n, pd_t).
     th = x[..., 2]
-    c, s_ = torch.cos(th), torch.sin(th)
+    out = contact_motion(w_n, w_t, v_n, v_t, yc, cf, sf, torch.cos(th), torch.sin(th), params)
+    return torch.stack([*out, u[..., 0], u[..., 1]], dim=-1)
+
+
+def contact_motion(w_n, w_t, v_n, v_t, y_c, cf, sf, cos_th, sin_th, params: PusherSliderParams) -> tuple:
+    """``(ẋ, ẏ, θ̇, q̇_f)`` of Eq. (A.3) from the contact-point velocity ``w = P_j v_f`` (face frame).
+
+    The slider twist in ``F_f`` is ``[Q w; b_j v_f]``; with ``w``, every ``b_j`` equals
+    ``[-y_c, x_c] w / (c² + x_c² + y_c²)`` (``b_2 v_f = (-y_c + γ_up x_c) v_n / den``, …; ``b_4 = 0``
+    since ``w = 0``). The pusher moves relative to the slider by ``[d_j; c_j] v_f = v_f − w``. Both
+    are rotated by ``R_θ R_θf`` (slider) and ``R_θf`` (pusher, ``F_s``). Plain arithmetic only, so the
+    same formula serves torch (:func:`pusher_slider_xdot`), numpy scalars (the scripted pushing
+    demonstrator) and CasADi symbols (the DS-MIP baseline). ``cf, sf``: cos/sin of ``θ_f``;
+    ``cos_th, sin_th`` of the slider's ``θ``. Returns five entries (the state derivative but ``v̇ = u``).
+    """
+    c2, xc = params.c**2, -params.r_s
+    den = c2 + xc**2 + y_c**2
+    vs_n = ((c2 + xc**2) * w_n + xc * y_c * w_t) / den  # Q w
+    vs_t = (xc * y_c * w_n + (c2 + y_c**2) * w_t) / den
+    om = (-y_c * w_n + xc * w_t) / den
+    pd_n, pd_t = v_n - w_n, v_t - w_t
     wx, wy = cf * vs_n - sf * vs_t, sf * vs_n + cf * vs_t  # in F_s
-    out = [
-        c * wx - s_ * wy,
-        s_ * wx + c * wy,
-        om,
-        cf * pd_n - sf * pd_t,
-        sf * pd_n + cf * pd_t,
-        u[..., 0],
-        u[..., 1],
-    ]
-    return torch.stack(out, dim=-1)
+    return (cos_th * wx - sin_th * wy, sin_th * wx + cos_th * wy, om, cf * pd_n - sf * pd_t, sf * pd_n + cf * pd_t)
 
 
 def pusher_slider_step(

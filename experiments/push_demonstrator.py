@@ -41,7 +41,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from control.dynamics import FACE_ANGLES, PusherSliderParams, PushMode, pusher_slider_mode, pusher_slider_step
+from control.dynamics import (
+    FACE_ANGLES,
+    PusherSliderParams,
+    PushMode,
+    contact_motion,
+    pusher_slider_mode,
+    pusher_slider_step,
+)
 from control.pushing import PUSHING_DT, PUSHING_PARAMS, PushDemo, initial_state
 
 __all__ = [
@@ -106,15 +113,8 @@ def _np_step(x: np.ndarray, u: np.ndarray, dt: float, params: PusherSliderParams
             w_n, w_t = v_n, v_t
     else:
         w_n = w_t = 0.0
-    den = c2 + xc**2 + yc**2
-    vs_n = ((c2 + xc**2) * w_n + xc * yc * w_t) / den
-    vs_t = (xc * yc * w_n + (c2 + yc**2) * w_t) / den
-    om = (-yc * w_n + xc * w_t) / den
-    pd_n, pd_t = v_n - w_n, v_t - w_t
-    c, s_ = math.cos(x[2]), math.sin(x[2])
-    wx, wy = cf * vs_n - sf * vs_t, sf * vs_n + cf * vs_t
-    xd = np.array([c * wx - s_ * wy, s_ * wx + c * wy, om, cf * pd_n - sf * pd_t, sf * pd_n + cf * pd_t, u[0], u[1]])
-    return x + dt * xd
+    out = contact_motion(w_n, w_t, v_n, v_t, yc, cf, sf, math.cos(x[2]), math.sin(x[2]), params)
+    return x + dt * np.array([*out, u[0], u[1]])
 
 
 def _rot(face: int) -> np.ndarray:

@@ -46,6 +46,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from control.dynamics import contact_motion
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
 __all__ = ["NAME", "MODES", "build_ds_mip", "solve_ds_mip", "main"]
@@ -66,17 +67,9 @@ def _mode_field(ca, x, u, face: int | None, mode: int, params):
     p_y = -sf * X[3] + cf * X[4]
     v_n, v_t = cf * X[5] + sf * X[6], -sf * X[5] + cf * X[6]
     g_up, g_dn, yc = _cone(ca, p_y, params)
-    c2, xc = params.c**2, -params.r_s
-    w_n = v_n
     w_t = (v_t, g_up * v_n, g_dn * v_n)[mode]
-    den = c2 + xc**2 + yc**2
-    vs_n = ((c2 + xc**2) * w_n + xc * yc * w_t) / den
-    vs_t = (xc * yc * w_n + (c2 + yc**2) * w_t) / den
-    om = (-yc * w_n + xc * w_t) / den
-    pd_n, pd_t = v_n - w_n, v_t - w_t
-    c, s = ca.cos(X[2]), ca.sin(X[2])
-    wx, wy = cf * vs_n - sf * vs_t, sf * vs_n + cf * vs_t
-    return ca.vertcat(c * wx - s * wy, s * wx + c * wy, om, cf * pd_n - sf * pd_t, sf * pd_n + cf * pd_t, u[0], u[1])
+    out = contact_motion(v_n, w_t, v_n, v_t, yc, cf, sf, ca.cos(X[2]), ca.sin(X[2]), params)
+    return ca.vertcat(*out, u[0], u[1])
 
 
 def _cone(ca, p_y, params):
