@@ -165,6 +165,13 @@ class PusherSliderParams:
             default ``0.383 · 2 r_s`` is ``m_max/f_max`` of a uniform square with uniform pressure.
         contact_tol: slack on the contact condition ``|p_x| = r_s + r_p`` of Table A.1 (in a
             discrete-time rollout the pusher never lies exactly on the face) [m].
+        project_contact: after each Euler step, put a pusher that ended inside the slider (closer
+            than ``r_s + r_p`` to a face, within the face's extent) back on that face. Table A.1's
+            contact is ``|p_x| = r_s + r_p``; an explicit Euler step of an approaching pusher can
+            cross the face (by ``v_n dt``: 4 mm measured in a WS-DDP plan, kept for hundreds of
+            sticking steps since ``q̇_f = 0`` there), which no physical pusher can do and which a
+            simulator resolves as a violent push. Off by default (the committed Table 6.1 results
+            were planned without it).
     """
 
     r_s: float = 0.05
@@ -172,6 +179,7 @@ class PusherSliderParams:
     mu_p: float = 0.3
     c: float = 0.383 * 0.1
     contact_tol: float = 1e-3
+    project_contact: bool = False
 
     def __post_init__(self) -> None:
         for name in ("r_s", "r_p", "c"):
@@ -379,4 +387,21 @@ def pusher_slider_step(
     """
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be a positive finite float, got {dt!r}")
-    return x + dt * pusher_slider_xdot(x, u, params)
+    x1 = x + dt * pusher_slider_xdot(x, u, params)
+    if params is not None and params.project_contact:
+        x1 = _project_onto_face(x1, params)
+    return x1
+
+
+def _project_onto_face(x: torch.Tensor, params: PusherSliderParams) -> torch.Tensor:
+    """``x`` with a penetrating pusher put back on its closest face (``p_x = -(r_s + r_p)``)."""
+    xf, yf = x[..., 3], x[..., 4]
+    face = contact_face(x[..., 3:5].detach(), params)
+    theta_f = face.to(x.dtype) * (math.pi / 2)
+    cf, sf = torch.cos(theta_f), torch.sin(theta_f)
+    p_x, p_y = cf * xf + sf * yf, -sf * xf + cf * yf
+    reach = params.r_s + params.r_p
+    inside = (p_x > -reach) & (p_y.abs() <= params.r_s)
+    p_x = torch.where(inside, torch.full_like(p_x, -reach), p_x)
+    q = torch.stack([cf * p_x - sf * p_y, sf * p_x + cf * p_y], -1)
+    return torch.cat([x[..., :3], q, x[..., 5:]], -1)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -88,12 +89,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--plan-iters", type=int, default=None, help="iLQR iterations per WS stage (30; quick 2)")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per disturbance amplitude (3; quick 1)")
     parser.add_argument("--demos", default=str(DEMO_PATH))
+    parser.add_argument("--no-project-contact", action="store_true",
+                        help="plan with the plain Euler model (the pusher may end a step inside the slider)")
     args = parser.parse_args(argv)
     iters = args.plan_iters or (2 if args.quick else 30)
     n_seeds = args.seeds or (1 if args.quick else 3)
     amps_xy = [0.0, 0.04] if args.quick else [0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06]
     start = time.perf_counter()
-    prob = DemoGuidedPushing(load_demos(args.demos))
+    # A physical pusher cannot end inside the slider; plan with the model that says so
+    # (PusherSliderParams.project_contact), or the plan starts sticking contacts 4 mm deep.
+    params = replace(PUSHING_PARAMS, project_contact=not args.no_project_contact)
+    prob = DemoGuidedPushing(load_demos(args.demos), params=params)
     target = torch.tensor([TARGET], dtype=torch.float64)
     plan = plan_push(target, prob, "ws", max_iter=iters, max_line_search=3 if args.quick else 6, recursion="sequential")
     e_plan = (plan.x[0, -1, :3] - target[0]).tolist()
@@ -124,7 +130,8 @@ def main(argv: list[str] | None = None) -> dict:
         max_ok = s["x_M"]
     metrics = {
         "config": {"target": TARGET, "plan_iters": iters, "seeds": n_seeds, "radius": RADIUS, "u_max": U_MAX,
-                   "horizon": prob.T, "dt": dt, "quick": args.quick, "tolerance": TOL},  # fmt: skip
+                   "horizon": prob.T, "dt": dt, "quick": args.quick, "tolerance": TOL,
+                   "project_contact": params.project_contact},  # fmt: skip
         "plan_error": e_plan,
         "plan_demo_index": int(plan.demo_index[0]),
         "planned_path": plan.x[0, :, :3].tolist(),

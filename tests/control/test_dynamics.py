@@ -216,3 +216,26 @@ def test_push_bad_input():
         PusherSliderParams(c=0.001)
     with pytest.raises(ValueError, match="r_s must be"):
         PusherSliderParams(r_s=-1.0)
+
+
+def test_project_contact_puts_a_penetrating_pusher_back_on_its_face():
+    """An approaching pusher that would end inside the slider ends on the face instead."""
+    import dataclasses
+
+    from control.dynamics import PusherSliderParams, pusher_slider_step
+
+    P = PusherSliderParams(r_s=0.06, r_p=0.005)
+    Pp = dataclasses.replace(P, project_contact=True)
+    reach = P.r_s + P.r_p
+    # left face, 3 mm outside (separation), approaching at 0.1 m/s: a 0.05 s step ends 2 mm inside
+    x = torch.tensor([0.0, 0.0, 0.0, -(reach + 3e-3), 0.01, 0.1, 0.0], dtype=torch.float64)
+    u = torch.zeros(2, dtype=torch.float64)
+    plain, proj = pusher_slider_step(x, u, 0.05, P), pusher_slider_step(x, u, 0.05, Pp)
+    assert float(plain[3]) > -reach + 1.5e-3  # the plain Euler step penetrates
+    assert float(proj[3]) == pytest.approx(-reach)
+    assert float(proj[4]) == pytest.approx(float(plain[4]))
+    torch.testing.assert_close(proj[[0, 1, 2, 5, 6]], plain[[0, 1, 2, 5, 6]])
+    # a pusher outside stays exactly where the plain step puts it (batched)
+    xs = torch.stack([x, torch.tensor([0.0, 0.0, 0.3, -0.1, 0.02, -0.05, 0.01], dtype=torch.float64)])
+    out = pusher_slider_step(xs, torch.zeros(2, 2, dtype=torch.float64), 0.05, Pp)
+    torch.testing.assert_close(out[1], pusher_slider_step(xs[1], u, 0.05, P))
