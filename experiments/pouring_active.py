@@ -87,6 +87,8 @@ def aggregate(results: list[dict], key: str) -> dict[str, dict[str, list[float]]
                 if h.get(key) is not None:
                     per_n.setdefault(int(h["n_requested"]), []).append(float(h[key]))
         ns = sorted(per_n)
+        if not ns:  # e.g. no trajectory error without a database (3D): no curve, not an empty one
+            continue
         out[st] = {"n": ns, "mean": [float(np.mean(per_n[n])) for n in ns],
                    "std": [float(np.std(per_n[n])) for n in ns], "count": [len(per_n[n]) for n in ns]}
     return out

@@ -66,3 +66,14 @@ def test_stopping_analysis():
             for i, (c, r) in enumerate([(10, 2.0), (6, 1.0), (4, 0.4), (4.1, 0.3), (3.9, 0.2)])]
     out = stopping_analysis([{"strategy": "ours", "seed": 0, "history": hist}], "cost", threshold=0.5)
     assert out["runs"] == [{"seed": 0, "fires_at": 2, "plateau_at": 2}]
+
+
+def test_aggregate_leaves_out_strategies_without_the_quantity():
+    """No curve (not an empty one) for a key no history has, e.g. the trajectory error in 3D."""
+    from experiments.pouring_active import aggregate, claims
+
+    results = [{"strategy": "ours", "history": [{"n_requested": 0, "cost": 3.0}, {"n_requested": 5, "cost": 2.0}]}]
+    assert aggregate(results, "traj_error") == {}
+    cost = aggregate(results, "cost")
+    assert cost["ours"]["n"] == [0, 5] and cost["ours"]["mean"] == [3.0, 2.0]
+    assert claims(3, {}, aggregate(results, "traj_error"))["entropy_ours_below_random_at_5"]["holds"] is None
