@@ -60,7 +60,12 @@ def track(
     """Execute ``plan`` (first target) in ``scene`` with the trust-region law; returns the path, the
     final pose error and the fraction of steps inside the trust region."""
     rng = rng or np.random.default_rng(0)
-    x_hat, u_hat, K, k = plan.x[0], plan.u[0], plan.K[0], plan.k[0]
+    # The feedforward k of Eq. (6.3) vanishes at a converged DDP solution. The plan's last backward
+    # pass's k is the *next*, unaccepted step (no line search) around the accepted nominal (x̂, û);
+    # adding it to û is not the plan's policy -- measured: with it even the model as the plant ends
+    # 0.72 m from the target, without it 0.1 mm. So the law is û + K (x − x̂) about the nominal.
+    x_hat, u_hat, K = plan.x[0], plan.u[0], plan.K[0]
+    k = torch.zeros_like(u_hat)
     scene.reset(x_hat[0].numpy())
     path, inside_steps = [scene.state()], 0
     amp = np.asarray(amplitude, dtype=float)
