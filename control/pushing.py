@@ -440,7 +440,10 @@ class PushPlan:
     Attributes:
         method: the solver.
         x: planned states ``(B, T+1, 7)``; u: controls ``(B, T, 2)``.
-        K: feedback gains ``(B, T, 2, 7)`` and k: feedforward terms ``(B, T, 2)`` of Eq. (6.3).
+        K: feedback gains ``(B, T, 2, 7)`` and k: feedforward terms ``(B, T, 2)`` of Eq. (6.3) from
+            the last backward pass. ``k`` is the next (unaccepted) step about the nominal ``(x, u)``
+            and vanishes at convergence; to track the plan use ``u + K (x⁰ − x)``
+            (``trust_region_control`` with ``k = 0``) unless the solve converged.
         targets: ``(B, 3)``; demo_index: retrieved demonstration ``(B,)`` long (Eq. 6.4).
         cost: final cost of the (last) stage ``(B,)``; converged: ``(B,)`` bool.
         iterations: iLQR iterations (both stages for WS-DDP); time_s: wall time of the solve.
