@@ -80,13 +80,17 @@ def _plot(rows: list[dict]):
     axs[0].plot(idx, [r["desired"] for r in rows], "k_", ms=14, mew=2, label="desired")
     axs[0].plot(idx - 0.1, [r["in_mug_kinematic"] for r in rows], "o", label="kinematic pitcher (thesis)")
     axs[0].plot(idx + 0.1, [r["in_mug_lqt"] for r in rows], "s", label="Panda, joint LQT + computed torque")
-    axs[0].set_xlabel("test context index")
+    axs[0].set_xlabel("test context (pitcher fill / mug fill / grasp)")
     axs[0].set_ylabel("spheres in the mug [-]")
     axs[0].set_title("same teacher trajectory, two executions")
     axs[0].legend(fontsize=8)
     axs[1].bar(idx - 0.2, [r["hand_error_mean_mm"] for r in rows], 0.4, label="mean")
     axs[1].bar(idx + 0.2, [r["hand_error_max_mm"] for r in rows], 0.4, label="max")
-    axs[1].set_xlabel("test context index")
+    for ax in axs:
+        ax.set_xticks(idx)
+        ax.set_xticklabels([f"{r['context'][0]:.2f}/{r['context'][1]:.2f}/{r['context'][2]:.1f}" for r in rows],
+                           rotation=90, fontsize=6)  # fmt: skip
+    axs[1].set_xlabel("test context (pitcher fill / mug fill / grasp)")
     axs[1].set_ylabel("grasp-frame error to the LQT plan [mm]")
     axs[1].set_title("tracking (unmodelled pitcher and spheres)")
     axs[1].legend(fontsize=8)
