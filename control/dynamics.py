@@ -395,11 +395,7 @@ def pusher_slider_step(
 
 def _project_onto_face(x: torch.Tensor, params: PusherSliderParams) -> torch.Tensor:
     """``x`` with a penetrating pusher put back on its closest face (``p_x = -(r_s + r_p)``)."""
-    xf, yf = x[..., 3], x[..., 4]
-    face = contact_face(x[..., 3:5].detach(), params)
-    theta_f = face.to(x.dtype) * (math.pi / 2)
-    cf, sf = torch.cos(theta_f), torch.sin(theta_f)
-    p_x, p_y = cf * xf + sf * yf, -sf * xf + cf * yf
+    cf, sf, p_x, p_y, _, _ = _push_frames(x, params)
     reach = params.r_s + params.r_p
     inside = (p_x > -reach) & (p_y.abs() <= params.r_s)
     p_x = torch.where(inside, torch.full_like(p_x, -reach), p_x)

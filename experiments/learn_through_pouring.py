@@ -118,10 +118,10 @@ class PouringSetup:
     def execute(self, theta: Tensor, config, seed: int = 1) -> dict:
         """PyBullet: the torque-controlled Panda at ``config``'s base executes the ProMP mean."""
         from experiments.scenes.pouring import PouringScene
-        from experiments.scenes.pouring_robot import JointLQTTracker, TrackedPanda
+        from experiments.scenes.pouring_robot import TrackedPanda
 
         with torch.no_grad():
-            tr = JointLQTTracker(self.reference(theta), self.dt)
+            tr = self.tracker(theta)
         scene = PouringScene(config)
         try:
             out = scene.rollout_driven(TrackedPanda(tr, self.grasp, config), self.n_spheres, self.grasp, seed=seed)

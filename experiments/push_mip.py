@@ -57,18 +57,21 @@ NAME = "push_mip"
 MODES: tuple[tuple[int | None, int], ...] = tuple((f, j) for f in range(4) for j in range(3)) + ((None, 3),)
 
 
-def _mode_field(ca, x, u, face: int | None, mode: int, params):
-    """The vector field ``g_k(x, u)`` (7,) of one (face, mode) in CasADi (as pusher_slider_xdot)."""
-    X = [x[i] for i in range(7)]
-    if face is None:
-        return ca.vertcat(0, 0, 0, X[5], X[6], u[0], u[1])
+def _face_frame(x, face: int):
+    """``cos θ_f, sin θ_f``, the pusher position ``p_x, p_y`` and velocity ``v_n, v_t`` in face ``face``'s frame."""
     th_f = face * math.pi / 2
     cf, sf = math.cos(th_f), math.sin(th_f)
-    p_y = -sf * X[3] + cf * X[4]
-    v_n, v_t = cf * X[5] + sf * X[6], -sf * X[5] + cf * X[6]
+    return cf, sf, cf * x[3] + sf * x[4], -sf * x[3] + cf * x[4], cf * x[5] + sf * x[6], -sf * x[5] + cf * x[6]
+
+
+def _mode_field(ca, x, u, face: int | None, mode: int, params):
+    """The vector field ``g_k(x, u)`` (7,) of one (face, mode) in CasADi (as pusher_slider_xdot)."""
+    if face is None:
+        return ca.vertcat(0, 0, 0, x[5], x[6], u[0], u[1])
+    cf, sf, _, p_y, v_n, v_t = _face_frame(x, face)
     g_up, g_dn, yc = _cone(ca, p_y, params)
     w_t = (v_t, g_up * v_n, g_dn * v_n)[mode]
-    out = contact_motion(v_n, w_t, v_n, v_t, yc, cf, sf, ca.cos(X[2]), ca.sin(X[2]), params)
+    out = contact_motion(v_n, w_t, v_n, v_t, yc, cf, sf, ca.cos(x[2]), ca.sin(x[2]), params)
     return ca.vertcat(*out, u[0], u[1])
 
 
@@ -117,16 +120,15 @@ def build_ds_mip(prob, target: np.ndarray, demo: int, x0: np.ndarray, big_m: flo
         xdot = sum(w[k] * _mode_field(ca, x, u, f, j, pr) for k, (f, j) in enumerate(MODES))
         add(Xs[:, t + 1] - (x + dt * xdot), [0.0] * 7, [0.0] * 7)
         add(ca.sum1(w), 1.0, 1.0)
-        p_x = [math.cos(f * math.pi / 2) * x[3] + math.sin(f * math.pi / 2) * x[4] for f in range(4)]
+        frames = [_face_frame(x, f) for f in range(4)]
+        cones = [_cone(ca, fr[3], pr) for fr in frames]
+        p_x = [fr[2] for fr in frames]
         for k, (f, j) in enumerate(MODES):
             off = big_m * (1 - w[k])
             if f is None:
                 continue
-            th = f * math.pi / 2
-            cf, sf = math.cos(th), math.sin(th)
-            p_y = -sf * x[3] + cf * x[4]
-            v_n, v_t = cf * x[5] + sf * x[6], -sf * x[5] + cf * x[6]
-            g_up, g_dn, _ = _cone(ca, p_y, pr)
+            _, _, _, p_y, v_n, v_t = frames[f]
+            g_up, g_dn, _ = cones[f]
             add(-p_x[f] - (reach + pr.contact_tol) - off, -ca.inf, 0.0)  # touching
             add(ca.fabs(p_y) - pr.r_s - off, -ca.inf, 0.0)  # on the face
             add(-v_n - off, -ca.inf, 0.0)  # pushing

@@ -48,6 +48,7 @@ __all__ = [
     "ee_pose_from_tilt",
     "pitcher_pose_from_tilt",
     "pitcher_pose_from_ee",
+    "interpolator",
 ]
 
 
@@ -137,6 +138,11 @@ class PouringConfig:
     def step_dt(self) -> float:
         """The physics time step in use (s): ``fast_dt`` in the fast scene when set, else ``dt``."""
         return self.fast_dt if (self.fast and self.fast_dt is not None) else self.dt
+
+    @property
+    def control_every(self) -> int:
+        """Physics steps per control step (the control rate ``control_hz`` at ``step_dt``)."""
+        return max(1, int(round(1.0 / (self.control_hz * self.step_dt))))
 
     @property
     def lip_height(self) -> float:
@@ -534,7 +540,7 @@ class PouringScene:
             step((i - n_settle) * dt)
         n_steps = int(round(cfg.duration / dt))
         n_tail = int(round(cfg.tail / dt))
-        every = max(1, int(round(1.0 / (cfg.control_hz * dt))))
+        every = cfg.control_every
         poured = np.zeros(n_steps, dtype=np.int64)
         joints = []
         t_stop = cfg.duration if (controller is not None or t_const is None) else float(t_const)
@@ -651,13 +657,7 @@ class PouringScene:
 
     def _interp(self, traj: np.ndarray):
         """Linear interpolation of a (T, D) trajectory over ``[0, duration]``."""
-        T = traj.shape[0]
-        times = np.linspace(0.0, self.config.duration, T)
-
-        def at(t_s: float) -> np.ndarray:
-            return np.array([np.interp(t_s, times, traj[:, d]) for d in range(traj.shape[1])])
-
-        return at
+        return interpolator(traj, self.config.duration)
 
     def rollout_tilt(self, theta: np.ndarray, n_spheres: int, *, seed: int = 0) -> PouringOutcome:
         """Pour with the tilt trajectory ``theta`` (T,) in radians, spread evenly over ``duration``."""
@@ -711,6 +711,16 @@ class PouringScene:
     def with_config(self, **changes) -> PouringScene:
         """A new scene (new client) with some config fields changed."""
         return PouringScene(replace(self.config, **changes), gui=self.gui)
+
+
+def interpolator(traj: np.ndarray, duration: float):
+    """``at(t_s) -> (D,)``: the linear interpolation of a (T, D) trajectory spread over ``[0, duration]``."""
+    times = np.linspace(0.0, duration, traj.shape[0])
+
+    def at(t_s: float) -> np.ndarray:
+        return np.array([np.interp(t_s, times, traj[:, d]) for d in range(traj.shape[1])])
+
+    return at
 
 
 def _random_packing(n: int, cfg: PouringConfig, rng: np.random.Generator) -> np.ndarray:

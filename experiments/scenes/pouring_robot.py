@@ -41,9 +41,7 @@ _GRASP_LINK = 11  # panda_grasptarget in pybullet_data's panda.urdf (the kinemat
 def _control_times(config) -> np.ndarray:
     """Times of the control steps of an episode's trajectory phase (s), as in ``_episode``."""
     dt = config.step_dt
-    every = max(1, int(round(1.0 / (config.control_hz * dt))))
-    n_steps = int(round(config.duration / dt))
-    return np.arange(0, n_steps, every) * dt
+    return np.arange(0, int(round(config.duration / dt)), config.control_every) * dt
 
 
 def joint_reference(ee: np.ndarray, grasp: float, config, sweeps: int = 3) -> np.ndarray:
@@ -58,10 +56,16 @@ def joint_reference(ee: np.ndarray, grasp: float, config, sweeps: int = 3) -> np
     import pybullet as p
     import pybullet_data
 
-    from experiments.scenes.pouring import REST_POSTURES, _check_traj, _grasp_local, _mat_to_quat, pitcher_pose_from_ee
+    from experiments.scenes.pouring import (
+        REST_POSTURES,
+        _check_traj,
+        _grasp_local,
+        _mat_to_quat,
+        interpolator,
+        pitcher_pose_from_ee,
+    )
 
-    ee = _check_traj(ee, "ee", 6)
-    times = np.linspace(0.0, config.duration, ee.shape[0])
+    at = interpolator(_check_traj(ee, "ee", 6), config.duration)
     g = _grasp_local(grasp, config)
     model = Panda()
     lo, hi = model.q_min.tolist(), model.q_max.tolist()
@@ -76,13 +80,13 @@ def joint_reference(ee: np.ndarray, grasp: float, config, sweeps: int = 3) -> np
             p.resetJointState(robot, j, qj, physicsClientId=cid)
         out = []
         for k, t_s in enumerate(_control_times(config)):
-            pose6 = np.array([np.interp(t_s, times, ee[:, d]) for d in range(6)])
-            pos, R = pitcher_pose_from_ee(pose6, grasp, config)
+            pos, R = pitcher_pose_from_ee(at(t_s), grasp, config)
             hand_pos, hand_q = pos + R @ g, _mat_to_quat(R @ config.grasp_rotation)
             # null-space IK inside the limits, then plain damped least squares from there: the
             # null-space variant stops ~5 mm short (measured), the plain one converges from nearby
-            for i in range(sweeps * (10 if k == 0 else 1) + 2):
-                kw = limits if i < sweeps * (10 if k == 0 else 1) else {}
+            n_null = sweeps * (10 if k == 0 else 1)
+            for i in range(n_null + 2):
+                kw = limits if i < n_null else {}
                 q = p.calculateInverseKinematics(robot, _GRASP_LINK, list(hand_pos), list(hand_q), **kw,
                                                  maxNumIterations=100, residualThreshold=1e-6,
                                                  physicsClientId=cid)  # fmt: skip
@@ -144,12 +148,14 @@ class JointLQTTracker:
         """The LQT's nominal joint trajectory ``x̂ (K, 14)`` and accelerations ``û (K−1, 7)`` (torch)."""
         return self.x_hat, self.u_hat
 
+    def predicted_grasp_frame(self, config, model: Panda | None = None) -> tuple[Tensor, Tensor]:
+        """Grasp-frame pose over the plan, world frame: positions ``(K, 3)``, rotations ``(K, 3, 3)``."""
+        pose = (model or Panda(ee_frame=EEFrame.GRASP)).fk(self.x_hat[:, :7])
+        return pose.position + torch.as_tensor(config.robot_base, dtype=D), pose.rotation
+
     def predicted_pitcher(self, grasp: float, config, model: Panda | None = None) -> tuple[Tensor, Tensor]:
         """Pitcher pose over the plan, world frame: positions ``(K, 3)`` and rotations ``(K, 3, 3)``."""
-        model = model or Panda(ee_frame=EEFrame.GRASP)
-        pose = model.fk(self.x_hat[:, :7])
-        base = torch.as_tensor(config.robot_base, dtype=D)
-        return pitcher_from_grasp_frame(pose.position + base, pose.rotation, grasp, config)
+        return pitcher_from_grasp_frame(*self.predicted_grasp_frame(config, model), grasp, config)
 
     def acceleration(self, t_s: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Feedback law ``u = û_k + K_k (x − x̂(t))`` at trajectory time ``t_s`` (s), numpy ``(7,)``.
@@ -190,8 +196,10 @@ class TrackedPanda:
             raise ValueError(f"tracker.dt ({tracker.dt}) must be the control period 1/{config.control_hz}")
         self.tracker, self.grasp, self.config = tracker, float(grasp), config
         self.model = Panda(ee_frame=EEFrame.GRASP)
-        with torch.no_grad():
-            pos, R = tracker.predicted_pitcher(grasp, config, self.model)
+        with torch.no_grad():  # one FK pass: the grasp-frame reference and the pitcher poses it implies
+            hand_pos, hand_R = tracker.predicted_grasp_frame(config, self.model)
+            pos, R = pitcher_from_grasp_frame(hand_pos, hand_R, grasp, config)
+        self._hand_ref = hand_pos.numpy()
         self._pos, self._R = pos.numpy(), R.numpy()
         moving = np.flatnonzero(np.any(np.abs(self._pos - self._pos[-1]) > 1e-9, axis=1)
                                 | np.any(np.abs(self._R - self._R[-1]) > 1e-9, axis=(1, 2)))  # fmt: skip
@@ -253,8 +261,7 @@ class TrackedPanda:
         self.measured.append(q)
         k = min(len(self.measured) - 1, self.tracker.K - 1)
         ls = self._p.getLinkState(self.robot, _GRASP_LINK, computeForwardKinematics=True, physicsClientId=self._c)
-        ref = self.model.fk(self.tracker.x_hat[k, :7].detach()).position.numpy() + self.config.robot_base
-        self.hand_error.append(float(np.linalg.norm(np.asarray(ls[4]) - ref)))
+        self.hand_error.append(float(np.linalg.norm(np.asarray(ls[4]) - self._hand_ref[k])))
         return q
 
     def summary(self) -> dict:
