@@ -12,12 +12,14 @@ own test (found by untimed runs; printed as ``limit/own-test iterations`` with t
 
 Solvers:
 
-- ours: :func:`control.ilqr.ilqr` (``recursion`` auto → the parallel-in-time scan from
+- ours: :func:`control.ilqr.ilqr` (``recursion`` auto → the compiled CPU kernels of
+  :mod:`control.compiled` when numba is installed, else the parallel-in-time scan from
   ``control.scan.SCAN_MIN_HORIZON`` steps), with :class:`~control.shooting.LinearDynamics` and
   :class:`~control.ilqr.QuadraticRunningCost` (exact derivatives, as Crocoddyl's ``ActionModelLQR``),
   under ``torch.no_grad()`` (the graph-connected final pass of a grad-mode call is not timed);
   bounds by the control-bounded DDP of the same function; a batch as one call.
-- ours, sequential: the same with ``recursion="sequential"`` (per-step loops).
+- ours, sequential / scan: the same with ``recursion="sequential"`` (eager-torch per-step loops) and
+  ``recursion="scan"`` (parallel-in-time associative scans, the path a GPU takes).
 - Crocoddyl 3.x ``SolverFDDP`` / ``SolverBoxFDDP`` on ``ActionModelLQR`` (its robot-model costs give
   wrong values with pin 4.1.0, so none is used); a batch as sequential solves (problem
   construction not timed).
@@ -153,6 +155,7 @@ def run_case(pb: dict, T: int, P: int, bounded: bool, repeats: int, with_seq: bo
             "crocoddyl": lambda k: solve_crocoddyl(pb, T, goals, bounded, max_iter=k)}  # fmt: skip
     if with_seq:
         base["ours_sequential"] = lambda k: solve_ours(pb, T, goals, bounded, "sequential", max_iter=k)
+        base["ours_scan"] = lambda k: solve_ours(pb, T, goals, bounded, "scan", max_iter=k)
     full = {k: fn(500) for k, fn in base.items()}  # own stopping tests; also the warm-up
     best = np.min(np.stack([r["cost"] for r in full.values()]), 0)  # (P,)
     limits = {k: _iterations_to_accuracy(fn, best, rtol, max(full[k]["iterations"], 1)) for k, fn in base.items()}
@@ -204,7 +207,7 @@ def main(argv=None) -> None:
             line = f"{'bounded' if bounded else 'LQ':7s} T={T:5d} P={P:3d}  {peer} {r['crocoddyl']['time_s']:8.3f} s"
             c = r["crocoddyl"]
             line += f" ({c['iterations']}/{c['own_test_iterations']} it, gap {c['max_rel_cost_gap']:.0e})"
-            for k in ("ours", "ours_sequential"):
+            for k in ("ours", "ours_sequential", "ours_scan"):
                 if k in r:
                     o = r[k]
                     med, lo, hi = o["ratio"]

@@ -27,13 +27,17 @@ Recursions (``recursion``): ``"sequential"`` runs the textbook per-step loops; `
 parallel-in-time ones of :mod:`control.scan` (the Riccati pass by the associative scan of Särkkä &
 García-Fernández 2023; with bounds, repeated with the clamped sets fixed until they agree with the
 box QPs — then it equals the sequential pass; linear dynamics: closed-loop and open-loop rollouts as
-affine scans, all line-search steps at once); ``"auto"`` picks the scan from
-:data:`control.scan.SCAN_MIN_HORIZON` steps. Two documented differences of the scan path: μ is added
+affine scans, all line-search steps at once); ``"auto"`` picks ``"compiled"`` on a CPU with numba
+installed, else the scan from :data:`control.scan.SCAN_MIN_HORIZON` steps. Two documented
+differences of the scan path: μ is added
 to ``l_uu`` (so the value function includes ``½ μ‖δu‖²``; with ``μ = 0`` both are equal to round-off),
 and for linear dynamics with bounds the forward pass clamps ``û + α(k + K δx_lin)`` of the
 unclamped linear closed loop (then rolls the clamped controls out exactly) instead of clamping
 inside the loop. The scan needs ``l_uu + μI ≻ 0``; otherwise that pass falls back to the sequential
-one.
+one. ``"compiled"`` runs the sequential recursions as machine code (:mod:`control.compiled`, needs
+numba: the ``fast`` extra): the backward pass always, the rollouts for linear dynamics (a nonlinear
+``dynamics`` callable is still called step by step); it is the ``"auto"`` choice on a CPU when numba
+is installed — there the per-step cost, not the horizon's depth, is what matters.
 
 Gradients (issue 15): the iterations run under ``torch.no_grad``. When grad mode is on at the call,
 a final pass at the solution recomputes ``x`` (a rollout from the given ``x0`` with the returned
@@ -56,6 +60,7 @@ import torch
 from torch import Tensor
 from torch.func import jacfwd, jacrev, vmap
 
+from control import compiled
 from control.boxqp import box_qp, free_solve
 from control.scan import affine_recursion, lqr_backward, use_scan
 from control.shooting import LinearDynamics
@@ -92,7 +97,7 @@ class ILQRResult:
         n_j: derivative evaluations per problem ``(*B,)`` long.
         history: per-iteration records ``{"cost": (*B,), "mu": (*B,), "alpha": (*B,)}``; entry 0 is
             the initial guess (``alpha`` NaN).
-        recursion: ``"scan"`` or ``"sequential"``, the backward pass used last.
+        recursion: ``"compiled"``, ``"scan"`` or ``"sequential"``, the backward pass used last.
     """
 
     x: Tensor
@@ -121,19 +126,42 @@ class QuadraticRunningCost:
         if Q.shape != (n, n) or R.shape != (m, m):
             raise ValueError(f"Q must be (n, n) and R (m, m), got {tuple(Q.shape)}, {tuple(R.shape)}")
         self.Q, self.R = Q, R
+        self._cross = N is not None  # the x–u cross term is skipped when absent (long horizons: big products)
         self.N = Q.new_zeros(n, m) if N is None else N
         self.q = Q.new_zeros(n) if q is None else q
         self.r = R.new_zeros(m) if r is None else r
 
     def __call__(self, x: Tensor, u: Tensor, t: Tensor | None = None) -> Tensor:
-        return ((0.5 * x @ self.Q + u @ self.N.mT + self.q) * x).sum(-1) + ((0.5 * u @ self.R + self.r) * u).sum(-1)
+        gx = torch.addmm(self.q, x.reshape(-1, x.shape[-1]), self.Q, alpha=0.5).reshape(x.shape) if self.q.ndim == 1 \
+            else 0.5 * x @ self.Q + self.q  # fmt: skip
+        if self._cross:
+            gx = gx + u @ self.N.mT
+        return (gx * x).sum(-1) + ((0.5 * u @ self.R + self.r) * u).sum(-1)
+
+    def total(self, x: Tensor, u: Tensor) -> Tensor:
+        """``Σ_t c(x_t, u_t)`` over the time axis: x ``(*B, T, n)``, u ``(*B, T, m)`` → ``(*B,)``.
+
+        Through the Gram matrices ``Σ_t x_t x_tᵀ`` (one batched product, no ``(*B, T, n)``
+        temporaries) when the linear terms are constant in time; used by :func:`trajectory_cost`."""
+        if any(v.ndim >= 2 and v.shape[-2] != 1 for v in (self.q, self.r)):
+            return self(x, u).sum(-1)
+        xt = x.transpose(-1, -2)
+        quad = (xt @ x * self.Q).sum((-1, -2)) + (u.transpose(-1, -2) @ u * self.R).sum((-1, -2))
+        if self._cross:
+            quad = quad + 2 * (xt @ u * self.N).sum((-1, -2))
+        lin = (x.sum(-2) * self.q.squeeze(-2) if self.q.ndim >= 2 else x.sum(-2) @ self.q).reshape(*x.shape[:-2], -1)
+        lin = lin.sum(-1) + (u.sum(-2) * (self.r.squeeze(-2) if self.r.ndim >= 2 else self.r)).sum(-1)
+        return 0.5 * quad + lin
 
     def derivatives(self, x: Tensor, u: Tensor, t: Tensor | None = None) -> tuple[Tensor, ...]:
         """``l_x (..., n), l_u (..., m), l_xx (..., n, n), l_ux (..., m, n), l_uu (..., m, m)``."""
         lead = x.shape[:-1]
         n, m = x.shape[-1], u.shape[-1]
-        lx = x @ self.Q + u @ self.N.mT + self.q
-        lu = u @ self.R + x @ self.N + self.r
+        lx = x @ self.Q + self.q
+        lu = u @ self.R + self.r
+        if self._cross:
+            lx = lx + u @ self.N.mT
+            lu = lu + x @ self.N
         return (lx, lu, self.Q.expand(*lead, n, n), self.N.mT.expand(*lead, m, n), self.R.expand(*lead, m, m))
 
 
@@ -184,6 +212,8 @@ def trajectory_cost(running_cost: RunningCost, terminal_cost: TerminalCost, x: T
     Returns:
         ``(*B,)``.
     """
+    if hasattr(running_cost, "total"):  # e.g. QuadraticRunningCost: the time sum without per-step temporaries
+        return running_cost.total(x[..., :-1, :], u) + terminal_cost(x[..., -1, :])
     T = u.shape[-2]
     t = torch.arange(T, device=u.device).expand(u.shape[:-1])  # (*B, T)
     return running_cost(x[..., :-1, :], u, t).sum(-1) + terminal_cost(x[..., -1, :])
@@ -280,7 +310,8 @@ def ilqr(
             problems at once (one gradient, ``n`` Hessian rows).
         u_lower, u_upper: control bounds broadcastable to ``(*B, T, m)`` (scalars allowed), or None.
         jacobians: optional ``(x (*, n), u (*, m)) -> (A (*, n, n), B (*, n, m))``.
-        recursion: ``"auto"``, ``"scan"`` or ``"sequential"`` (see the module docstring).
+        recursion: ``"auto"``, ``"compiled"``, ``"scan"`` or ``"sequential"`` (see the module
+            docstring; ``"compiled"`` without numba installed raises ``ValueError``).
         line_search: ``"sequential"`` (one closed-loop rollout per step length, stopping at the
             first accepted), ``"parallel"`` (α = 1 alone, then every shorter step in one rollout of
             ``max_line_search − 1`` times as many problems: for nonlinear dynamics whose rollout
@@ -308,17 +339,20 @@ def ilqr(
         raise ValueError(f"mu_factor must be > 1, got {mu_factor!r}")
     batch = x0.shape[:-1]
     n, (T, m) = x0.shape[-1], u_init.shape[-2:]
-    scan = use_scan(T, x0.device, recursion)
+    use_compiled = _use_compiled(recursion, x0.device)
+    scan = False if use_compiled else use_scan(T, x0.device, recursion)
     bounds = _bounds(u_lower, u_upper, u_init)
     if bounds is not None:
         bounds = tuple(b.reshape(-1, T, m) for b in bounds)
     graph = torch.is_grad_enabled()
     p = _Problem(dynamics, running_cost, terminal_cost, jacobians, terminal_vmap, bounds, scan)
+    p.compiled = use_compiled
     p.parallel_ls = line_search == "parallel" or (line_search == "auto" and p.linear and p.scan)
     with torch.no_grad():
         res = _solve(p, x0.detach().reshape(-1, n), u_init.detach().reshape(-1, T, m), max_iter, tol, rtol,
                      mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search)  # fmt: skip
-    if graph:  # graph-connected x, cost, K, k at the solution (issue 15)
+    if graph:  # graph-connected x, cost, K, k at the solution (issue 15), by torch recursions
+        p.compiled = False
         res.x = rollout(dynamics, x0.reshape(-1, n), res.u)
         res.cost = trajectory_cost(running_cost, terminal_cost, res.x, res.u)
         derivs = p.derivatives(res.x, res.u)
@@ -326,12 +360,28 @@ def ilqr(
         res.K, res.k = K, k
     res.x = res.x.reshape(*batch, T + 1, n)
     res.u = res.u.reshape(*batch, T, m)
-    res.K = res.K.reshape(*batch, T, m, n)
+    res.K = res.K.reshape(*batch, T, m, n).contiguous()  # shared gains arrive as a zero-stride view
     res.k = res.k.reshape(*batch, T, m)
     for name in ("cost", "converged", "n_f", "n_j"):
         setattr(res, name, getattr(res, name).reshape(batch))
     res.history = [{key: v.reshape(batch) for key, v in h.items()} for h in res.history]
     return res
+
+
+def _use_compiled(recursion: str, device: torch.device) -> bool:
+    """Whether ``recursion`` selects the compiled CPU kernels of :mod:`control.compiled`."""
+    if recursion == "compiled":
+        if not compiled.HAVE_NUMBA:
+            raise ValueError('recursion="compiled" needs numba: pip install -e ".[fast]"')
+        if device.type != "cpu":
+            raise ValueError(f'recursion="compiled" runs on CPU tensors only, got device {device}')
+        return True
+    return recursion in (None, "auto") and device.type == "cpu" and compiled.HAVE_NUMBA
+
+
+def _np(v: Tensor):
+    """A numpy view of a CPU tensor (no copy; expanded tensors keep their zero strides)."""
+    return v.detach().numpy()
 
 
 class _Problem:
@@ -344,6 +394,14 @@ class _Problem:
         self.bounds, self.scan = bounds, scan
         self.last_side = None  # clamped sets of the last box-DDP backward pass (warm start)
         self.used = "sequential"
+        self.compiled = False
+
+    def rollout(self, x0: Tensor, u: Tensor) -> Tensor:
+        """Open-loop rollout ``(N, T+1, n)`` (compiled for linear dynamics)."""
+        if self.compiled and self.linear:
+            A, B = self.f.mats(x0)
+            return torch.from_numpy(compiled.linear_rollout(_np(A), _np(B), _np(x0), _np(u)))
+        return rollout(self.f, x0, u)
 
     # ------------------------------------------------------------------ derivatives
     def derivatives(self, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
@@ -393,6 +451,15 @@ class _Problem:
         lo = hi = None
         if self.bounds is not None:
             lo, hi = self.bounds[0] - u, self.bounds[1] - u  # bounds on δu (N, T, m)
+        if self.compiled:
+            warm = _side_start(side, lo, hi)
+            arrays = [_np(v) for v in (A, B, lx, lu, lxx, lux, luu, vT, VT, mu)]
+            extra = [None if v is None else _np(v.contiguous()) for v in (lo, hi, warm)]
+            K, k, dV1, dV2, ok, side_new = (None if v is None else torch.from_numpy(v)
+                                            for v in compiled.riccati_backward(*arrays, *extra))  # fmt: skip
+            self.used = "compiled"
+            self.last_side = side_new
+            return K.expand(k.shape[0], *K.shape[1:]), k, dV1, dV2, ok  # K shared: a zero-stride view
         if self.scan:
             luu_r = luu + mu[:, None, None, None] * eye
             pd = torch.linalg.cholesky_ex(luu_r)[1] == 0  # (N, T)
@@ -417,6 +484,11 @@ class _Problem:
     def trial(self, x: Tensor, u: Tensor, K: Tensor, k: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
         """Closed-loop rollouts of Eq. (6.3) for step lengths ``alpha (S, N)``: (S,N,T+1,n), (S,N,T,m)."""
         S = alpha.shape[0]
+        if self.linear and self.compiled:
+            A, B = self.f.mats(x)
+            lo, hi = (None, None) if self.bounds is None else (_np(b.expand_as(u).contiguous()) for b in self.bounds)
+            xs, us = compiled.linear_closed_loop(_np(A), _np(B), _np(x), _np(u), _np(K), _np(k), _np(alpha), lo, hi)
+            return torch.from_numpy(xs), torch.from_numpy(us)
         if self.linear and self.scan:
             A, B = self.f.mats(x)
             # δx_{t+1} = (A + B K_t) δx_t + B k_t: linear in α without bounds
@@ -640,7 +712,7 @@ def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_
         u = torch.minimum(torch.maximum(u, p.bounds[0]), p.bounds[1])
     long0 = torch.zeros(N, dtype=torch.long, device=dev)
     n_f, n_j = long0.clone(), long0.clone()
-    x = rollout(p.f, x0, u)
+    x = p.rollout(x0, u)
     J = trajectory_cost(p.lt, p.lT, x, u)
     n_f = n_f + 1
     if not bool(torch.isfinite(J).all()):
@@ -671,8 +743,9 @@ def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_
             active = active & ~(bad & (mu > mu_max))
             mu = torch.clamp(mu, max=mu_max)
         # Gains around the current nominal (kept for problems that stopped earlier).
-        K = Kn if K is None else torch.where(active[:, None, None, None], Kn, K)
-        k = kn if k is None else torch.where(active[:, None, None], kn, k)
+        all_active = bool(active.all())
+        K = Kn if K is None or all_active else torch.where(active[:, None, None, None], Kn, K)
+        k = kn if k is None or all_active else torch.where(active[:, None, None], kn, k)
         expected = -(dV1 + dV2)  # predicted decrease of a full step
         newly = active & ((expected < tol) | small_step)
         converged = converged | newly
@@ -698,6 +771,10 @@ def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_
             acc = searching & torch.isfinite(Jc) & (J - Jc >= armijo * pred) & (Jc < J)  # (S, N)
             first = acc.to(torch.int8).argmax(0)  # first accepted step per problem
             any_acc = acc.any(0)
+            if a.shape[0] == 1 and bool(any_acc.all()):  # the common case: every problem took this step
+                x_new, u_new, J_new, accepted_alpha = xc[0], uc[0], Jc[0], a.expand(N)
+                searching = searching & ~any_acc
+                break
             x_new = torch.where(any_acc[:, None, None], _pick(xc, first), x_new)
             u_new = torch.where(any_acc[:, None, None], _pick(uc, first), u_new)
             J_new = torch.where(any_acc, _pick(Jc, first), J_new)

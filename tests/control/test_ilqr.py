@@ -237,8 +237,10 @@ def _lq_classes(T=40):
     return A, B, Q, QT, R, xg, LinearDynamics(A, B), run, term
 
 
-@pytest.mark.parametrize("recursion", ["scan", "sequential"])
+@pytest.mark.parametrize("recursion", ["scan", "sequential", "compiled"])
 def test_lq_recursions_equal_numpy(recursion):
+    if recursion == "compiled":
+        pytest.importorskip("numba")
     T = 40
     A, B, Q, QT, R, xg, f, run, term = _lq_classes(T)
     x0 = torch.tensor([[0.2, 0.3, -0.1, 0.4], [1.0, 0.0, 0.5, -0.2]], dtype=D)
@@ -280,10 +282,12 @@ def test_quadratic_cost_derivatives_match_autodiff():
         np.testing.assert_allclose(a.numpy(), b.expand_as(a).numpy(), atol=1e-12)
 
 
-@pytest.mark.parametrize("recursion", ["scan", pytest.param("sequential", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("recursion", ["scan", "compiled", pytest.param("sequential", marks=pytest.mark.slow)])
 def test_box_ddp_matches_cvxpy(recursion):
     import cvxpy as cp
 
+    if recursion == "compiled":
+        pytest.importorskip("numba")
     T = 15
     A, B, Q, QT, R, xg, f, run, term = _lq_classes(T)
     x0 = torch.tensor([0.2, 0.3, -0.1, 0.4], dtype=D)

@@ -1,0 +1,527 @@
+"""Compiled CPU kernels for the per-step recursions of iLQR / control-bounded DDP (issue 12).
+
+On a CPU, a horizon-T solve spends its time in T tiny per-step operations (a Riccati step is a
+handful of 14 × 14 products): eager torch pays ~5–10 µs of dispatch per op, the compiled C++ of a
+peer such as Crocoddyl ~1 µs per node operation. These kernels run the same recursions, one
+machine-code loop over problems × time steps, through `numba <https://numba.pydata.org>`_ (an
+optional dependency, the ``fast`` extra): :func:`control.ilqr.ilqr` uses them for its no-grad
+iterations on CPU tensors when numba is installed (``recursion="compiled"``, the ``"auto"``
+choice on a CPU), and the torch recursions otherwise; a graph-connected pass at the solution always
+uses torch.
+
+Kernels (every array float32 or float64, any strides — the constant Jacobians arrive as
+stride-0 views):
+
+- :func:`riccati_backward`: the backward pass of iLQR (``Q_uu + μ I`` by Cholesky) and of
+  control-bounded DDP (Tassa, Mansard & Todorov 2014: the box QP of :func:`control.boxqp.box_qp`
+  per step, free rows of ``K`` from the free block), the same arithmetic as
+  ``control.ilqr._sequential_backward`` (equal to round-off, tested). A batch of unbounded problems
+  that share their quadratic terms (``A, B, l_xx, l_ux, l_uu, V_T`` broadcast along the problem
+  axis, e.g. one system and cost towards many goals or from many starts) runs the matrix Riccati
+  recursion once and only the vector one per problem: the gains ``K`` are the same for all.
+- :func:`linear_closed_loop`: the forward pass ``u_t = û_t + α k_t + K_t (x_t − x̂_t)`` (Eq. 6.3),
+  clamped into the bounds, through ``x_{t+1} = A x_t + B u_t``, for several step lengths at once.
+- :func:`linear_rollout`: the open-loop rollout of the same dynamics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # optional: pip install -e ".[fast]"
+    from numba import njit
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised on installs without the extra
+    HAVE_NUMBA = False
+
+    def njit(*args, **kwargs):  # the plain-Python functions stay importable (and testable)
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+
+__all__ = ["HAVE_NUMBA", "linear_closed_loop", "linear_rollout", "riccati_backward"]
+
+
+@njit(cache=True)
+def _cholesky(H, L):  # pragma: no cover - compiled
+    """Lower Cholesky factor of ``H (m, m)`` into ``L``; False when H is not positive definite."""
+    m = H.shape[0]
+    for j in range(m):
+        s = H[j, j]
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            s = H[i, j]
+            for p in range(j):
+                s -= L[i, p] * L[j, p]
+            L[i, j] = s / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _cho_solve(L, R):  # pragma: no cover - compiled
+    """``R ← (L Lᵀ)⁻¹ R`` in place, ``R (m, k)``."""
+    m, k = R.shape
+    for c in range(k):
+        for i in range(m):
+            s = R[i, c]
+            for p in range(i):
+                s -= L[i, p] * R[p, c]
+            R[i, c] = s / L[i, i]
+        for i in range(m - 1, -1, -1):
+            s = R[i, c]
+            for p in range(i + 1, m):
+                s -= L[p, i] * R[p, c]
+            R[i, c] = s / L[i, i]
+
+
+@njit(cache=True)
+def _free_solve(H, free, R, Hf, L):  # pragma: no cover - compiled
+    """``R ← H_ff⁻¹ R_f`` with zero clamped rows (``control.boxqp.free_solve``); False if not PD."""
+    m = H.shape[0]
+    for i in range(m):
+        for j in range(m):
+            if free[i] and free[j]:
+                Hf[i, j] = H[i, j]
+            elif i == j:
+                Hf[i, j] = 1.0
+            else:
+                Hf[i, j] = 0.0
+    for i in range(m):
+        if not free[i]:
+            for c in range(R.shape[1]):
+                R[i, c] = 0.0
+    if not _cholesky(Hf, L):
+        return False
+    _cho_solve(L, R)
+    for i in range(m):
+        if not free[i]:
+            for c in range(R.shape[1]):
+                R[i, c] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _qp_value(H, g, z):  # pragma: no cover - compiled
+    m = z.shape[0]
+    v = 0.0
+    for i in range(m):
+        hz = 0.0
+        for j in range(m):
+            hz += H[i, j] * z[j]
+        v += (0.5 * hz + g[i]) * z[i]
+    return v
+
+
+@njit(cache=True)
+def _box_qp(H, g, lo, hi, x, side, max_iter, tol, n_alpha, armijo):  # pragma: no cover - compiled
+    """One box QP ``min ½xᵀHx + gᵀx, lo ≤ x ≤ hi`` by projected Newton, as :func:`control.boxqp.box_qp`
+    (the same iteration, stopping test and step lengths); ``x`` holds the warm start on entry and
+    the solution on exit, ``side`` the clamped sides (−1 lo, +1 hi, 0 free)."""
+    m = g.shape[0]
+    scale = 0.0
+    for i in range(m):
+        x[i] = min(max(x[i], lo[i]), hi[i])
+        scale = max(scale, abs(g[i]))
+    scale += 1.0
+    grad = np.empty(m, dtype=g.dtype)
+    free = np.empty(m, dtype=np.bool_)
+    step = np.empty((m, 1), dtype=g.dtype)
+    cand = np.empty(m, dtype=g.dtype)
+    Hf = np.empty((m, m), dtype=g.dtype)
+    L = np.empty((m, m), dtype=g.dtype)
+    for _ in range(max_iter):
+        done = True
+        for i in range(m):
+            s = g[i]
+            for j in range(m):
+                s += H[i, j] * x[j]
+            grad[i] = s
+            free[i] = not ((x[i] <= lo[i] and s > 0.0) or (x[i] >= hi[i] and s < 0.0))
+            if free[i] and abs(s) / scale > tol:
+                done = False
+        if done:
+            break
+        for i in range(m):
+            step[i, 0] = grad[i]
+        _free_solve(H, free, step, Hf, L)
+        f0 = _qp_value(H, g, x)
+        a = 1.0
+        for ia in range(n_alpha):
+            lin = 0.0
+            for i in range(m):
+                cand[i] = min(max(x[i] - a * step[i, 0], lo[i]), hi[i])
+                lin += grad[i] * (cand[i] - x[i])
+            if _qp_value(H, g, cand) - f0 <= armijo * lin or ia == n_alpha - 1:
+                break
+            a *= 0.5
+        for i in range(m):
+            x[i] = cand[i]
+    for i in range(m):
+        s = g[i]
+        for j in range(m):
+            s += H[i, j] * x[j]
+        side[i] = -1 if (x[i] <= lo[i] and s > 0.0) else (1 if (x[i] >= hi[i] and s < 0.0) else 0)
+
+
+@njit(cache=True)
+def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use_warm,
+             K, k, dV, ok, side):  # fmt: skip  # pragma: no cover - compiled
+    N, T, n, m = B.shape
+    dt = B.dtype
+    V = np.empty((n, n), dtype=dt)
+    v = np.empty(n, dtype=dt)
+    VA = np.empty((n, n), dtype=dt)
+    VB = np.empty((n, m), dtype=dt)
+    Qxx = np.empty((n, n), dtype=dt)
+    Qx = np.empty(n, dtype=dt)
+    Qux = np.empty((m, n), dtype=dt)
+    Quu = np.empty((m, m), dtype=dt)
+    Qu = np.empty(m, dtype=dt)
+    H = np.empty((m, m), dtype=dt)
+    L = np.empty((m, m), dtype=dt)
+    Hf = np.empty((m, m), dtype=dt)
+    S = np.empty((m, n + 1), dtype=dt)
+    QK = np.empty((m, n + 1), dtype=dt)  # Q_uu [K | k]
+    kt = np.empty(m, dtype=dt)
+    st = np.empty(m, dtype=np.int8)
+    free = np.empty(m, dtype=np.bool_)
+    for b in range(N):
+        V[:, :] = VT[b]
+        v[:] = vT[b]
+        good = True
+        dV[b, 0] = 0.0
+        dV[b, 1] = 0.0
+        for t in range(T - 1, -1, -1):
+            At, Bt = A[b, t], B[b, t]
+            for i in range(n):  # VA = V A, VB = V B
+                for j in range(n):
+                    s = 0.0
+                    for p in range(n):
+                        s += V[i, p] * At[p, j]
+                    VA[i, j] = s
+                for j in range(m):
+                    s = 0.0
+                    for p in range(n):
+                        s += V[i, p] * Bt[p, j]
+                    VB[i, j] = s
+            for i in range(n):  # Q_xx = l_xx + AᵀVA, Q_x = l_x + Aᵀv
+                s = lx[b, t, i]
+                for p in range(n):
+                    s += At[p, i] * v[p]
+                Qx[i] = s
+                for j in range(n):
+                    s = lxx[b, t, i, j]
+                    for p in range(n):
+                        s += At[p, i] * VA[p, j]
+                    Qxx[i, j] = s
+            for i in range(m):  # Q_ux = l_ux + BᵀVA, Q_uu = l_uu + BᵀVB, Q_u = l_u + Bᵀv
+                s = lu[b, t, i]
+                for p in range(n):
+                    s += Bt[p, i] * v[p]
+                Qu[i] = s
+                for j in range(n):
+                    s = lux[b, t, i, j]
+                    for p in range(n):
+                        s += Bt[p, i] * VA[p, j]
+                    Qux[i, j] = s
+                for j in range(m):
+                    s = luu[b, t, i, j]
+                    for p in range(n):
+                        s += Bt[p, i] * VB[p, j]
+                    Quu[i, j] = s
+            for i in range(m):
+                for j in range(m):
+                    H[i, j] = Quu[i, j] + (mu[b] if i == j else 0.0)
+                for j in range(n):
+                    S[i, j] = Qux[i, j]
+                S[i, n] = Qu[i]
+            pd = _cholesky(H, L)
+            good = good and pd
+            if not bounded:
+                if pd:
+                    _cho_solve(L, S)  # S = H⁻¹ [Q_ux | Q_u]
+                else:
+                    S[:, :] = 0.0
+                for i in range(m):
+                    st[i] = 0
+            else:
+                for i in range(m):
+                    kt[i] = warm[b, t, i] if use_warm else 0.0
+                _box_qp(H, Qu, lo[b, t], hi[b, t], kt, st, 50, 1e-11, 20, 0.1)
+                for i in range(m):
+                    free[i] = st[i] == 0
+                if not _free_solve(H, free, S[:, :n], Hf, L):
+                    S[:, :n] = 0.0
+                for i in range(m):
+                    S[i, n] = -kt[i]
+            # [K | k] = −S; value update V = Q_xx + KᵀQ_uu K + KᵀQ_ux + Q_uxᵀK (any K, k)
+            for i in range(m):
+                for j in range(n + 1):
+                    s = 0.0
+                    for p in range(m):
+                        s += Quu[i, p] * S[p, j]
+                    QK[i, j] = s
+            for i in range(n):
+                s = Qx[i]
+                for p in range(m):
+                    s += S[p, i] * QK[p, n] - S[p, i] * Qu[p] - Qux[p, i] * S[p, n]
+                v[i] = s
+                for j in range(n):
+                    s = Qxx[i, j]
+                    for p in range(m):
+                        s += S[p, i] * QK[p, j] - S[p, i] * Qux[p, j] - Qux[p, i] * S[p, j]
+                    V[i, j] = s
+            for i in range(m):
+                for j in range(n):
+                    K[b, t, i, j] = -S[i, j]
+                k[b, t, i] = -S[i, n]
+                side[b, t, i] = st[i]
+                dV[b, 0] -= S[i, n] * Qu[i]  # kᵀQ_u
+                dV[b, 1] += 0.5 * S[i, n] * QK[i, n]  # ½ kᵀQ_uu k
+        ok[b] = good
+
+
+@njit(cache=True)
+def _riccati_shared(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, K, k, dV, ok):  # pragma: no cover - compiled
+    """:func:`_riccati` without bounds when every problem has the same ``A, B, l_xx, l_ux, l_uu, V_T, μ``
+    (only the linear terms differ, e.g. one LQ problem towards many goals): the matrix recursion
+    (``V_xx``, ``Q_uu``, ``K``) runs once; the vector one runs for all problems at once as row
+    products (``lx (T, N, n)``, ``lu (T, N, m)``, ``k (T, N, m)`` time-major here):
+
+        Q_u = l_u + v B,  v ← l_x + v A + Q_u W_t,  k_t = −Q_u H⁻¹,
+        W_t = H⁻¹ (Q_uu H⁻¹ Q_ux − Q_ux) − H⁻¹ Q_ux    (H = Q_uu + μ I, rows = problems),
+
+    the value update ``v = Q_x + KᵀQ_uu k + KᵀQ_u + Q_uxᵀk`` of :func:`_riccati` with ``K = −H⁻¹Q_ux``,
+    ``k = −H⁻¹Q_u`` substituted. ``K (1, T, m, n)`` is written once."""
+    T, N, n = lx.shape
+    m = lu.shape[2]
+    dt = lx.dtype
+    V = np.empty((n, n), dtype=dt)
+    VA = np.empty((n, n), dtype=dt)
+    VB = np.empty((n, m), dtype=dt)
+    Qxx = np.empty((n, n), dtype=dt)
+    Qux = np.empty((m, n), dtype=dt)
+    Quu = np.empty((m, m), dtype=dt)
+    H = np.empty((m, m), dtype=dt)
+    L = np.empty((m, m), dtype=dt)
+    S = np.empty((m, n), dtype=dt)
+    QK = np.empty((m, n), dtype=dt)
+    Hinv = np.empty((m, m), dtype=dt)
+    W = np.empty((m, n), dtype=dt)
+    At = np.empty((n, n), dtype=dt)
+    Bt = np.empty((n, m), dtype=dt)
+    v = np.ascontiguousarray(vT)  # (N, n) rows
+    QU = np.empty((N, m), dtype=dt)
+    good = True
+    V[:, :] = VT[0]
+    dV[:, :] = 0.0
+    for t in range(T - 1, -1, -1):
+        At[:, :] = A[0, t]
+        Bt[:, :] = B[0, t]
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for p in range(n):
+                    s += V[i, p] * At[p, j]
+                VA[i, j] = s
+            for j in range(m):
+                s = 0.0
+                for p in range(n):
+                    s += V[i, p] * Bt[p, j]
+                VB[i, j] = s
+        for i in range(n):
+            for j in range(n):
+                s = lxx[0, t, i, j]
+                for p in range(n):
+                    s += At[p, i] * VA[p, j]
+                Qxx[i, j] = s
+        for i in range(m):
+            for j in range(n):
+                s = lux[0, t, i, j]
+                for p in range(n):
+                    s += Bt[p, i] * VA[p, j]
+                Qux[i, j] = s
+            for j in range(m):
+                s = luu[0, t, i, j]
+                for p in range(n):
+                    s += Bt[p, i] * VB[p, j]
+                Quu[i, j] = s
+        for i in range(m):
+            for j in range(m):
+                H[i, j] = Quu[i, j] + (mu[0] if i == j else 0.0)
+                Hinv[i, j] = 1.0 if i == j else 0.0
+            for j in range(n):
+                S[i, j] = Qux[i, j]
+        pd = _cholesky(H, L)
+        good = good and pd
+        if pd:
+            _cho_solve(L, S)  # H⁻¹ Q_ux = −K
+            _cho_solve(L, Hinv)
+        else:
+            S[:, :] = 0.0
+            Hinv[:, :] = 0.0
+        for i in range(m):
+            for j in range(n):
+                s = 0.0
+                for p in range(m):
+                    s += Quu[i, p] * S[p, j]
+                QK[i, j] = s - Qux[i, j]  # Q_uu H⁻¹Q_ux − Q_ux
+        for i in range(m):
+            for j in range(n):
+                s = -S[i, j]
+                for p in range(m):
+                    s += Hinv[i, p] * QK[p, j]
+                W[i, j] = s
+                K[0, t, i, j] = -S[i, j]
+        for i in range(n):
+            for j in range(n):
+                s = Qxx[i, j]
+                for p in range(m):
+                    s += S[p, i] * (QK[p, j] + Qux[p, j]) - S[p, i] * Qux[p, j] - Qux[p, i] * S[p, j]
+                V[i, j] = s
+        # the vector recursion of every problem (rows)
+        QU[:, :] = lu[t] + np.dot(v, Bt)
+        kt = -np.dot(QU, Hinv)
+        k[t] = kt
+        QS = np.dot(kt, Quu)  # (Q_uu k)ᵀ rows
+        for b in range(N):
+            d1 = 0.0
+            d2 = 0.0
+            for i in range(m):
+                d1 += kt[b, i] * QU[b, i]
+                d2 += kt[b, i] * QS[b, i]
+            dV[b, 0] += d1
+            dV[b, 1] += 0.5 * d2
+        v = lx[t] + np.dot(v, At) + np.dot(QU, W)
+    for b in range(N):
+        ok[b] = good
+
+
+def _shared(arrays, mu) -> bool:
+    """Whether every array is a zero-stride broadcast along its first (problem) axis and μ is common."""
+    return all(a.shape[0] == 1 or a.strides[0] == 0 for a in arrays) and bool(np.all(mu == mu[0]))
+
+
+def riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, warm=None):
+    """Backward pass of iLQR / control-bounded DDP (numpy in, numpy out).
+
+    Args:
+        A ``(N, T, n, n)``, B ``(N, T, n, m)``, lx ``(N, T, n)``, lu ``(N, T, m)``, lxx ``(N, T, n, n)``,
+        lux ``(N, T, m, n)``, luu ``(N, T, m, m)``, vT ``(N, n)``, VT ``(N, n, n)``, mu ``(N,)``;
+        lo, hi: bounds on ``δu`` ``(N, T, m)`` or None (unbounded); warm: box-QP warm start
+        ``(N, T, m)`` or None.
+
+    Returns:
+        K ``(N, T, m, n)`` (``(1, T, m, n)`` when the problems share their quadratic terms: the same
+        gains for all), k ``(N, T, m)``, the predicted decrease terms dV1 ``= Σ_t k_tᵀQ_u`` and dV2
+        ``= ½ Σ_t k_tᵀQ_uu k_t`` (``Q_uu`` without μ) ``(N,)``, ok ``(N,)`` bool (``Q_uu + μI ≻ 0``
+        at every step), side ``(N, T, m)`` int8 or None.
+    """
+    N, T, n, m = B.shape
+    dt = B.dtype
+    bounded = lo is not None
+    if not bounded:
+        lo = hi = np.zeros((1, 1, 1), dtype=dt)
+    use_warm = warm is not None
+    if not use_warm:
+        warm = np.zeros((1, 1, 1), dtype=dt)
+    dV = np.empty((N, 2), dtype=dt)
+    ok = np.empty(N, dtype=np.bool_)
+    if not bounded and N > 1 and _shared((A, B, lxx, lux, luu, VT), mu):
+        K = np.empty((1, T, m, n), dtype=dt)
+        kt = np.empty((T, N, m), dtype=dt)  # time-major for the row products
+        _riccati_shared(A, B, np.ascontiguousarray(lx.transpose(1, 0, 2)), np.ascontiguousarray(lu.transpose(1, 0, 2)),
+                        lxx, lux, luu, np.ascontiguousarray(vT), VT, mu.astype(dt), K, kt, dV, ok)  # fmt: skip
+        return K, kt.transpose(1, 0, 2), dV[:, 0], dV[:, 1], ok, None
+    K = np.empty((N, T, m, n), dtype=dt)
+    k = np.empty((N, T, m), dtype=dt)
+    side = np.empty((N, T, m), dtype=np.int8)
+    _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu.astype(dt), bounded, lo, hi, warm, use_warm,
+             K, k, dV, ok, side)  # fmt: skip
+    return K, k, dV[:, 0], dV[:, 1], ok, (side if bounded else None)
+
+
+@njit(cache=True)
+def _closed_loop(A, B, x, u, K, k, alpha, bounded, lo, hi, xs, us):  # pragma: no cover - compiled
+    S, N = alpha.shape
+    T, m = u.shape[1], u.shape[2]
+    n = x.shape[2]
+    dx = np.empty(n, dtype=x.dtype)
+    for a in range(S):
+        for b in range(N):
+            al = alpha[a, b]
+            for i in range(n):
+                xs[a, b, 0, i] = x[b, 0, i]
+            for t in range(T):
+                for i in range(n):
+                    dx[i] = xs[a, b, t, i] - x[b, t, i]
+                for i in range(m):
+                    s = u[b, t, i] + al * k[b, t, i]
+                    for j in range(n):
+                        s += K[b, t, i, j] * dx[j]
+                    if bounded:
+                        s = min(max(s, lo[b, t, i]), hi[b, t, i])
+                    us[a, b, t, i] = s
+                for i in range(n):
+                    s = 0.0
+                    for j in range(n):
+                        s += A[i, j] * xs[a, b, t, j]
+                    for j in range(m):
+                        s += B[i, j] * us[a, b, t, j]
+                    xs[a, b, t + 1, i] = s
+
+
+def linear_closed_loop(A, B, x, u, K, k, alpha, lo=None, hi=None):
+    """Closed-loop rollouts of Eq. (6.3) through ``x_{t+1} = A x_t + B u_t`` (numpy).
+
+    Args:
+        A ``(n, n)``, B ``(n, m)``; nominal x ``(N, T+1, n)``, u ``(N, T, m)``; K ``(N, T, m, n)``,
+        k ``(N, T, m)``; alpha ``(S, N)`` step lengths; lo, hi ``(N, T, m)`` control bounds or None.
+
+    Returns:
+        x ``(S, N, T+1, n)``, u ``(S, N, T, m)``.
+    """
+    S, N = alpha.shape
+    T, m = u.shape[1:]
+    xs = np.empty((S, N, T + 1, x.shape[2]), dtype=x.dtype)
+    us = np.empty((S, N, T, m), dtype=x.dtype)
+    bounded = lo is not None
+    if not bounded:
+        lo = hi = np.zeros((1, 1, 1), dtype=x.dtype)
+    _closed_loop(A, B, x, u, K, k, alpha.astype(x.dtype), bounded, lo, hi, xs, us)
+    return xs, us
+
+
+@njit(cache=True)
+def _rollout(A, B, x0, u, xs):  # pragma: no cover - compiled
+    N, T, m = u.shape
+    n = x0.shape[1]
+    for b in range(N):
+        for i in range(n):
+            xs[b, 0, i] = x0[b, i]
+        for t in range(T):
+            for i in range(n):
+                s = 0.0
+                for j in range(n):
+                    s += A[i, j] * xs[b, t, j]
+                for j in range(m):
+                    s += B[i, j] * u[b, t, j]
+                xs[b, t + 1, i] = s
+
+
+def linear_rollout(A, B, x0, u):
+    """Open-loop rollout ``x_{t+1} = A x_t + B u_t`` (numpy): A ``(n, n)``, B ``(n, m)``, x0 ``(N, n)``,
+    u ``(N, T, m)`` → ``(N, T+1, n)``."""
+    N, T, _ = u.shape
+    xs = np.empty((N, T + 1, x0.shape[1]), dtype=x0.dtype)
+    _rollout(A, B, x0, u, xs)
+    return xs
