@@ -30,6 +30,18 @@ class PushingSceneConfig:
 
     ``mu_pusher`` is the pusher-slider friction ``μ_p`` (the model's
     :data:`control.pushing.PUSHING_PARAMS` uses 0.3); ``mu_table`` the slider-table friction.
+
+    ``support``: how the slider rests on the table. ``"box"``: the box's own face — PyBullet then
+    touches the table at (up to) the four corners, a pressure distribution whose limit surface has
+    ``c = m_max/f_max ≈ √2 r_s`` instead of the model's uniform-pressure ``0.383 · 2 r_s``. Measured
+    one step at a time along a WS-DDP plan (the scene reset to the plan's state, one warm-up step,
+    then one 50 ms step compared with the model's Euler step): the slider turns 0.61× as much as the
+    model predicts, and of c ∈ {0.046, 0.06, 0.085, 0.12} m, ``c = √2 r_s = 0.085`` fits best
+    (1.12×). ``"grid"`` (default): the box floats ``support_gap`` above the table on a
+    ``support_grid × support_grid`` grid of spheres of radius ``support_radius`` at the cell centres
+    of its footprint, closer to the uniform pressure the model (Appendix A.1) assumes: 0.81× with
+    the model's c, best fit ``c = 0.06`` m (the contact is statically indeterminate: at rest 17 of
+    the 64 spheres carry the load). ``python -m experiments.push_identify`` measures the fit.
     """
 
     r_s: float = 0.06
@@ -42,12 +54,22 @@ class PushingSceneConfig:
     mu_table: float = 0.35
     sim_dt: float = 1.0 / 240.0
     max_force: float = 200.0
+    support: str = "grid"
+    support_grid: int = 8
+    support_radius: float = 0.002
+    support_gap: float = 0.001
 
     def __post_init__(self) -> None:
         for name in ("r_s", "r_p", "height", "slider_mass", "pusher_height", "sim_dt", "max_force", "mu_table"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite float, got {v!r}")
+        if self.support not in ("grid", "box"):
+            raise ValueError(f"support must be 'grid' or 'box', got {self.support!r}")
+        if not (isinstance(self.support_grid, int) and self.support_grid >= 2):
+            raise ValueError(f"support_grid must be an int >= 2, got {self.support_grid!r}")
+        if not (0 < self.support_radius < self.r_s / self.support_grid and 0 < self.support_gap < self.support_radius):
+            raise ValueError("need 0 < support_gap < support_radius < r_s / support_grid")
         if not (math.isfinite(self.mu_pusher) and self.mu_pusher >= 0):
             raise ValueError(f"mu_pusher must be a non-negative float, got {self.mu_pusher!r}")
 
@@ -76,10 +98,22 @@ class PushingScene:
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
         self.table = p.createMultiBody(0, plane, physicsClientId=cid)
         p.changeDynamics(self.table, -1, lateralFriction=1.0, physicsClientId=cid)
-        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[c.r_s, c.r_s, c.height / 2], physicsClientId=cid)
-        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[c.r_s, c.r_s, c.height / 2], rgbaColor=[0.9, 0.6, 0.2, 1],
-                                  physicsClientId=cid)  # fmt: skip
-        self.slider = p.createMultiBody(c.slider_mass, box, vis, [0, 0, c.height / 2], physicsClientId=cid)
+        half = [c.r_s, c.r_s, c.height / 2]
+        if c.support == "box":
+            box = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+            self.z_s = c.height / 2
+        else:  # the box on a grid of small spheres (uniform pressure), ``support_gap`` above the table
+            k = c.support_grid
+            g = (np.arange(k) + 0.5) / k * 2 * c.r_s - c.r_s  # cell centres
+            zc = -c.height / 2 - c.support_gap + c.support_radius
+            pos = [[0.0, 0.0, 0.0]] + [[float(a), float(b), zc] for a in g for b in g]
+            box = p.createCollisionShapeArray(
+                [p.GEOM_BOX] + [p.GEOM_SPHERE] * (k * k), radii=[0.0] + [c.support_radius] * (k * k),
+                halfExtents=[half] + [[0.0, 0.0, 0.0]] * (k * k), collisionFramePositions=pos, physicsClientId=cid,
+            )  # fmt: skip
+            self.z_s = c.height / 2 + c.support_gap
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.9, 0.6, 0.2, 1], physicsClientId=cid)
+        self.slider = p.createMultiBody(c.slider_mass, box, vis, [0, 0, self.z_s], physicsClientId=cid)
         p.changeDynamics(self.slider, -1, lateralFriction=c.mu_table, spinningFriction=0.0, rollingFriction=0.0,
                          linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)  # fmt: skip
         cyl = p.createCollisionShape(p.GEOM_CYLINDER, radius=c.r_p, height=c.pusher_height, physicsClientId=cid)
@@ -104,7 +138,7 @@ class PushingScene:
         p, cid = self.p, self.client
         self._build()
         q = p.getQuaternionFromEuler([0, 0, x0[2]])
-        p.resetBasePositionAndOrientation(self.slider, [x0[0], x0[1], self.cfg.height / 2], q, physicsClientId=cid)
+        p.resetBasePositionAndOrientation(self.slider, [x0[0], x0[1], self.z_s], q, physicsClientId=cid)
         pw = x0[:2] + _rot(x0[2]) @ x0[3:5]
         p.resetBasePositionAndOrientation(self.pusher, [pw[0], pw[1], self.z_p], [0, 0, 0, 1], physicsClientId=cid)
         self.pivot = pw.copy()
