@@ -30,7 +30,7 @@ vary, compare ratios.
 
     pip install -e ".[peers]"      # crocoddyl
     python -m benchmarks.bench_ocp [--horizons 100 1000 5000] [--batch 256] [--batch-horizons 100 1000]
-        [--bounds both|without|with] [--repeats 3] [--no-sequential]
+        [--bounds both|without|with] [--repeats 3] [--no-sequential] [--json FILE]
 """
 
 from __future__ import annotations
@@ -189,6 +189,7 @@ def main(argv=None) -> None:
         default="both",
         help="LQ problems without and/or with control bounds",
     )
+    ap.add_argument("--json", default=None, help="also write every case's numbers to this JSON file")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
@@ -200,6 +201,7 @@ def main(argv=None) -> None:
           f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), float64")  # fmt: skip
     print("ratio = Crocoddyl time / ours (> 1: ours faster), median [min, max] over repeats")
     cases = [(T, 1) for T in args.horizons] + [(T, args.batch) for T in args.batch_horizons]
+    results = []
     for bounded in {"both": (False, True), "without": (False,), "with": (True,)}[args.bounds]:
         peer = "BoxFDDP" if bounded else "FDDP"
         for T, P in cases:
@@ -215,6 +217,12 @@ def main(argv=None) -> None:
                              f"{o['recursion']}, gap "
                              f"{o['max_rel_cost_gap']:.0e}) ratio {med:5.2f} [{lo:.2f}, {hi:.2f}]")  # fmt: skip
             print(line, flush=True)
+            results.append(r)
+            if args.json:  # rewritten after every case, so a stopped run keeps what it measured
+                from experiments.common import atomic_write_json
+
+                atomic_write_json(args.json, {"crocoddyl": crocoddyl.__version__, "torch": torch.__version__,
+                                              "threads": torch.get_num_threads(), "cases": results})  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ API
   ``(*B, *S)`` constrained to the projection set Cᵢ (acting on the last dimension).
 - ``solve_shooting(dynamics, x0, u0, cost, constraints=(), control_set=None, ...)`` →
   :class:`ShootingResult` (``u``, ``x``, the solver result, ``converged``, ``n_f``, ``n_j``). Uses
-  SPG (Algorithm 2) when there are no constraints, ALSPG (Algorithm 3) otherwise.
+  SPG (Algorithm 2) when there are no constraints, ALSPG (Algorithm 3) otherwise; ``scaling=
+  "gauss_newton"`` preconditions SPG with :func:`gauss_newton_diagonal` (box control sets only).
 
 ``dynamics(x, u)`` must accept any leading batch dimensions, ``(*, dx), (*, du) -> (*, dx)``
 (write it with ``[..., i]`` indexing so that ``torch.func.vmap`` can map it).
@@ -37,7 +38,7 @@ import torch
 from torch import Tensor
 from torch.func import jacrev, vmap
 
-from control.projections import Projection
+from control.projections import Bounds, BoxInside, Projection
 from control.scan import affine_recursion, use_scan
 from control.spg import ALSPGResult, Constraint, SPGResult, alspg, spg
 
@@ -48,6 +49,7 @@ __all__ = [
     "TrajectoryConstraint",
     "ShootingResult",
     "solve_shooting",
+    "gauss_newton_diagonal",
     "linear_dynamics",
     "LinearDynamics",
 ]
@@ -217,6 +219,57 @@ class ShootingResult:
     solver: SPGResult | ALSPGResult
 
 
+def gauss_newton_diagonal(
+    dynamics: Dynamics,
+    x0: Tensor,
+    u: Tensor,
+    cost: Callable[[Tensor, Tensor], Tensor],
+    jacobians: Jacobians | None = None,
+) -> Tensor:
+    """Diagonal of the Gauss–Newton Hessian of the shooting objective (3.10) at ``u``, ``(*B, T, du)``.
+
+    For a cost that is a sum of per-step terms (block-diagonal Hessian in time: ``H_s = ∂²c/∂x_s²``,
+    ``R_t = ∂²c/∂u_t²``), ``∇²_u c(F(x₀, u), u) ≈ Jᵀ blkdiag(H) J + blkdiag(R)`` with ``J = ∇_u F``;
+    its diagonal is ``diag(R_t + B_tᵀ N_{t+1} B_t)`` with ``N_T = H_T`` and
+    ``N_s = H_s + A_sᵀ N_{s+1} A_s`` (one backward recursion; exact for linear dynamics and a
+    quadratic cost). The blocks come from ``dx + du`` Hessian-vector products (a probe ``e_i`` at every
+    step at once, valid because the cost is separable in time). Used as ``1 / diag`` for
+    :func:`control.spg.spg`'s ``scale`` (a Jacobi-preconditioned SPG: controls early in the horizon
+    move many states, so the Hessian's diagonal spans orders of magnitude along the horizon).
+
+    Args:
+        dynamics: f; x0 ``(*B, dx)``; u ``(*B, T, du)``; cost ``c(x (*B, T, dx), u (*B, T, du)) -> (*B,)``;
+        jacobians: optional analytic Jacobians of f (see :func:`linearize`).
+    """
+    x0, u = x0.detach(), u.detach()
+    with torch.no_grad():
+        xs = rollout(dynamics, x0, u)
+    dx, du = xs.shape[-1], u.shape[-1]
+    A, B = linearize(dynamics, torch.cat([x0.unsqueeze(-2), xs[..., :-1, :]], -2), u, jacobians)
+    with torch.enable_grad():
+        xl, ul = xs.clone().requires_grad_(True), u.clone().requires_grad_(True)
+        gx, gu = torch.autograd.grad(cost(xl, ul).sum(), (xl, ul), create_graph=True)
+        cols = []
+        for i in range(dx):  # H_s e_i at every step s
+            (h,) = torch.autograd.grad((gx[..., i]).sum(), xl, retain_graph=True, allow_unused=True)
+            cols.append(torch.zeros_like(xs) if h is None else h)
+        R = []
+        for j in range(du):
+            h = torch.autograd.grad((gu[..., j]).sum(), ul, retain_graph=True, allow_unused=True)[0]
+            R.append(torch.zeros_like(u[..., 0]) if h is None else h[..., j])
+    H = torch.stack(cols, -1).detach()  # (*B, T, dx, dx): H[..., s, k, i] = (H_s)_{ki}
+    r = torch.stack(R, -1).detach()  # (*B, T, du)
+    T = u.shape[-2]
+    N = H[..., T - 1, :, :]
+    diag = [None] * T
+    for t in range(T - 1, -1, -1):
+        if t < T - 1:
+            N = H[..., t, :, :] + A[..., t + 1, :, :].mT @ N @ A[..., t + 1, :, :]
+        Bt = B[..., t, :, :]
+        diag[t] = r[..., t, :] + ((N @ Bt) * Bt).sum(-2)
+    return torch.stack(diag, -2)
+
+
 def solve_shooting(
     dynamics: Dynamics,
     x0: Tensor,
@@ -225,6 +278,7 @@ def solve_shooting(
     constraints: Sequence[TrajectoryConstraint] = (),
     control_set: Projection | None = None,
     jacobians: Jacobians | None = None,
+    scaling: str | None = None,
     **solver_options: float,
 ) -> ShootingResult:
     """Direct-shooting optimal control (3.10) with SPG (unconstrained) or ALSPG (constrained).
@@ -236,6 +290,10 @@ def solve_shooting(
         constraints: :class:`TrajectoryConstraint` list (state/control constraints as projections).
         control_set: C_u, a projection acting on each ``u_t`` (``(*B, T, du)``), or None.
         jacobians: optional analytic Jacobians of f (see :func:`linearize`).
+        scaling: None, or ``"gauss_newton"``: SPG in the metric of the inverse Gauss–Newton diagonal at
+            ``u0`` (:func:`gauss_newton_diagonal`; for a cost separable in time). Only without
+            ``constraints`` (SPG) and with ``control_set`` None or a box
+            (:class:`~control.projections.BoxInside`), where the scaled projection stays exact.
         solver_options: forwarded to :func:`control.spg.spg` / :func:`control.spg.alspg`.
 
     Returns:
@@ -297,12 +355,22 @@ def solve_shooting(
         def proj_u(v: Tensor) -> Tensor:
             return flat(cs.project(unflat(v)))
 
+        proj_u.separable = isinstance(cs, (BoxInside, Bounds))  # a box stays a box when flattened
+
+    if scaling not in (None, "gauss_newton"):
+        raise ValueError(f"scaling must be None or 'gauss_newton', got {scaling!r}")
+    if scaling is not None and len(constraints) > 0:
+        raise ValueError("scaling is available for SPG (no constraints) only")
     v0 = flat(u0.detach())
     if len(constraints) == 0:
 
         def grad(v: Tensor) -> Tensor:
             return value_and_vjp(v)[2]([])
 
+        if scaling is not None:
+            d = gauss_newton_diagonal(dynamics, x0, u0, cost, jacobians)
+            d = torch.maximum(d, 1e-12 * d.amax((-1, -2), keepdim=True).clamp(min=1e-300))
+            solver_options = {**solver_options, "scale": flat(1.0 / d)}
         res: SPGResult | ALSPGResult = spg(objective, v0, proj_u, grad, **solver_options)
     else:
         cons = [Constraint(gfun(c), c.set, c.name) for c in constraints]

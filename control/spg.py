@@ -263,14 +263,19 @@ def nonmonotone_line_search(
     return x_new, f_new, alpha, n_evals, success
 
 
-def spectral_step(s: Tensor, y: Tensor, gamma_min: float = 1e-10, gamma_max: float = 1e10) -> Tensor:
+def spectral_step(
+    s: Tensor, y: Tensor, gamma_min: float = 1e-10, gamma_max: float = 1e10, scale: Tensor | None = None
+) -> Tensor:
     """Alternating spectral step of Algorithm 2 from (3.5), batched: ``(*B, n), (*B, n) -> (*B,)``.
 
     γ⁽¹⁾ = sᵀs/sᵀy, γ⁽²⁾ = sᵀy/yᵀy; γ = γ⁽²⁾ if γ⁽¹⁾ < 2γ⁽²⁾ else γ⁽¹⁾ − ½γ⁽²⁾. When sᵀy ≤ 0 (no
     positive curvature along s; Algorithm 2 does not say) we take γ_max as in Birgin et al.'s SPG.
-    The result is clipped to [γ_min, γ_max].
+    The result is clipped to [γ_min, γ_max]. With a diagonal ``scale`` D ``(*B, n)`` (see
+    :func:`spg`) the same steps in the variables ``D^{-1/2} x``: ``sᵀD⁻¹s/sᵀy`` and ``sᵀy/yᵀDy``.
     """
-    sts, sty, yty = _bdot(s, s), _bdot(s, y), _bdot(y, y)
+    sts = _bdot(s, s) if scale is None else _bdot(s, s / scale)
+    sty = _bdot(s, y)
+    yty = _bdot(y, y) if scale is None else _bdot(y, y * scale)
     pos = sty > 0
     safe_sty = torch.where(pos, sty, torch.ones_like(sty))
     g1 = sts / safe_sty
@@ -310,8 +315,11 @@ def _spg_core(
     gamma_small: float,
     max_ls: int,
     check_first: bool = False,
+    scale: Tensor | None = None,
 ) -> _SPGState:
-    """Algorithm 2 on a batch; problems with ``active0 == False`` are left untouched."""
+    """Algorithm 2 on a batch; problems with ``active0 == False`` are left untouched; ``scale``: the
+    diagonal metric of :func:`spg` (None: Euclidean)."""
+    D = 1.0 if scale is None else scale
     bs = x0.shape[:-1]
     zeros = torch.zeros(bs, dtype=torch.long, device=x0.device)
     n_f, n_j, iters = zeros.clone(), zeros.clone(), zeros.clone()
@@ -323,10 +331,10 @@ def _spg_core(
     if check_first and not (torch.isfinite(fx[active0]).all() and torch.isfinite(gx[active0]).all()):
         raise ValueError("the objective or its gradient is NaN/inf at x0")
     # Initial spectral step heuristic (Section 3.3.1): x̄₀ = x₀ − γ_small ∇f(x₀), one more gradient.
-    xb = x - gamma_small * gx
+    xb = x - gamma_small * D * gx
     gb = grad(xb)
     n_j += active0.long()
-    gamma = spectral_step(xb - x, gb - gx, gamma_min, gamma_max)
+    gamma = spectral_step(xb - x, gb - gx, gamma_min, gamma_max, scale)
     hist = fx.unsqueeze(-1).expand(*bs, memory).clone()  # last M objective values
     active = active0.clone()
     converged = torch.zeros_like(active0)
@@ -340,14 +348,14 @@ def _spg_core(
         pg_hist.append(pg)
         if not bool(active.any()) or int(iters.max()) >= max_iter:
             break
-        d = proj(x - gamma.unsqueeze(-1) * gx) - x  # Eq. (3.4)
+        d = proj(x - gamma.unsqueeze(-1) * D * gx) - x  # Eq. (3.4) (in the metric D⁻¹ when scaled)
         x_new, f_new, _, n_ls, ok = nonmonotone_line_search(
             fun, x, d, fx, gx, hist.amax(-1), active, beta, max_ls
         )
         n_f += n_ls
         g_new = grad(x_new)
         n_j += ok.long()
-        gamma_new = spectral_step(x_new - x, g_new - gx, gamma_min, gamma_max)
+        gamma_new = spectral_step(x_new - x, g_new - gx, gamma_min, gamma_max, scale)
         m = ok.unsqueeze(-1)
         x = torch.where(m, x_new, x)
         gx = torch.where(m, g_new, gx)
@@ -357,6 +365,25 @@ def _spg_core(
         iters += active.long()
         active = active & ok  # a failed line search stops that problem (not converged)
     return _SPGState(x, fx, converged, iters, n_f, n_j, f_hist, pg_hist)
+
+
+def _check_scale(scale: Tensor, x0: Tensor, project) -> Tensor:
+    """``scale`` broadcast to ``x0``'s shape; positive, finite, and only with a separable projection."""
+    from control.projections import Bounds, BoxInside
+
+    if not isinstance(scale, Tensor) or not scale.is_floating_point():
+        raise TypeError(f"scale must be a floating-point torch.Tensor, got {type(scale).__name__}")
+    if not (project is None or isinstance(project, (BoxInside, Bounds)) or getattr(project, "separable", False)):
+        raise ValueError(
+            "scale (a diagonal metric) keeps the projection exact only for separable sets: project must be "
+            f"None, Bounds, BoxInside or a callable with separable = True, got {type(project).__name__}"
+        )
+    if not bool(torch.isfinite(scale).all()) or not bool((scale > 0).all()):
+        raise ValueError("scale must be positive and finite")
+    try:
+        return scale.to(x0).expand_as(x0)
+    except RuntimeError as e:
+        raise ValueError(f"scale must broadcast to x0's shape {tuple(x0.shape)}, got {tuple(scale.shape)}") from e
 
 
 def _autograd_grad(fun: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
@@ -383,8 +410,19 @@ def spg(
     gamma_max: float = 1e10,
     gamma_small: float = 1e-7,
     max_line_search: int = 60,
+    scale: Tensor | None = None,
 ) -> SPGResult:
     """Spectral projected gradient descent, Algorithm 2, on min f(x) s.t. x ∈ C (Eq. 3.2).
+
+    ``scale`` (beyond the thesis, issue 12): a positive diagonal D ``(*B, n)`` (e.g. the inverse of a
+    Hessian diagonal, :func:`control.shooting.gauss_newton_diagonal`). Algorithm 2 then runs on
+    ``y = D^{-1/2} x``: steps ``Π(x − γ D ∇f) − x`` and the spectral steps of
+    :func:`spectral_step` in that metric. The projection stays exact only when C is separable — a
+    box, whose projection in any diagonal metric is the same clipping — so ``scale`` needs
+    ``project`` to be None, :class:`~control.projections.Bounds`,
+    :class:`~control.projections.BoxInside`, or a callable with the
+    attribute ``separable = True``; anything else raises ``ValueError``. The stopping test is the
+    unscaled one below, so scaled and unscaled runs stop by the same rule.
 
     Args:
         fun: objective ``(*B, n) -> (*B,)``; each problem's value may depend only on its own row.
@@ -401,11 +439,13 @@ def spg(
     _check_x0(x0)
     _check_positive(eps=eps, memory=memory, beta=beta, gamma_small=gamma_small)
     proj = _as_project(project, "project")
+    if scale is not None:
+        scale = _check_scale(scale, x0, project)
     g = grad if grad is not None else _autograd_grad(fun)
     active = torch.ones(x0.shape[:-1], dtype=torch.bool, device=x0.device)
     st = _spg_core(
         fun, g, proj, x0.detach(), active, eps, max_iter, int(memory), beta,
-        gamma_min, gamma_max, gamma_small, max_line_search, check_first=True,
+        gamma_min, gamma_max, gamma_small, max_line_search, check_first=True, scale=scale,
     )  # fmt: skip
     hist = {"f": torch.stack(st.f_hist), "pg": torch.stack(st.pg_hist)}
     return SPGResult(st.x, st.f, st.converged, st.iterations, st.n_f, st.n_j, hist)

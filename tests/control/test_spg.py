@@ -246,3 +246,74 @@ def test_bad_inputs():
         spg(f, torch.zeros(1, 3, dtype=DT), eps=0.0)
     with pytest.raises(ValueError, match="one value per problem"):
         alspg(lambda x: x, torch.zeros(1, 3, dtype=DT))
+
+
+def test_diagonally_scaled_spg_on_an_ill_conditioned_box_qp():
+    """A diagonal metric (issue 12) on a badly scaled box QP: the same solution as cvxpy, far fewer
+    iterations than the Euclidean SPG under the same stopping test."""
+    g = torch.Generator().manual_seed(3)
+    n = 30
+    d = torch.logspace(0, 4, n, dtype=DT)  # Hessian diagonal over 4 decades
+    M = torch.randn(n, n, generator=g, dtype=DT) * 0.05
+    Q = torch.diag(d) + d.sqrt()[:, None] * (M @ M.T) * d.sqrt()[None, :]
+    q = torch.randn(n, generator=g, dtype=DT) * d
+
+    def f(x):
+        return 0.5 * ((x @ Q) * x).sum(-1) + x @ q
+
+    box = Bounds(-0.5, 0.5)
+    plain = spg(f, torch.zeros(n, dtype=DT), box, eps=1e-8, max_iter=20000)
+    scaled = spg(f, torch.zeros(n, dtype=DT), box, eps=1e-8, max_iter=20000, scale=1.0 / torch.diagonal(Q))
+    ref = _cvx(Q.numpy(), q.numpy(), lambda x: [x >= -0.5, x <= 0.5])
+    assert plain.converged and scaled.converged
+    np.testing.assert_allclose(scaled.x.numpy(), ref, atol=1e-6)
+    np.testing.assert_allclose(plain.x.numpy(), ref, atol=1e-6)
+    assert int(scaled.iterations) * 5 < int(plain.iterations)
+
+
+def test_scale_needs_a_separable_projection():
+    def f(x):
+        return (x**2).sum(-1)
+
+    with pytest.raises(ValueError, match="separable"):
+        spg(f, torch.ones(3, dtype=DT), SecondOrderCone(), scale=torch.ones(3, dtype=DT))
+    with pytest.raises(ValueError, match="positive"):
+        spg(f, torch.ones(3, dtype=DT), None, scale=-torch.ones(3, dtype=DT))
+    with pytest.raises(ValueError, match="broadcast"):
+        spg(f, torch.ones(3, dtype=DT), None, scale=torch.ones(4, dtype=DT))
+
+
+def test_gauss_newton_diagonal_equals_the_exact_hessian_diagonal_of_an_lq_problem():
+    from control.projections import BoxInside
+    from control.shooting import LinearDynamics, gauss_newton_diagonal, solve_shooting
+
+    g = torch.Generator().manual_seed(4)
+    T, n, m = 12, 4, 2
+    A = torch.eye(n, dtype=DT) + 0.1 * torch.randn(n, n, generator=g, dtype=DT)
+    B = torch.randn(n, m, generator=g, dtype=DT)
+    W = torch.rand(T, n, generator=g, dtype=DT) + 0.1  # time-varying diagonal state weights
+    goal = torch.randn(n, generator=g, dtype=DT)
+    f = LinearDynamics(A, B)
+    x0 = torch.randn(n, generator=g, dtype=DT)
+
+    def cost(x, u):
+        return 0.5 * (W * (x - goal) ** 2).sum((-1, -2)) + 0.05 * (u**2).sum((-1, -2)) + (x[..., -1, 0] ** 2)
+
+    def obj(v):
+        from control.shooting import rollout
+
+        u = v.reshape(T, m)
+        return cost(rollout(f, x0, u), u)
+
+    u0 = torch.randn(T, m, generator=g, dtype=DT)
+    H = torch.autograd.functional.hessian(obj, u0.reshape(-1))
+    np.testing.assert_allclose(gauss_newton_diagonal(f, x0, u0, cost).reshape(-1).numpy(),
+                               torch.diagonal(H).numpy(), rtol=1e-10)  # fmt: skip
+    # scaled shooting reaches the unscaled optimum
+    kw = dict(control_set=BoxInside(0.5), eps=1e-9, max_iter=5000)
+    a = solve_shooting(f, x0, torch.zeros(T, m, dtype=DT), cost, **kw)
+    b = solve_shooting(f, x0, torch.zeros(T, m, dtype=DT), cost, scaling="gauss_newton", **kw)
+    assert a.converged and b.converged
+    np.testing.assert_allclose(b.u.numpy(), a.u.numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="scaling"):
+        solve_shooting(f, x0, torch.zeros(T, m, dtype=DT), cost, scaling="newton")
