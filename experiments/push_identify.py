@@ -12,6 +12,13 @@ support of :class:`~experiments.scenes.pushing.PushingSceneConfig` (``"box"``: t
 ``c``, and the ratio of the slider's rotation in the scene to the model's (median) at the model's
 ``c``.
 
+Sensitivity of the plan (``sensitivity`` in the JSON): the model itself as the plant with
+``c × (1 + δ)``, open loop and with the plan's feedback law ``û + K (x − x̂)`` (Eq. 6.3), final
+errors and the first step at which the state leaves the plan by more than 1 mm, with the plan's
+contact coordinates there (``p_y`` along the face, the gap to the face) — where the plan crosses a
+discontinuity of the hybrid model (a face corner ``|p_y| = r_s``, or a push from inside the
+contact tolerance), a tiny model change flips the contact mode.
+
 ``python -m experiments.push_identify [--quick] [--out DIR] [--plan-iters N] [--stride S]``
 """
 
@@ -29,7 +36,7 @@ from experiments.common import experiment_parser, save_results, single_threaded,
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 from experiments.scenes.pushing import PushingScene, PushingSceneConfig
 
-__all__ = ["transitions", "fit_c", "main"]
+__all__ = ["transitions", "fit_c", "sensitivity", "main"]
 
 NAME = "push_identify"
 SUPPORTS = ("box", "grid")
@@ -76,6 +83,36 @@ def fit_c(s0: torch.Tensor, u: torch.Tensor, s1: torch.Tensor, dt: float, cs: np
     }  # fmt: skip
 
 
+def sensitivity(plan_x: torch.Tensor, plan_u: torch.Tensor, K: torch.Tensor, dt: float, deltas) -> list[dict]:
+    """The model as the plant with ``c × (1 + δ)``: open loop and feedback (6.3) replays of a plan.
+
+    Args:
+        plan_x ``(T+1, 7)``, plan_u ``(T, 2)``, K ``(T, 2, 7)``; dt [s]; deltas: relative changes of c.
+    """
+    from control.dynamics import _push_frames
+
+    base = replace(PUSHING_PARAMS, project_contact=True)
+    _, _, px, py, _, _ = _push_frames(plan_x, base)
+    gap = -px - (base.r_s + base.r_p)
+    out = []
+    for delta in deltas:
+        p = replace(base, c=base.c * (1 + delta))
+        row: dict = {"delta": float(delta)}
+        for law in ("open_loop", "feedback"):
+            x, dev = plan_x[0].clone(), []
+            for t in range(plan_u.shape[0]):
+                u = plan_u[t] + (K[t] @ (x - plan_x[t]) if law == "feedback" else 0.0)
+                x = pusher_slider_step(x, u, dt, p)
+                dev.append(float((x[:2] - plan_x[t + 1, :2]).norm()))
+            dev = np.array(dev)
+            first = int(np.argmax(dev > 1e-3)) if (dev > 1e-3).any() else None
+            row[law] = {"final_error": (x[:3] - plan_x[-1, :3]).tolist(), "first_step_off_1mm": first,
+                        "plan_p_y_there_m": None if first is None else float(py[first]),
+                        "plan_gap_there_m": None if first is None else float(gap[first])}  # fmt: skip
+        out.append(row)
+    return out
+
+
 @single_threaded
 def main(argv: list[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__)
@@ -96,16 +133,23 @@ def main(argv: list[str] | None = None) -> dict:
     for support in SUPPORTS:
         s0, u, s1 = transitions(plan.x[0], plan.u[0], prob.dt, support, stride)
         fits[support] = fit_c(s0, u, s1, prob.dt, cs)
+    sens = sensitivity(plan.x[0], plan.u[0], plan.K[0], prob.dt, (0.0, 1e-4, 1e-3, 1e-2, 0.3))
     metrics = {
         "config": {"plan_iters": iters, "stride": stride, "quick": args.quick, "dt": prob.dt,
-                   "model_c": params.c, "r_s": params.r_s},  # fmt: skip
+                   "model_c": params.c, "r_s": params.r_s, "contact_tol": params.contact_tol},  # fmt: skip
         "fits": fits,
+        "sensitivity": sens,
+        "plan_final": plan.x[0, -1, :3].tolist(),
         "wall_s": time.perf_counter() - start,
     }
     save_results(args.out, NAME, metrics, _figure(metrics))
     for s, f in fits.items():
         print(f"{s}: best c = {f['best_c']:.4f} m (error {f['best_error_m'] * 1e3:.3f} mm per step), "
               f"rotation scene/model at the model's c {f['rotation_ratio_model_c']:.2f}")  # fmt: skip
+    for r in sens:
+        fb = r["feedback"]
+        print(f"model plant c x (1 + {r['delta']:g}): open loop off by {np.round(r['open_loop']['final_error'], 3)}, "
+              f"feedback {np.round(fb['final_error'], 3)} (off 1 mm at step {fb['first_step_off_1mm']})")  # fmt: skip
     return metrics
 
 
