@@ -173,6 +173,41 @@ def _box_qp(H, g, lo, hi, x, side, max_iter, tol, n_alpha, armijo):  # pragma: n
 
 
 @njit(cache=True)
+def _q_matrices(V, At, Bt, lxx, lux, luu, VA, VB, Qxx, Qux, Quu):  # pragma: no cover - compiled
+    """The matrix blocks of the Q-function: ``Q_xx = l_xx + AᵀVA``, ``Q_ux = l_ux + BᵀVA``,
+    ``Q_uu = l_uu + BᵀVB`` (``VA = V A``, ``VB = V B`` kept for the caller)."""
+    n, m = Bt.shape
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for p in range(n):
+                s += V[i, p] * At[p, j]
+            VA[i, j] = s
+        for j in range(m):
+            s = 0.0
+            for p in range(n):
+                s += V[i, p] * Bt[p, j]
+            VB[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = lxx[i, j]
+            for p in range(n):
+                s += At[p, i] * VA[p, j]
+            Qxx[i, j] = s
+    for i in range(m):
+        for j in range(n):
+            s = lux[i, j]
+            for p in range(n):
+                s += Bt[p, i] * VA[p, j]
+            Qux[i, j] = s
+        for j in range(m):
+            s = luu[i, j]
+            for p in range(n):
+                s += Bt[p, i] * VB[p, j]
+            Quu[i, j] = s
+
+
+@njit(cache=True)
 def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use_warm,
              K, k, dV, ok, side):  # fmt: skip  # pragma: no cover - compiled
     N, T, n, m = B.shape
@@ -202,42 +237,17 @@ def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use
         dV[b, 1] = 0.0
         for t in range(T - 1, -1, -1):
             At, Bt = A[b, t], B[b, t]
-            for i in range(n):  # VA = V A, VB = V B
-                for j in range(n):
-                    s = 0.0
-                    for p in range(n):
-                        s += V[i, p] * At[p, j]
-                    VA[i, j] = s
-                for j in range(m):
-                    s = 0.0
-                    for p in range(n):
-                        s += V[i, p] * Bt[p, j]
-                    VB[i, j] = s
-            for i in range(n):  # Q_xx = l_xx + AᵀVA, Q_x = l_x + Aᵀv
+            _q_matrices(V, At, Bt, lxx[b, t], lux[b, t], luu[b, t], VA, VB, Qxx, Qux, Quu)
+            for i in range(n):  # Q_x = l_x + Aᵀv
                 s = lx[b, t, i]
                 for p in range(n):
                     s += At[p, i] * v[p]
                 Qx[i] = s
-                for j in range(n):
-                    s = lxx[b, t, i, j]
-                    for p in range(n):
-                        s += At[p, i] * VA[p, j]
-                    Qxx[i, j] = s
-            for i in range(m):  # Q_ux = l_ux + BᵀVA, Q_uu = l_uu + BᵀVB, Q_u = l_u + Bᵀv
+            for i in range(m):  # Q_u = l_u + Bᵀv
                 s = lu[b, t, i]
                 for p in range(n):
                     s += Bt[p, i] * v[p]
                 Qu[i] = s
-                for j in range(n):
-                    s = lux[b, t, i, j]
-                    for p in range(n):
-                        s += Bt[p, i] * VA[p, j]
-                    Qux[i, j] = s
-                for j in range(m):
-                    s = luu[b, t, i, j]
-                    for p in range(n):
-                        s += Bt[p, i] * VB[p, j]
-                    Quu[i, j] = s
             for i in range(m):
                 for j in range(m):
                     H[i, j] = Quu[i, j] + (mu[b] if i == j else 0.0)
@@ -327,34 +337,7 @@ def _riccati_shared(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, K, k, dV, ok):  # p
     for t in range(T - 1, -1, -1):
         At[:, :] = A[0, t]
         Bt[:, :] = B[0, t]
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for p in range(n):
-                    s += V[i, p] * At[p, j]
-                VA[i, j] = s
-            for j in range(m):
-                s = 0.0
-                for p in range(n):
-                    s += V[i, p] * Bt[p, j]
-                VB[i, j] = s
-        for i in range(n):
-            for j in range(n):
-                s = lxx[0, t, i, j]
-                for p in range(n):
-                    s += At[p, i] * VA[p, j]
-                Qxx[i, j] = s
-        for i in range(m):
-            for j in range(n):
-                s = lux[0, t, i, j]
-                for p in range(n):
-                    s += Bt[p, i] * VA[p, j]
-                Qux[i, j] = s
-            for j in range(m):
-                s = luu[0, t, i, j]
-                for p in range(n):
-                    s += Bt[p, i] * VB[p, j]
-                Quu[i, j] = s
+        _q_matrices(V, At, Bt, lxx[0, t], lux[0, t], luu[0, t], VA, VB, Qxx, Qux, Quu)
         for i in range(m):
             for j in range(m):
                 H[i, j] = Quu[i, j] + (mu[0] if i == j else 0.0)
