@@ -33,15 +33,14 @@ class PushingSceneConfig:
 
     ``support``: how the slider rests on the table. ``"box"``: the box's own face — PyBullet then
     touches the table at (up to) the four corners, a pressure distribution whose limit surface has
-    ``c = m_max/f_max ≈ √2 r_s`` instead of the model's uniform-pressure ``0.383 · 2 r_s``. Measured
-    one step at a time along a WS-DDP plan (the scene reset to the plan's state, one warm-up step,
-    then one 50 ms step compared with the model's Euler step): the slider turns 0.61× as much as the
-    model predicts, and of c ∈ {0.046, 0.06, 0.085, 0.12} m, ``c = √2 r_s = 0.085`` fits best
-    (1.12×). ``"grid"`` (default): the box floats ``support_gap`` above the table on a
+    ``c = m_max/f_max ≈ √2 r_s`` instead of the model's uniform-pressure ``0.383 · 2 r_s``.
+    ``"grid"`` (default): the box floats ``support_gap`` above the table on a
     ``support_grid × support_grid`` grid of spheres of radius ``support_radius`` at the cell centres
-    of its footprint, closer to the uniform pressure the model (Appendix A.1) assumes: 0.81× with
-    the model's c, best fit ``c = 0.06`` m (the contact is statically indeterminate: at rest 17 of
-    the 64 spheres carry the load). ``python -m experiments.push_identify`` measures the fit.
+    of its footprint, closer to the uniform pressure the model (Appendix A.1) assumes (the contact is
+    statically indeterminate: at rest 17 of the 64 spheres carry the load). Measured by
+    ``python -m experiments.push_identify`` (one-step replays along a WS-DDP plan): with the model's
+    c the slider turns 0.61× (box) and 0.81× (grid) as much as the model predicts; the best-fitting
+    c is 0.080 m (box, 0.175 mm error per 50 ms step) and 0.060 m (grid, 0.113 mm).
     """
 
     r_s: float = 0.06
