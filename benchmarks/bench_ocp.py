@@ -45,6 +45,7 @@ import torch
 from control.dynamics import double_integrator
 from control.ilqr import QuadraticRunningCost, QuadraticTerminalCost, ilqr
 from control.shooting import LinearDynamics
+from experiments.common import atomic_write_json
 
 D = torch.float64
 N_JOINTS, DT, U_MAX = 7, 0.01, 2.0
@@ -219,8 +220,6 @@ def main(argv=None) -> None:
             print(line, flush=True)
             results.append(r)
             if args.json:  # rewritten after every case, so a stopped run keeps what it measured
-                from experiments.common import atomic_write_json
-
                 atomic_write_json(args.json, {"crocoddyl": crocoddyl.__version__, "torch": torch.__version__,
                                               "threads": torch.get_num_threads(), "cases": results})  # fmt: skip
 

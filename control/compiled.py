@@ -266,7 +266,7 @@ def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use
             else:
                 for i in range(m):
                     kt[i] = warm[b, t, i] if use_warm else 0.0
-                _box_qp(H, Qu, lo[b, t], hi[b, t], kt, st, 50, 1e-11, 20, 0.1)
+                _box_qp(H, Qu, lo[b, t], hi[b, t], kt, st, 50, 1e-11, 20, 0.1)  # box_qp's defaults
                 for i in range(m):
                     free[i] = st[i] == 0
                 if not _free_solve(H, free, S[:, :n], Hf, L):
@@ -369,7 +369,7 @@ def _riccati_shared(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, K, k, dV, ok):  # p
             for j in range(n):
                 s = Qxx[i, j]
                 for p in range(m):
-                    s += S[p, i] * (QK[p, j] + Qux[p, j]) - S[p, i] * Qux[p, j] - Qux[p, i] * S[p, j]
+                    s += S[p, i] * QK[p, j] - Qux[p, i] * S[p, j]  # SᵀQ_uu S − SᵀQ_ux − Q_uxᵀS
                 V[i, j] = s
         # the vector recursion of every problem (rows)
         QU[:, :] = lu[t] + np.dot(v, Bt)

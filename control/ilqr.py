@@ -132,8 +132,7 @@ class QuadraticRunningCost:
         self.r = R.new_zeros(m) if r is None else r
 
     def __call__(self, x: Tensor, u: Tensor, t: Tensor | None = None) -> Tensor:
-        gx = torch.addmm(self.q, x.reshape(-1, x.shape[-1]), self.Q, alpha=0.5).reshape(x.shape) if self.q.ndim == 1 \
-            else 0.5 * x @ self.Q + self.q  # fmt: skip
+        gx = 0.5 * x @ self.Q + self.q
         if self._cross:
             gx = gx + u @ self.N.mT
         return (gx * x).sum(-1) + ((0.5 * u @ self.R + self.r) * u).sum(-1)
@@ -149,9 +148,9 @@ class QuadraticRunningCost:
         quad = (xt @ x * self.Q).sum((-1, -2)) + (u.transpose(-1, -2) @ u * self.R).sum((-1, -2))
         if self._cross:
             quad = quad + 2 * (xt @ u * self.N).sum((-1, -2))
-        lin = (x.sum(-2) * self.q.squeeze(-2) if self.q.ndim >= 2 else x.sum(-2) @ self.q).reshape(*x.shape[:-2], -1)
-        lin = lin.sum(-1) + (u.sum(-2) * (self.r.squeeze(-2) if self.r.ndim >= 2 else self.r)).sum(-1)
-        return 0.5 * quad + lin
+        q = self.q.squeeze(-2) if self.q.ndim >= 2 else self.q  # constant in time: one row
+        r = self.r.squeeze(-2) if self.r.ndim >= 2 else self.r
+        return 0.5 * quad + (x.sum(-2) * q).sum(-1) + (u.sum(-2) * r).sum(-1)
 
     def derivatives(self, x: Tensor, u: Tensor, t: Tensor | None = None) -> tuple[Tensor, ...]:
         """``l_x (..., n), l_u (..., m), l_xx (..., n, n), l_ux (..., m, n), l_uu (..., m, m)``."""

@@ -219,6 +219,14 @@ class ShootingResult:
     solver: SPGResult | ALSPGResult
 
 
+def _linearized_rollout(dynamics: Dynamics, x0: Tensor, u: Tensor, jacobians: Jacobians | None):
+    """States x₁ … x_T (no grad) and the Jacobians A_t, B_t at (x_t, u_t), t = 0 … T−1."""
+    with torch.no_grad():
+        xs = rollout(dynamics, x0, u)
+    A, B = linearize(dynamics, torch.cat([x0.unsqueeze(-2), xs[..., :-1, :]], -2), u, jacobians)
+    return xs, A, B
+
+
 def gauss_newton_diagonal(
     dynamics: Dynamics,
     x0: Tensor,
@@ -242,10 +250,8 @@ def gauss_newton_diagonal(
         jacobians: optional analytic Jacobians of f (see :func:`linearize`).
     """
     x0, u = x0.detach(), u.detach()
-    with torch.no_grad():
-        xs = rollout(dynamics, x0, u)
+    xs, A, B = _linearized_rollout(dynamics, x0, u, jacobians)
     dx, du = xs.shape[-1], u.shape[-1]
-    A, B = linearize(dynamics, torch.cat([x0.unsqueeze(-2), xs[..., :-1, :]], -2), u, jacobians)
     with torch.enable_grad():
         xl, ul = xs.clone().requires_grad_(True), u.clone().requires_grad_(True)
         gx, gu = torch.autograd.grad(cost(xl, ul).sum(), (xl, ul), create_graph=True)
@@ -327,10 +333,7 @@ def solve_shooting(
 
     def value_and_vjp(v: Tensor):
         u = unflat(v.detach())
-        with torch.no_grad():
-            xs = rollout(dynamics, x0, u)  # (*B, T, dx)
-        x_prev = torch.cat([x0.unsqueeze(-2), xs[..., :-1, :]], -2)
-        A, B = linearize(dynamics, x_prev, u, jacobians)
+        xs, A, B = _linearized_rollout(dynamics, x0, u, jacobians)  # (*B, T, dx), Jacobians along it
         with torch.enable_grad():
             xl = xs.clone().requires_grad_(True)
             ul = u.clone().requires_grad_(True)

@@ -43,7 +43,7 @@ import torch
 from torch import Tensor
 
 from control.options import Option
-from control.projections import Projection, ZeroSet
+from control.projections import Bounds, BoxInside, Projection, ZeroSet
 
 __all__ = [
     "Constraint",
@@ -369,8 +369,6 @@ def _spg_core(
 
 def _check_scale(scale: Tensor, x0: Tensor, project) -> Tensor:
     """``scale`` broadcast to ``x0``'s shape; positive, finite, and only with a separable projection."""
-    from control.projections import Bounds, BoxInside
-
     if not isinstance(scale, Tensor) or not scale.is_floating_point():
         raise TypeError(f"scale must be a floating-point torch.Tensor, got {type(scale).__name__}")
     if not (project is None or isinstance(project, (BoxInside, Bounds)) or getattr(project, "separable", False)):

@@ -34,6 +34,7 @@ from control.dynamics import pusher_slider_step
 from control.pushing import PUSHING_PARAMS, DemoGuidedPushing, plan_push
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.push_demonstrator import DEMO_PATH, load_demos
+from experiments.push_tracking import TARGET
 from experiments.scenes.pushing import PushingScene, PushingSceneConfig
 
 __all__ = ["transitions", "fit_c", "sensitivity", "main"]
@@ -124,8 +125,6 @@ def main(argv: list[str] | None = None) -> dict:
     start = time.perf_counter()
     params = replace(PUSHING_PARAMS, project_contact=True)
     prob = DemoGuidedPushing(load_demos(str(DEMO_PATH)), params=params)
-    from experiments.push_tracking import TARGET
-
     plan = plan_push(torch.tensor([TARGET], dtype=torch.float64), prob, "ws", max_iter=iters,
                      max_line_search=3 if args.quick else 6)  # fmt: skip
     cs = np.round(np.linspace(0.03, 0.12, 7 if args.quick else 19), 4)
