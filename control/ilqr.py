@@ -21,7 +21,13 @@ successful step.
 Control bounds (control-bounded DDP, Tassa, Mansard & Todorov, ICRA 2014): ``k_t`` solves the box QP
 ``min ½kᵀQ_uu k + Q_uᵀk, u_lower − û_t ≤ k ≤ u_upper − û_t`` (:func:`control.boxqp.box_qp`), the rows
 of ``K_t`` of clamped controls are zero and its free rows are ``−Q_ff⁻¹ Q_fx``; the forward pass
-clamps the controls.
+clamps the controls. With ``bounded_start="saturated"`` (the default) the first iteration is a
+saturated-LQR step instead: the unconstrained Riccati gains, with the controls clamped inside the
+closed-loop rollout, accepted at the longest ``α`` that lowers the cost (else skipped). From zero
+controls the box-DDP pass clamps nearly every control of a problem whose unconstrained optimum
+violates the bounds, its value functions then carry no feedback, and its first steps pass the
+Armijo test only at small ``α``; the saturated closed loop lands near the bounded optimum in one step.
+Crocoddyl's BoxFDDP takes the same step while its iterate is flagged infeasible (its usual start).
 
 Recursions (``recursion``): ``"sequential"`` runs the textbook per-step loops; ``"scan"`` the
 parallel-in-time ones of :mod:`control.scan` (the Riccati pass by the associative scan of Särkkä &
@@ -282,6 +288,7 @@ def ilqr(
     jacobians: Jacobians | None = None,
     recursion: str = "auto",
     line_search: str = "auto",
+    bounded_start: str = "saturated",
 ) -> ILQRResult:
     """Solve Eqs. (6.1)–(6.2) with iLQR (control-bounded DDP with bounds) and return Eq. (6.3).
 
@@ -319,6 +326,9 @@ def ilqr(
             so they must not close over per-problem tensors) or ``"auto"`` (parallel when the
             rollouts are linear scans, else sequential). The accepted step is the same in all
             modes: the longest one that passes the Armijo test.
+        bounded_start: with bounds, ``"saturated"`` (first iteration a saturated-LQR step, see the
+            module docstring; it counts as an iteration when some problem takes it) or ``"box"``
+            (box-DDP from the first iteration). Ignored without bounds.
 
     Returns:
         :class:`ILQRResult`.
@@ -326,6 +336,8 @@ def ilqr(
     _check_inputs(x0, u_init)
     if line_search not in ("auto", "sequential", "parallel"):
         raise ValueError(f"line_search must be 'auto', 'sequential' or 'parallel', got {line_search!r}")
+    if bounded_start not in ("saturated", "box"):
+        raise ValueError(f"bounded_start must be 'saturated' or 'box', got {bounded_start!r}")
     for name, v in (("max_iter", max_iter), ("max_line_search", max_line_search)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -349,7 +361,8 @@ def ilqr(
     p.parallel_ls = line_search == "parallel" or (line_search == "auto" and p.linear and p.scan)
     with torch.no_grad():
         res = _solve(p, x0.detach().reshape(-1, n), u_init.detach().reshape(-1, T, m), max_iter, tol, rtol,
-                     mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search)  # fmt: skip
+                     mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search,
+                     bounded_start == "saturated")  # fmt: skip
     if graph:  # graph-connected x, cost, K, k at the solution (issue 15), by torch recursions
         p.compiled = False
         res.x = rollout(dynamics, x0.reshape(-1, n), res.u)
@@ -704,7 +717,49 @@ def _pick(v: Tensor, first: Tensor) -> Tensor:
     return v.gather(0, idx).squeeze(0)
 
 
-def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search):
+def _saturated_step(p: _Problem, x, u, J, mu, alphas):
+    """The saturated-LQR first step of box-DDP (module docstring): unconstrained gains, controls
+    clamped in the closed-loop rollout, the longest ``α`` that lowers the cost.
+
+    Returns x, u, J (taken where accepted), took (N,) bool, accepted α (N,), n_f, n_j per problem."""
+    derivs = p.derivatives(x, u)
+    bounds, p.bounds = p.bounds, None
+    try:
+        K, k, _, _, ok = p.backward(derivs, u, mu)
+    finally:
+        p.bounds = bounds
+    p.last_side = None  # the box pass that follows starts its QPs cold
+    N = x.shape[0]
+    searching = ok.clone()
+    n_f = torch.zeros(N, dtype=torch.long, device=x.device)
+    alpha_taken = torch.full((N,), math.nan, dtype=x.dtype, device=x.device)
+    # The scan path's bounded linear trial clamps the unclamped closed loop's controls; the
+    # saturated step needs the clamps inside the loop, so it rolls out step by step there.
+    by_step = p.linear and p.scan and not p.compiled
+    chunks = [alphas] if p.linear and p.compiled else [alphas[i : i + 1] for i in range(alphas.numel())]
+    for a in chunks:
+        a2 = a[:, None].expand(a.shape[0], N)
+        if by_step:
+            xc, uc = (v.unsqueeze(0) for v in _forward(p.f, x, u, K, k, a2[0], p.bounds))
+        else:
+            xc, uc = p.trial(x, u, K, k, a2)  # clamps inside the closed loop
+        Jc = trajectory_cost(p.lt, p.lT, xc, uc)  # (S, N)
+        n_f = n_f + searching.long() * a.shape[0]
+        acc = searching & torch.isfinite(Jc) & (Jc < J)
+        any_acc, first = acc.any(0), acc.to(torch.int8).argmax(0)
+        x = torch.where(any_acc[:, None, None], _pick(xc, first), x)
+        u = torch.where(any_acc[:, None, None], _pick(uc, first), u)
+        J = torch.where(any_acc, _pick(Jc, first), J)
+        alpha_taken = torch.where(any_acc, a[first], alpha_taken)
+        searching = searching & ~any_acc
+        if not bool(searching.any()):
+            break
+    took = ok & ~searching
+    return x, u, J, took, alpha_taken, n_f, torch.ones(N, dtype=torch.long, device=x.device)
+
+
+def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_factor, armijo, max_line_search,
+           saturated_start=True):  # fmt: skip
     N = x0.shape[0]
     dev, dt = x0.device, x0.dtype
     if p.bounds is not None:
@@ -728,7 +783,14 @@ def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_
     moved = active.clone()  # problems whose nominal changed since the last linearisation
     derivs = None
     alphas = 0.5 ** torch.arange(max_line_search, dtype=dt, device=dev)  # (S,)
-    for it in range(max_iter + 1):
+    first_it = 0
+    if p.bounds is not None and saturated_start:
+        x, u, J, took, a0, df, dj = _saturated_step(p, x, u, J, mu, alphas)
+        n_f, n_j = n_f + df, n_j + dj
+        if bool(took.any()):
+            first_it = iterations = 1
+            history.append({"cost": J.clone(), "mu": mu.clone(), "alpha": a0})
+    for it in range(first_it, max_iter + 1):
         if bool(moved.any()):
             derivs = p.derivatives(x, u)
             n_j = n_j + moved.long()

@@ -282,8 +282,9 @@ def test_quadratic_cost_derivatives_match_autodiff():
         np.testing.assert_allclose(a.numpy(), b.expand_as(a).numpy(), atol=1e-12)
 
 
+@pytest.mark.parametrize("start", ["saturated", "box"])
 @pytest.mark.parametrize("recursion", ["scan", "compiled", pytest.param("sequential", marks=pytest.mark.slow)])
-def test_box_ddp_matches_cvxpy(recursion):
+def test_box_ddp_matches_cvxpy(recursion, start):
     import cvxpy as cp
 
     if recursion == "compiled":
@@ -293,8 +294,10 @@ def test_box_ddp_matches_cvxpy(recursion):
     x0 = torch.tensor([0.2, 0.3, -0.1, 0.4], dtype=D)
     umax = 1.5
     res = ilqr(f, run, term, x0, torch.zeros(T, 2, dtype=D), tol=1e-12, rtol=0.0, max_iter=200,
-               u_lower=-umax, u_upper=umax, recursion=recursion)  # fmt: skip
+               u_lower=-umax, u_upper=umax, recursion=recursion, bounded_start=start)  # fmt: skip
     assert res.converged
+    costs = torch.stack([h["cost"] for h in res.history])
+    assert (costs[1:] <= costs[:-1]).all()  # monotone, the saturated step included
     An, Bn, Qn, QTn, Rn, xgn = (v.numpy() for v in (A, B, Q, QT, R, xg))
     X, U = cp.Variable((T + 1, 4)), cp.Variable((T, 2))
     cost = sum(0.5 * cp.quad_form(X[t] - xgn, Qn) + 0.5 * cp.quad_form(U[t], Rn) for t in range(T))
@@ -306,6 +309,36 @@ def test_box_ddp_matches_cvxpy(recursion):
     # clamped controls have zero feedback rows
     at_bound = (res.u.abs() >= umax - 1e-12) & (res.k.abs() < 1e-12)
     assert at_bound.any() and (res.K[at_bound].abs().max() == 0)
+
+
+@pytest.mark.parametrize("recursion", ["scan", "sequential", "compiled"])
+def test_saturated_start_is_the_clamped_numpy_lqr_closed_loop(recursion):
+    """bounded_start="saturated": the first iterate is the unconstrained LQR feedback law (numpy's
+    Riccati gains around numpy's least-squares optimum) rolled out with the controls clipped."""
+    if recursion == "compiled":
+        pytest.importorskip("numba")
+    T, umax = 30, 1.5
+    A, B, Q, QT, R, xg, f, run, term = _lq_classes(T)
+    x0 = torch.tensor([0.2, 0.3, -0.1, 0.4], dtype=D)
+    u_ref, K_ref = _numpy_lq_reference(A, B, Q, QT, R, xg, x0, T)
+    assert np.abs(u_ref).max() > 2 * umax  # the unconstrained optimum violates the bounds
+    An, Bn = A.numpy(), B.numpy()
+    x_ref = [x0.numpy()]
+    for t in range(T):
+        x_ref.append(An @ x_ref[-1] + Bn @ u_ref[t])
+    x, u_sat = x0.numpy(), np.zeros((T, 2))
+    for t in range(T):
+        u_sat[t] = np.clip(u_ref[t] + K_ref[t] @ (x - x_ref[t]), -umax, umax)
+        x = An @ x + Bn @ u_sat[t]
+    res = ilqr(f, run, term, x0, torch.zeros(T, 2, dtype=D), max_iter=1, mu_init=0.0, mu_min=0.0,
+               u_lower=-umax, u_upper=umax, recursion=recursion)  # fmt: skip
+    assert res.iterations == 1 and res.history[1]["alpha"] == 1.0
+    np.testing.assert_allclose(res.u.numpy(), u_sat, atol=1e-9)
+    box = ilqr(f, run, term, x0, torch.zeros(T, 2, dtype=D), max_iter=1, mu_init=0.0, mu_min=0.0,
+               u_lower=-umax, u_upper=umax, recursion=recursion, bounded_start="box")  # fmt: skip
+    assert not np.allclose(box.u.numpy(), u_sat, atol=1e-6)  # the option selects a different first step
+    with pytest.raises(ValueError, match="bounded_start"):
+        ilqr(f, run, term, x0, torch.zeros(T, 2, dtype=D), bounded_start="clamp")
 
 
 def test_returned_solution_is_graph_connected():
