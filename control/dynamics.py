@@ -14,6 +14,8 @@ from enum import IntEnum
 
 import torch
 
+from control import compiled_pushing
+
 __all__ = [
     "double_integrator",
     "planar_arm_fk",
@@ -379,6 +381,9 @@ def pusher_slider_step(
 ) -> torch.Tensor:
     """One explicit-Euler step ``x_{t+1} = x_t + dt · g_j(x_t, u_t)`` of Eq. (A.3).
 
+    Float64 CPU tensors outside autograd and ``torch.func`` run the compiled kernel of
+    :mod:`control.compiled_pushing` when numba is installed (the same arithmetic, equal to round-off).
+
     Args:
         x: ``(..., 7)`` (layout in :func:`pusher_slider_xdot`); u: ``(..., 2)``; dt: step [s].
 
@@ -387,6 +392,9 @@ def pusher_slider_step(
     """
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be a positive finite float, got {dt!r}")
+    if compiled_pushing.available(x, u):  # float64 CPU, no autograd / torch.func: machine code
+        _check_push(x, u)
+        return compiled_pushing.step(x, u, dt, params or PusherSliderParams())
     x1 = x + dt * pusher_slider_xdot(x, u, params)
     if params is not None and params.project_contact:
         x1 = _project_onto_face(x1, params)

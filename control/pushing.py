@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import torch
 from torch.func import jvp
 
+from control import compiled_pushing
 from control.dynamics import (
     PusherSliderParams,
     PushMode,
@@ -251,7 +252,11 @@ def pusher_slider_jacobians(
     Forward-mode AD: one ``jvp`` on the batch stacked 9 times (one block per input direction); the
     step is written for any batch shape, so this avoids ``vmap`` (whose per-sample fallbacks for
     the mode selection are slow). Within a mode the derivatives are exact; the mode is held fixed.
+    Float64 CPU tensors outside autograd take the compiled complex-step kernel of
+    :mod:`control.compiled_pushing` when numba is installed (the same derivatives to round-off).
     """
+    if compiled_pushing.available(x, u):
+        return compiled_pushing.jacobians(x, u, dt, params)
     lead = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     xf, uf = x.expand(*lead, 7).reshape(-1, 7), u.expand(*lead, 2).reshape(-1, 2)
     M = xf.shape[0]
