@@ -15,6 +15,10 @@ task is to bring the slider to a goal pose, without constraints (as in the thesi
   by the solver's own test or after ``--mpc-iters`` iterations, the first control applied; the loop
   stops as soon as the slider is within 5 mm and 0.05 rad of the goal.
 
+Both solvers take the same trajectory linearisations (:func:`control.pushing.pusher_slider_jacobians`,
+the mode held fixed) and the same rollouts; with numba installed both are the compiled kernels of
+:mod:`control.compiled_pushing`.
+
 Without constraints ALSPG reduces to SPG (Algorithm 2), which is what
 :func:`control.shooting.solve_shooting` runs; we keep the thesis's label "ALSPG".
 Counting: ``n_f`` = objective evaluations (rollouts), ``n_j`` = trajectory linearisations; the
@@ -33,6 +37,7 @@ import torch
 
 from control.dynamics import PusherSliderParams, pusher_slider_mode, pusher_slider_step
 from control.ilqr import ilqr
+from control.pushing import pusher_slider_jacobians
 from control.shooting import solve_shooting
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
@@ -71,6 +76,10 @@ class PushTask:
     def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return pusher_slider_step(x, u, self.dt, self.params)
 
+    def jacobians(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``A (..., 7, 7)``, ``B (..., 7, 2)`` of :meth:`dynamics`, mode held fixed (both solvers use it)."""
+        return pusher_slider_jacobians(x, u, self.dt, self.params)
+
     def terminal(self, x: torch.Tensor) -> torch.Tensor:
         e = (x[..., :3] - self.goal) * self.w
         return self.w_T * (e**2).sum(-1) + self.w_v * (x[..., 5:7] ** 2).sum(-1)
@@ -96,15 +105,50 @@ def make_goals(n: int, seed: int) -> torch.Tensor:
     return torch.cat([torch.tensor([[0.1, 0.1, math.pi / 3]], dtype=D), rand])[:n]
 
 
+class _Running:
+    """``r ‖u‖²`` with its exact derivatives (iLQR needs them; autodiff of a quadratic is overhead)."""
+
+    def __init__(self, task: PushTask) -> None:
+        self.task = task
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.task.running(x, u, t)
+
+    def derivatives(self, x: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``l_x (..., 7), l_u (..., 2), l_xx (..., 7, 7), l_ux (..., 2, 7), l_uu (..., 2, 2)``."""
+        lead, r = x.shape[:-1], self.task.r
+        eye = torch.eye(2, dtype=u.dtype, device=u.device)
+        return (torch.zeros_like(x), 2 * r * u, x.new_zeros(*lead, 7, 7), x.new_zeros(*lead, 2, 7),
+                (2 * r * eye).expand(*lead, 2, 2))  # fmt: skip
+
+
+class _Terminal:
+    """The task's terminal cost with its exact gradient and (constant, diagonal) Hessian."""
+
+    def __init__(self, task: PushTask) -> None:
+        self.task = task
+        w2 = torch.cat([task.w_T * task.w**2, torch.zeros(2, dtype=D), torch.full((2,), task.w_v, dtype=D)])
+        self.h = 2 * w2  # (7,) Hessian diagonal
+        self.x_ref = torch.cat([task.goal, torch.zeros(4, dtype=D)])  # (7,)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self.task.terminal(x)
+
+    def derivatives(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``v_x (..., 7)``, ``V_xx (..., 7, 7)``."""
+        return self.h * (x - self.x_ref), torch.diag(self.h).expand(*x.shape[:-1], 7, 7)
+
+
 @torch.no_grad()  # timed solves: no graph-connected final pass (issue 15)
 def _solve(solver: str, task: PushTask, x0: torch.Tensor, u0: torch.Tensor, max_iter: int):
     """One solve; returns (u, x, cost history list, converged, n_f, n_j)."""
     if solver == "ilqr":
-        r = ilqr(task.dynamics, task.running, task.terminal, x0, u0, max_iter=max_iter, tol=1e-8)
+        r = ilqr(task.dynamics, _Running(task), _Terminal(task), x0, u0, max_iter=max_iter, tol=1e-8,
+                 jacobians=task.jacobians)
         hist = [float(h["cost"]) for h in r.history]
         return r.u, r.x, hist, bool(r.converged), int(r.n_f), int(r.n_j)
     if solver == "alspg":
-        r = solve_shooting(task.dynamics, x0, u0, task.shooting_cost, max_iter=max_iter)
+        r = solve_shooting(task.dynamics, x0, u0, task.shooting_cost, max_iter=max_iter, jacobians=task.jacobians)
         hist = [float(v) for v in r.solver.history["f"]]
         x = torch.cat([x0[None], r.x])
         return r.u, x, hist, bool(r.converged), int(r.n_f), int(r.n_j)
