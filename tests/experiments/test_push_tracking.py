@@ -32,11 +32,34 @@ def test_quick_run(tmp_path):
     assert (tmp_path / "push_tracking.json").exists() and (tmp_path / "push_tracking.png").exists()
     data = json.loads((tmp_path / "push_tracking.json").read_text())
     assert len(data["sweep"]) == 2 and data["sweep"][0]["x_M"] == 0.0
+    assert set(data["sweeps"]) == {"model", "pybullet"} and len(data["sweeps"]["model"]) == 2
+    assert data["sweeps"]["pybullet"][str(push_tracking.RADIUS)] == data["sweep"]
     T = data["config"]["horizon"]
     for r in res["runs"].values():
         assert len(r["path"]) == T + 1 and all(math.isfinite(v) for v in r["error"])
     assert res["runs"]["mu0.3_open_loop"]["inside_fraction"] == 1.0  # r = inf: always feedforward
     assert res["runs"]["mu0.3_feedback"]["inside_fraction"] == 0.0  # r = 0: always feedback
+
+
+def test_model_plant_open_loop_reproduces_the_plan_and_radius_switches_feedback():
+    """track_model: with r = inf and no disturbance the plant is the planning model driven by the
+    plan's controls, so it ends where the plan ends; r = 0 uses the gains at every step."""
+    from dataclasses import replace
+
+    import torch
+
+    from control.pushing import PUSHING_PARAMS, DemoGuidedPushing, plan_push
+    from experiments.push_demonstrator import DEMO_PATH, load_demos
+
+    params = replace(PUSHING_PARAMS, project_contact=True)
+    prob = DemoGuidedPushing(load_demos(DEMO_PATH), params=params)
+    plan = plan_push(torch.tensor([push_tracking.TARGET], dtype=torch.float64), prob, "ds", max_iter=2)
+    ol = push_tracking.track_model(plan, params, math.inf)
+    e_plan = (plan.x[0, -1, :3] - plan.targets[0]).numpy()
+    assert ol["inside_fraction"] == 1.0
+    np.testing.assert_allclose(ol["error"][:2], e_plan[:2], atol=1e-9)
+    fb = push_tracking.track_model(plan, params, 0.0, (0.01, 0.01, 0.03), np.random.default_rng(0))
+    assert fb["inside_fraction"] == 0.0 and all(math.isfinite(v) for v in fb["error"])
 
 
 def test_grid_support_touches_the_table_at_many_points():
