@@ -717,6 +717,16 @@ def _pick(v: Tensor, first: Tensor) -> Tensor:
     return v.gather(0, idx).squeeze(0)
 
 
+def _take_first(acc, a, xc, uc, Jc, x, u, J, alpha):
+    """Per problem, the first accepted of ``S`` trial steps ``acc (S, N)`` (lengths ``a (S,)``,
+    rollouts ``xc, uc``, costs ``Jc``) replaces ``x, u, J, alpha``; also returns ``acc.any(0)``."""
+    any_acc, first = acc.any(0), acc.to(torch.int8).argmax(0)
+    x = torch.where(any_acc[:, None, None], _pick(xc, first), x)
+    u = torch.where(any_acc[:, None, None], _pick(uc, first), u)
+    J = torch.where(any_acc, _pick(Jc, first), J)
+    return x, u, J, torch.where(any_acc, a[first], alpha), any_acc
+
+
 def _saturated_step(p: _Problem, x, u, J, mu, alphas):
     """The saturated-LQR first step of box-DDP (module docstring): unconstrained gains, controls
     clamped in the closed-loop rollout, the longest ``α`` that lowers the cost.
@@ -746,11 +756,7 @@ def _saturated_step(p: _Problem, x, u, J, mu, alphas):
         Jc = trajectory_cost(p.lt, p.lT, xc, uc)  # (S, N)
         n_f = n_f + searching.long() * a.shape[0]
         acc = searching & torch.isfinite(Jc) & (Jc < J)
-        any_acc, first = acc.any(0), acc.to(torch.int8).argmax(0)
-        x = torch.where(any_acc[:, None, None], _pick(xc, first), x)
-        u = torch.where(any_acc[:, None, None], _pick(uc, first), u)
-        J = torch.where(any_acc, _pick(Jc, first), J)
-        alpha_taken = torch.where(any_acc, a[first], alpha_taken)
+        x, u, J, alpha_taken, any_acc = _take_first(acc, a, xc, uc, Jc, x, u, J, alpha_taken)
         searching = searching & ~any_acc
         if not bool(searching.any()):
             break
@@ -830,16 +836,12 @@ def _solve(p: _Problem, x0, u, max_iter, tol, rtol, mu_init, mu_min, mu_max, mu_
             n_f = n_f + searching.long() * a.shape[0]
             pred = -(a2 * dV1 + a2**2 * dV2)
             acc = searching & torch.isfinite(Jc) & (J - Jc >= armijo * pred) & (Jc < J)  # (S, N)
-            first = acc.to(torch.int8).argmax(0)  # first accepted step per problem
-            any_acc = acc.any(0)
-            if a.shape[0] == 1 and bool(any_acc.all()):  # the common case: every problem took this step
+            if a.shape[0] == 1 and bool(acc.all()):  # the common case: every problem took this step
                 x_new, u_new, J_new, accepted_alpha = xc[0], uc[0], Jc[0], a.expand(N)
-                searching = searching & ~any_acc
+                searching = searching & ~acc[0]
                 break
-            x_new = torch.where(any_acc[:, None, None], _pick(xc, first), x_new)
-            u_new = torch.where(any_acc[:, None, None], _pick(uc, first), u_new)
-            J_new = torch.where(any_acc, _pick(Jc, first), J_new)
-            accepted_alpha = torch.where(any_acc, a[first], accepted_alpha)
+            x_new, u_new, J_new, accepted_alpha, any_acc = _take_first(acc, a, xc, uc, Jc, x_new, u_new, J_new,
+                                                                       accepted_alpha)  # fmt: skip
             searching = searching & ~any_acc
             if not bool(searching.any()):
                 break
