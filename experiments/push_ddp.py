@@ -14,13 +14,23 @@ initial guess per iteration (for DS/WS the cost is dominated by the reaching ter
 iterations. Deviations: DS-MIP (casadi+Bonmin) is not run (see the report in the README);
 Crocoddyl's FDDP is replaced by the library's iLQR.
 
-``python -m experiments.push_ddp [--quick] [--out DIR] [--targets N] [--max-iter K]``.
+Solver settings (every method, the plain-DDP baseline included): those of Crocoddyl's DDP/FDDP,
+which the thesis used for DS-DDP (:data:`SOLVER`): at most 100 iterations per stage (``solve``'s
+``maxiter``), step lengths ``α ∈ {1, ½, …, 2⁻⁹}`` (10), acceptance ratio 0.1 (``th_acceptstep``),
+regularisation from 1e-9 (``reg_min``) up to 1e9 (``reg_max``) by factors of 10.
+
+``python -m experiments.push_ddp [--quick] [--out DIR] [--targets N] [--max-iter K] [--methods M]``;
+``--merge A.json B.json … --out DIR`` joins the methods of runs with the same targets and solver
+settings (e.g. ``--methods ds,ddp`` and ``--methods dc,ws`` run as two processes) into one
+``push_ddp.{json,png}``.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -29,7 +39,7 @@ from control.pushing import DemoGuidedPushing, PushMethod, PushPlan, plan_push, 
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 
-__all__ = ["THESIS", "sample_targets", "summarize", "main"]
+__all__ = ["THESIS", "SOLVER", "sample_targets", "summarize", "merge", "main"]
 
 NAME = "push_ddp"
 #: Table 6.1 (x_err, y_err in cm, θ_err in rad: mean ± std; success rate).
@@ -38,6 +48,14 @@ THESIS = {
     "dc": {"x_cm": (0.04, 1.33), "y_cm": (0.85, 1.91), "theta_rad": (0.02, 0.08), "success": 0.75},
     "ws": {"x_cm": (0.11, 1.01), "y_cm": (0.56, 1.63), "theta_rad": (0.01, 0.07), "success": 0.84},
 }
+#: Crocoddyl's SolverDDP / SolverFDDP defaults (the thesis's DS-DDP solver, Section 6.1.6) as
+#: :func:`control.ilqr.ilqr` arguments: ``maxiter = 100``; step lengths ``2⁰ … 2⁻⁹``;
+#: ``th_acceptstep = 0.1``; ``reg_min = 1e-9`` (also the initial value), ``reg_max = 1e9``,
+#: ``reg_incfactor = reg_decfactor = 10``. (Crocoddyl lowers the regularisation only after a full
+#: step and raises it after steps ≤ 0.01; :func:`~control.ilqr.ilqr` lowers it after any accepted
+#: step and raises it after a failed line search.)
+SOLVER = {"max_iter": 100, "max_line_search": 10, "armijo": 0.1, "mu_init": 1e-9, "mu_min": 1e-9,
+          "mu_max": 1e9, "mu_factor": 10.0, "recursion": "auto"}  # fmt: skip
 LABELS = {"ddp": "DDP (zero init)", "ds": "DS-DDP", "dc": "DC-DDP", "ws": "WS-DDP"}
 TASK_SPACE = (0.25, 0.25, math.pi)
 
@@ -111,23 +129,58 @@ def _figure(results: dict, methods: list[str], n_curves: int):
     return fig
 
 
+def _ordering(results: dict) -> bool:
+    return all(k in results for k in ("ws", "dc", "ds", "ddp")) and (
+        results["ws"]["success"] >= results["dc"]["success"] >= results["ds"]["success"] > results["ddp"]["success"]
+    )
+
+
+def merge(paths: list, out) -> dict:
+    """Join the methods of several ``push_ddp.json`` runs (same targets and solver settings) into
+    ``out/push_ddp.{json,png}``; a method present in several files is taken from the last one."""
+    runs = [json.loads(Path(f).read_text()) for f in paths]
+    if not runs:
+        raise ValueError("merge needs at least one push_ddp.json")
+    keys = ("targets", "solver", "horizon", "dt")
+    config = dict(runs[0]["config"])
+    for f, r in zip(paths, runs):
+        if any(r["config"].get(k) != config.get(k) for k in keys):
+            raise ValueError(f"{f}: its targets or solver settings differ from {paths[0]}'s")
+    results: dict = {}
+    for r in runs:
+        results.update(r["results"])
+    order = [m for m in ("ds", "dc", "ws", "ddp") if m in results]
+    config["methods"] = order
+    metrics = {"config": config, "results": results, "thesis": THESIS, "merged_from": [str(f) for f in paths],
+               "wall_s": sum(r["wall_s"] for r in runs)}  # fmt: skip
+    metrics["ordering_ws_ge_dc_ge_ds_gt_ddp"] = _ordering(results)
+    save_results(out, NAME, metrics, _figure(results, order, min(10, config["n_targets"])))
+    return metrics
+
+
 @single_threaded
 def main(argv: list[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__)
     parser.add_argument("--targets", type=int, default=None, help="number of random targets (100; quick 3)")
-    parser.add_argument("--max-iter", type=int, default=None, help="iLQR iterations per stage (30; quick 2)")
-    parser.add_argument("--max-line-search", type=int, default=None, help="backtracking steps (6; quick 3)")
+    parser.add_argument("--max-iter", type=int, default=None, help="iLQR iterations per stage (100; quick 2)")
+    parser.add_argument("--max-line-search", type=int, default=None, help="step lengths 2^0..2^-(n-1) (10; quick 3)")
     parser.add_argument("--demos", default=str(DEMO_PATH), help="demonstration file")
     parser.add_argument("--methods", default="ds,dc,ws,ddp", help="comma-separated subset of ddp,ds,dc,ws")
+    parser.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                        help="join the methods of these push_ddp.json runs into --out (no solve)")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.out)
     n = args.targets or (3 if args.quick else 100)
-    max_iter = args.max_iter or (2 if args.quick else 30)
-    max_ls = args.max_line_search or (3 if args.quick else 6)
+    solver = dict(SOLVER)
+    solver["max_iter"] = args.max_iter or (2 if args.quick else SOLVER["max_iter"])
+    solver["max_line_search"] = args.max_line_search or (3 if args.quick else SOLVER["max_line_search"])
     methods = [PushMethod.parse(m).value for m in args.methods.split(",")]
     demos = load_demos(args.demos)
     prob = DemoGuidedPushing(demos)
     targets = sample_targets(n, args.seed)
-    config = {"targets": targets.tolist(), "n_targets": n, "max_iter": max_iter, "max_line_search": max_ls,
+    config = {"targets": targets.tolist(), "n_targets": n, "max_iter": solver["max_iter"],
+              "max_line_search": solver["max_line_search"], "solver": solver,
               "horizon": prob.T, "dt": prob.dt, "demo_final_poses": prob.keys.tolist(),
               "demo_events": prob.events, "quick": args.quick, "methods": methods}  # fmt: skip
     results: dict = {}
@@ -136,18 +189,16 @@ def main(argv: list[str] | None = None) -> dict:
     from tqdm import tqdm
 
     order = [m for m in ("ds", "dc", "ws", "ddp") if m in methods]
+    kw_solver = {k: v for k, v in solver.items() if k != "max_iter"}
     for m in tqdm(order, desc=NAME, disable=args.quick):
         kw = {}
         if m == "ws" and "dc" in plans:
             kw["dc_plan"] = plans["dc"]
-        plans[m] = plan_push(targets, prob, m, max_iter=max_iter, max_line_search=max_ls, recursion="sequential", **kw)
+        plans[m] = plan_push(targets, prob, m, max_iter=solver["max_iter"], **kw_solver, **kw)
         results[m] = summarize(plans[m])
         metrics = {"config": config, "results": results, "thesis": THESIS, "wall_s": time.perf_counter() - start}
         save_results(args.out, NAME, metrics)  # partial results after every method
-    metrics["ordering_ws_ge_dc_ge_ds_gt_ddp"] = (
-        all(k in results for k in ("ws", "dc", "ds", "ddp"))
-        and results["ws"]["success"] >= results["dc"]["success"] >= results["ds"]["success"] > results["ddp"]["success"]
-    )
+    metrics["ordering_ws_ge_dc_ge_ds_gt_ddp"] = _ordering(results)
     save_results(args.out, NAME, metrics, _figure(results, order, min(10, n)))
     return metrics
 

@@ -82,6 +82,76 @@ def test_step_jacobian_vs_finite_differences_per_mode(face, p_y, v_f, mode):
         assert np.abs(A.numpy()[:3, 3:]).max() == 0.0
 
 
+def _boundary_cases():
+    """States 1e-5 (m or relative) on either side of each mode boundary of Table A.1, per face:
+    the contact distance (ψ, with the tolerance), the face's end (|p_y| = r_s), the motion-cone
+    edges (sticking ↔ sliding) and the normal velocity sign (φ)."""
+    d = 1e-5
+    reach = P.r_s + P.r_p + P.contact_tol
+    cases = []
+    for face in range(4):
+        p_y = 0.02
+        g_up, g_dn = (float(g) for g in motion_cone(torch.tensor(p_y, dtype=D), P))
+        v_n, v_mid = 0.05, 0.5 * (g_up + g_dn) * 0.05
+        for s in (-1, 1):
+            cases += [
+                (face, (-reach + s * d, p_y), (v_n, v_mid)),  # touching / just out of reach
+                (face, (TOUCH, s * (P.r_s - s * d)), (v_n, v_mid * 0.1)),  # just on / off the face's end
+                (face, (TOUCH, p_y), (v_n, g_up * v_n * (1 + s * d))),  # upper cone edge
+                (face, (TOUCH, p_y), (v_n, g_dn * v_n * (1 + s * d))),  # lower cone edge
+                (face, (TOUCH, p_y), (s * d, 0.0)),  # pushing / receding
+            ]
+    return cases
+
+
+@pytest.mark.parametrize("face,q,v_f", _boundary_cases())
+def test_jacobians_vs_finite_differences_at_mode_boundaries(face, q, v_f):
+    """pusher_slider_jacobians (the derivatives iLQR plans with) equal central differences of the
+    step 1e-5 from each mode boundary, on both sides (the stencil, 1e-8, stays in the mode)."""
+    q_f = _rot(face) @ np.asarray(q)
+    v = _rot(face) @ np.asarray(v_f, dtype=float)
+    x = torch.tensor([0.01, -0.02, 0.3, *q_f, *v], dtype=D)
+    u = torch.tensor([0.3, -0.2], dtype=D)
+    dt, eps = 0.05, 1e-8
+    A, B = pusher_slider_jacobians(x, u, dt, P)
+    w = torch.cat([x, u])
+    mode = int(pusher_slider_mode(x, P))
+    cols = []
+    for e in torch.eye(9, dtype=D):
+        xp, xm = w + eps * e, w - eps * e
+        assert int(pusher_slider_mode(xp[:7], P)) == mode == int(pusher_slider_mode(xm[:7], P))
+        cols.append((pusher_slider_step(xp[:7], xp[7:], dt, P) - pusher_slider_step(xm[:7], xm[7:], dt, P)) / (2 * eps))
+    J = torch.stack(cols, -1).numpy()
+    np.testing.assert_allclose(torch.cat([A, B], -1).numpy(), J, atol=2e-6, rtol=1e-5)
+
+
+def test_jacobians_vs_finite_differences_along_the_demonstrations():
+    """Along the three committed demonstrations (separation, contact onset, sticking, sliding and
+    face switches: every state a DS-DDP plan starts from), the Jacobians equal central differences
+    of the step wherever the stencil stays in one mode and face."""
+    from experiments.push_demonstrator import load_demos
+
+    demos = load_demos()
+    x = torch.cat([d.x[:-1] for d in demos])  # (3T, 7)
+    u = torch.cat([d.u for d in demos])
+    dt, eps = demos[0].dt, 1e-7
+    A, B = pusher_slider_jacobians(x, u, dt, P)
+    w = torch.cat([x, u], -1)
+    mode, face = pusher_slider_mode(x, P), contact_face(x[:, 3:5], P)
+    same = torch.ones(x.shape[0], dtype=torch.bool)
+    cols = []
+    for e in torch.eye(9, dtype=D):
+        xp, xm = w + eps * e, w - eps * e
+        for v in (xp, xm):
+            same &= (pusher_slider_mode(v[:, :7], P) == mode) & (contact_face(v[:, 3:5], P) == face)
+        cols.append((pusher_slider_step(xp[:, :7], xp[:, 7:], dt, P) - pusher_slider_step(xm[:, :7], xm[:, 7:], dt, P))
+                    / (2 * eps))  # fmt: skip
+    J = torch.stack(cols, -1)
+    assert int(same.sum()) > 0.4 * x.shape[0]  # the rest of the states are at rest: v_n = 0 is the φ boundary
+    assert set(mode[same].tolist()) == {0, 1, 2, 3}  # every mode is checked
+    np.testing.assert_allclose(torch.cat([A, B], -1)[same].numpy(), J[same].numpy(), atol=2e-7, rtol=1e-6)
+
+
 @pytest.mark.parametrize("face,p_y,v_f,mode", _mode_cases()[::3])
 def test_batched_forward_jacobians_match_jacrev(face, p_y, v_f, mode):
     x = torch.stack([_state(face, p_y, v_f), _state(face, -p_y, v_f)])

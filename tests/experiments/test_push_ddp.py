@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from control.dynamics import pusher_slider_step
-from control.pushing import PUSHING_PARAMS, contact_events
+from control.pushing import PUSHING_PARAMS, PushPlan, contact_events
 from experiments import push_ddp
 from experiments.push_demonstrator import DEMO_PATH, DEMO_TARGETS, Push, _np_step, load_demos, script_rollout
 
@@ -88,3 +88,49 @@ def test_targets_in_task_space():
     assert float(t[:, :2].abs().max()) <= 0.25 and float(t[:, 2].abs().max()) <= math.pi
     with pytest.raises(ValueError, match="n must"):
         push_ddp.sample_targets(0)
+
+
+def _fake_run(path, methods, solver=None, targets=((0.1, 0.0, 0.2), (0.0, 0.1, -0.3))):
+    res = {m: {"success": s, "cost_history": [[10.0, 5.0, 1.0]] * 2, "time_per_target_s": 1.0, "iterations": 2}
+           for m, s in methods.items()}  # fmt: skip
+    cfg = {"targets": [list(t) for t in targets], "n_targets": len(targets), "horizon": 640, "dt": 0.05,
+           "solver": solver or dict(push_ddp.SOLVER), "methods": list(methods)}  # fmt: skip
+    path.write_text(json.dumps({"config": cfg, "results": res, "wall_s": 3.0}))
+    return path
+
+
+def test_merge_joins_runs_of_the_same_targets_and_settings(tmp_path):
+    a = _fake_run(tmp_path / "a.json", {"ds": 0.5, "ddp": 0.0})
+    b = _fake_run(tmp_path / "b.json", {"dc": 0.5, "ws": 1.0})
+    out = push_ddp.main(["--merge", str(a), str(b), "--out", str(tmp_path / "m")])
+    data = json.loads((tmp_path / "m" / "push_ddp.json").read_text())
+    assert data["config"]["methods"] == ["ds", "dc", "ws", "ddp"] == out["config"]["methods"]
+    assert data["ordering_ws_ge_dc_ge_ds_gt_ddp"] is True and data["wall_s"] == 6.0
+    assert (tmp_path / "m" / "push_ddp.png").exists()
+    c = _fake_run(tmp_path / "c.json", {"ds": 0.5}, solver={**push_ddp.SOLVER, "max_iter": 30})
+    with pytest.raises(ValueError, match="solver settings differ"):
+        push_ddp.merge([a, c], tmp_path / "m2")
+    d = _fake_run(tmp_path / "d.json", {"dc": 0.5, "ws": 0.4})
+    assert push_ddp.merge([a, d], tmp_path / "m3")["ordering_ws_ge_dc_ge_ds_gt_ddp"] is False
+
+
+def test_every_method_gets_the_same_solver_settings(monkeypatch, tmp_path):
+    """The plain-DDP baseline is solved with the same iLQR settings and budget as DS-DDP."""
+    calls = []
+
+    def fake_plan(targets, prob, method, **kw):
+        calls.append((method, {k: v for k, v in kw.items() if k != "dc_plan"}))
+        B, T = targets.shape[0], prob.T
+        f = torch.float64
+        return PushPlan(method=method, x=torch.zeros(B, T + 1, 7, dtype=f), u=torch.zeros(B, T, 2, dtype=f),
+                        K=torch.zeros(B, T, 2, 7, dtype=f), k=torch.zeros(B, T, 2, dtype=f), targets=targets,
+                        demo_index=torch.zeros(B, dtype=torch.long), cost=torch.ones(B, dtype=f),
+                        converged=torch.zeros(B, dtype=torch.bool), iterations=1, time_s=0.0,
+                        cost_history=[torch.ones(B, dtype=f)] * 2)  # fmt: skip
+
+    monkeypatch.setattr(push_ddp, "plan_push", fake_plan)
+    push_ddp.main(["--targets", "2", "--out", str(tmp_path)])
+    assert [m for m, _ in calls] == ["ds", "dc", "ws", "ddp"]
+    expected = dict(push_ddp.SOLVER)
+    for _, kw in calls:
+        assert kw == expected
