@@ -316,9 +316,11 @@ def _spg_core(
     max_ls: int,
     check_first: bool = False,
     scale: Tensor | None = None,
+    on_iterate: Callable[[Tensor, Tensor, Tensor], None] | None = None,
 ) -> _SPGState:
     """Algorithm 2 on a batch; problems with ``active0 == False`` are left untouched; ``scale``: the
-    diagonal metric of :func:`spg` (None: Euclidean)."""
+    diagonal metric of :func:`spg` (None: Euclidean); ``on_iterate(x, n_f, n_j)``: called after every
+    iteration with the iterates and this call's counters."""
     D = 1.0 if scale is None else scale
     bs = x0.shape[:-1]
     zeros = torch.zeros(bs, dtype=torch.long, device=x0.device)
@@ -364,6 +366,8 @@ def _spg_core(
         hist = torch.where(m, torch.cat([hist[..., 1:], fx.unsqueeze(-1)], -1), hist)
         iters += active.long()
         active = active & ok  # a failed line search stops that problem (not converged)
+        if on_iterate is not None:
+            on_iterate(x, n_f, n_j)
     return _SPGState(x, fx, converged, iters, n_f, n_j, f_hist, pg_hist)
 
 
@@ -409,6 +413,7 @@ def spg(
     gamma_small: float = 1e-7,
     max_line_search: int = 60,
     scale: Tensor | None = None,
+    iterate_callback: Callable[[Tensor, Tensor, Tensor], None] | None = None,
 ) -> SPGResult:
     """Spectral projected gradient descent, Algorithm 2, on min f(x) s.t. x ∈ C (Eq. 3.2).
 
@@ -430,6 +435,9 @@ def spg(
         eps: tolerance of the projected-gradient stopping test ‖Π(x − ∇f(x)) − x‖_∞ ≤ ε.
         max_iter: iteration limit; memory: M of the nonmonotone line search; beta: its β;
         gamma_min, gamma_max: spectral step safeguards; gamma_small: step of the initial heuristic.
+        iterate_callback: optional ``callback(x (*B, n), n_f (*B,), n_j (*B,))`` called after every
+            iteration with the current iterates and the counters so far (e.g. to record cost curves
+            or to stop by an outside rule by raising; the callback must not modify its arguments).
 
     Returns:
         :class:`SPGResult`.
@@ -444,6 +452,7 @@ def spg(
     st = _spg_core(
         fun, g, proj, x0.detach(), active, eps, max_iter, int(memory), beta,
         gamma_min, gamma_max, gamma_small, max_line_search, check_first=True, scale=scale,
+        on_iterate=iterate_callback,
     )  # fmt: skip
     hist = {"f": torch.stack(st.f_hist), "pg": torch.stack(st.pg_hist)}
     return SPGResult(st.x, st.f, st.converged, st.iterations, st.n_f, st.n_j, hist)
@@ -509,6 +518,7 @@ def alspg(
     gamma_small: float = 1e-7,
     max_line_search: int = 60,
     callback: Callable[[int, Tensor], None] | None = None,
+    iterate_callback: Callable[[Tensor, Tensor, Tensor], None] | None = None,
 ) -> ALSPGResult:
     """Augmented-Lagrangian SPG, Algorithm 3, on min_{x∈D} f(x) s.t. gᵢ(x) ∈ Cᵢ (Eq. 3.6).
 
@@ -541,6 +551,9 @@ def alspg(
             of the tests), so the default is the τ = 0.5 of Birgin & Martínez's augmented
             Lagrangian [58]; pass ``tau=1.0`` for the literal Algorithm 3.
         callback: called as ``callback(k, x)`` after outer iteration k.
+        iterate_callback: optional ``callback(x (*B, n), n_f (*B,), n_j (*B,))`` called after every
+            inner SPG iteration with the current iterates and the whole solve's counters so far (the
+            iterate is the subproblem's, i.e. what the solver would return if stopped there).
 
     Returns:
         :class:`ALSPGResult`.
@@ -605,10 +618,16 @@ def alspg(
         cots = [_bcast(rho[..., i], r) * r for i, r in enumerate(shifted(gs))]
         return pullback(cots)
 
+    on_iterate = None
+    if iterate_callback is not None:
+
+        def on_iterate(z: Tensor, nf: Tensor, nj: Tensor) -> None:
+            iterate_callback(z, n_f + nf, n_j + nj)  # n_f, n_j: the counters before this subproblem
+
     for k in range(max_outer):
         st = _spg_core(
             lagrangian, lagrangian_grad, proj_d, x, active, eps, max_inner, int(memory), beta,
-            gamma_min, gamma_max, gamma_small, max_line_search,
+            gamma_min, gamma_max, gamma_small, max_line_search, on_iterate=on_iterate,
         )  # fmt: skip
         x = torch.where(active.unsqueeze(-1), st.x, x)
         n_f, n_j = n_f + st.n_f, n_j + st.n_j

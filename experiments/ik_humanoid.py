@@ -19,11 +19,21 @@ configurations q₀ (uniform within the limits):
    max(0, ‖p_hand − c‖ − r), one equality constraint.
 
 Reported: n_f and n_j (mean ± std over initial configurations), success rate, time. Thesis (TALOS):
-n_f = 897.64 ± 82.84, n_j = 883.44 ± 81.7 (projections) vs 6459.4 ± 3756.8 / 3791.79 ± 1061.05.
+n_f = 897.64 ± 82.84, n_j = 883.44 ± 81.7 (projections) vs 6459.4 ± 3756.8 / 3791.79 ± 1061.05,
+from 1000 random initial configurations.
+
+The starts are solved as one batch per chunk (ALSPG is batched; each start keeps its own counters,
+so n_f does not depend on the chunking, but a chunk runs until its slowest start stops). With
+``--chunk N --resume DIR`` every chunk of N starts writes ``DIR/chunk_XXXX.json`` (per-start n_f,
+n_j, convergence, success) and a rerun skips the chunks already there; the summary is over the
+chunks finished (``inits_done``), so a long 1000-start run can be stopped and resumed:
+
+    python -m experiments.ik_humanoid --inits 1000 --chunk 25 --resume /work/runs/ik1000 --out docs/results
 """
 
 from __future__ import annotations
 
+import json
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -36,7 +46,7 @@ from control.projections import Bounds, BoxInside, QuadricShell, ZeroSet
 from control.spg import Constraint, alspg
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
-__all__ = ["Humanoid", "split_composite_joints", "solve", "main"]
+__all__ = ["Humanoid", "split_composite_joints", "solve", "solve_chunks", "main"]
 
 NAME = "ik_humanoid"
 D = torch.float64
@@ -232,10 +242,72 @@ def _stats(x: torch.Tensor) -> dict:
 OPTS = dict(eps=1e-4, eps_con=1e-4, eps_delta=1e-6, max_outer=30, max_inner=500)
 
 
+def _per_start(r: dict) -> dict:
+    res = r["res"]
+    return {"n_f": res.n_f.tolist(), "n_j": res.n_j.tolist(), "converged": res.converged.tolist(),
+            "success": r["success"].tolist(), "outer_iterations": res.iterations.tolist(),
+            "time_s": r["time_s"]}  # fmt: skip
+
+
+def solve_chunks(
+    hum: Humanoid, q0: torch.Tensor, task: dict, opts: dict, chunk: int, resume: Path | None = None,
+    max_chunks: int | None = None,
+) -> tuple[dict, int]:
+    """Both formulations on ``q0 (n, dof)`` in chunks of ``chunk`` starts (one batch each).
+
+    With ``resume`` a folder, each chunk is read from / written to ``resume/chunk_XXXX.json`` (a
+    chunk written by another ``q0`` or ``opts`` raises ``ValueError``). ``max_chunks`` limits the
+    chunks solved in this call. Returns the per-start lists ``{mode: {n_f, n_j, converged, success,
+    outer_iterations}}`` over the finished chunks (in order, up to the first missing one) and the
+    number of starts in them.
+    """
+    from tqdm import tqdm
+
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    n = q0.shape[0]
+    n_chunks = -(-n // chunk)
+    if resume is not None:
+        resume.mkdir(parents=True, exist_ok=True)
+    out = {m: {k: [] for k in ("n_f", "n_j", "converged", "success", "outer_iterations")} for m in ("proj", "h")}
+    times = {"proj": 0.0, "h": 0.0}
+    done = solved = 0
+    for c in tqdm(range(n_chunks), desc="IK chunks"):
+        q = q0[c * chunk:(c + 1) * chunk]
+        key = {"q0_sum": float(q.sum()), "size": int(q.shape[0]), "opts": {k: float(v) for k, v in opts.items()}}
+        path = None if resume is None else resume / f"chunk_{c:04d}.json"
+        if path is not None and path.exists():
+            data = json.loads(path.read_text())
+            if data["key"]["size"] != key["size"] or abs(data["key"]["q0_sum"] - key["q0_sum"]) > 1e-9 * (
+                1 + abs(key["q0_sum"])
+            ) or data["key"]["opts"] != key["opts"]:
+                raise ValueError(f"{path} was written for other starts or options; use another resume folder")
+        else:
+            if max_chunks is not None and solved >= max_chunks:
+                break
+            data = {"key": key, **{m: _per_start(solve(hum, q, m, task, **opts)) for m in ("proj", "h")}}
+            solved += 1
+            if path is not None:
+                from experiments.common import atomic_write_json
+
+                atomic_write_json(path, data)
+        for m in ("proj", "h"):
+            for k in out[m]:
+                out[m][k].extend(data[m][k])
+            times[m] += data[m]["time_s"]
+        done += key["size"]
+    for m in ("proj", "h"):
+        out[m]["time_s"] = times[m]
+    return out, done
+
+
 @single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--inits", type=int, default=1000, help="random initial configurations")
+    parser.add_argument("--chunk", type=int, default=None, help="starts per batch (default: all in one)")
+    parser.add_argument("--resume", type=Path, default=None, help="folder of per-chunk results (resumable)")
+    parser.add_argument("--max-chunks", type=int, default=None, help="solve at most this many new chunks")
     args = parser.parse_args(argv)
     n = 2 if args.quick else args.inits
     hum = Humanoid()
@@ -243,19 +315,29 @@ def main(argv: Sequence[str] | None = None) -> dict:
     gen = torch.Generator().manual_seed(args.seed)
     q0 = hum.lower + (hum.upper - hum.lower) * torch.rand(n, hum.dof, generator=gen, dtype=D)
     opts = dict(OPTS, max_inner=100, max_outer=4) if args.quick else OPTS
+    per, done = solve_chunks(hum, q0, task, opts, args.chunk or n, args.resume, args.max_chunks)
+    if done == 0:
+        raise SystemExit("no chunk finished")
     out = {}
     for mode in ("proj", "h"):
-        r = solve(hum, q0, mode, task, **opts)
-        res = r["res"]
+        p = per[mode]
         out[mode] = {
-            "n_f": _stats(res.n_f), "n_j": _stats(res.n_j), "success_rate": float(r["success"].to(D).mean()),
-            "converged_rate": float(res.converged.to(D).mean()), "time_s": r["time_s"],
-            "outer_iterations": _stats(res.iterations), "x": res.x,
+            "n_f": _stats(torch.tensor(p["n_f"])), "n_j": _stats(torch.tensor(p["n_j"])),
+            "success_rate": float(np.mean(p["success"])), "converged_rate": float(np.mean(p["converged"])),
+            "time_s": p["time_s"], "outer_iterations": _stats(torch.tensor(p["outer_iterations"])),
         }  # fmt: skip
+    both = np.asarray(per["proj"]["success"]) & np.asarray(per["h"]["success"])
     metrics = {
         "quick": args.quick, "robot": "pybullet_data mjcf/humanoid.xml (MuJoCo humanoid)", "dof": hum.dof,
-        "inits": n, "summary": {m: {k: v for k, v in d.items() if k != "x"} for m, d in out.items()},
+        "inits": n, "inits_done": done, "chunk": args.chunk or n, "seed": args.seed, "options": opts,
+        "summary": out,
         "ratio_h_over_proj": {k: out["h"][k]["mean"] / out["proj"][k]["mean"] for k in ("n_f", "n_j")},
+        "ratio_h_over_proj_both_successful": {
+            k: float(np.mean(np.asarray(per["h"][k])[both]) / np.mean(np.asarray(per["proj"][k])[both]))
+            if both.any() else float("nan") for k in ("n_f", "n_j")
+        },
+        "both_successful": int(both.sum()),
+        "per_start": {m: {k: v for k, v in per[m].items() if k != "time_s"} for m in per},
         "thesis": THESIS,
     }  # fmt: skip
 
@@ -266,9 +348,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for ax, key in zip(axes, ("n_f", "n_j")):
         means = [out[m][key]["mean"] for m in ("proj", "h")]
         stds = [out[m][key]["std"] for m in ("proj", "h")]
-        ax.bar(["projections", "all in h(·)"], means, yerr=stds, color=["C0", "C1"], capsize=4)
-        ax.set_title(f"{key} ({hum.dof}-DoF humanoid, {n} inits)")
-        ax.set_ylabel(("objective evaluations" if key == "n_f" else "gradient evaluations") + " (count, mean ± std)")
+        ax.bar(["projections", "all in h(·)"], means, yerr=stds, color=["C0", "C1"], capsize=4,
+               label="mean ± std over starts")  # fmt: skip
+        ax.set_title(f"{key} ({hum.dof}-DoF humanoid, {done} of {n} starts)")
+        ax.set_ylabel(("objective evaluations" if key == "n_f" else "gradient evaluations") + " (count)")
+        ax.legend(fontsize=7)
     save_results(args.out, NAME, metrics, fig)
     return metrics
 

@@ -20,6 +20,12 @@ while every position p_t stays outside 4 rotated, scaled rectangles. Three solve
 
 Five settings (random rectangles between start and goal, seeded). Reported: wall-clock convergence
 time, n_f and n_j per solver (mean ± std over settings), final cost and constraint violation.
+
+Each solver stops by its own test here (ALSPG: projected gradient ≤ ``eps`` and violation ≤
+``eps_con``; SLSQP: its ``ftol``). ``benchmarks/bench_alspg.py`` compares them under one rule
+instead (:class:`FirstHit`, :class:`Tracker`): the time, n_f and n_j until a solver's iterate first
+has cost within 1 % of a per-setting reference optimum and violation ≤ 1e-3 (``FAIR_OPTS``,
+``SLSQP_FAIR``; see that module's docstring).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -36,7 +43,10 @@ from control.projections import rectangle
 from control.shooting import TrajectoryConstraint, linear_dynamics, solve_shooting
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 
-__all__ = ["Setting", "make_settings", "solve_alspg", "solve_slsqp", "main"]
+__all__ = [
+    "Setting", "make_settings", "solve_alspg", "solve_slsqp", "FirstHit", "Tracker", "Reached", "main",
+    "FAIR_OPTS", "SLSQP_FAIR",
+]  # fmt: skip
 
 NAME = "obstacles"
 D = torch.float64
@@ -113,24 +123,146 @@ def make_settings(n: int, seed: int, T: int = 50) -> list[Setting]:
 
 
 OPTS = dict(eps=1e-5, eps_con=1e-3, eps_delta=1e-6, max_outer=30, max_inner=300)
+# Options for the common stopping rule (bench_alspg): the same inner test as OPTS (eps shapes the
+# path: it decides when the multipliers are updated), but the solvers' own termination tightened
+# (eps_con 1e-6, more outer iterations) so that they run on until the common rule stops them.
+FAIR_OPTS = dict(eps=1e-5, eps_con=1e-6, eps_delta=1e-12, max_outer=50, max_inner=300)
+SLSQP_FAIR = dict(max_outer=50, eps_con=1e-6)
+
+
+class Reached(Exception):
+    """Raised by a :class:`Tracker` with ``stop=True`` at the first iterate that meets its rule."""
+
+
+@dataclass(frozen=True)
+class FirstHit:
+    """The common stopping rule: cost − c_ref ≤ ``rel_tol``·|c_ref| and violation ≤ ``viol_tol``.
+
+    Args:
+        c_ref: reference optimal cost of the setting; rel_tol: relative cost tolerance (1 %);
+        viol_tol: largest admissible constraint violation (penetration depth, m).
+    """
+
+    c_ref: float
+    rel_tol: float = 0.01
+    viol_tol: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.c_ref):
+            raise ValueError(f"c_ref must be finite, got {self.c_ref!r}")
+        if not (self.rel_tol >= 0 and self.viol_tol >= 0):
+            raise ValueError(f"rel_tol and viol_tol must be >= 0, got {self.rel_tol!r}, {self.viol_tol!r}")
+
+    def met(self, cost: float, violation: float) -> bool:
+        return cost - self.c_ref <= self.rel_tol * abs(self.c_ref) and violation <= self.viol_tol
+
+    def first(self, trace: Sequence[Sequence[float]]) -> int | None:
+        """Index of the first row ``(t, n_f, n_j, cost, violation)`` of ``trace`` that meets the rule."""
+        for i, row in enumerate(trace):
+            if self.met(row[3], row[4]):
+                return i
+        return None
+
+
+class Tracker:
+    """Records ``(t_s, n_f, n_j, cost, violation)`` at every iterate of a solve (the cost curve).
+
+    ``t_s`` excludes the tracker's own work (its rollout, cost and violation evaluations are timed
+    and subtracted), so every solver is timed alike. ``rules`` maps names to :class:`FirstHit`
+    rules; the first iterate that meets each is kept in ``hits[name]`` (time_ms, n_f, n_j, cost,
+    violation, iterate index). With ``stop=True`` the tracker raises :class:`Reached` once every
+    rule has been met, and with ``max_time_s`` once that much (tracked) time has passed; the
+    ``solve_*`` functions catch it and end the solve there.
+    """
+
+    def __init__(
+        self,
+        setting: Setting,
+        rules: dict[str, FirstHit] | None = None,
+        stop: bool = False,
+        max_time_s: float = math.inf,
+    ) -> None:
+        if stop and not rules:
+            raise ValueError("stop=True needs rules")
+        self.setting, self.rules, self.stop, self.max_time_s = setting, dict(rules or {}), stop, max_time_s
+        self.start()
+
+    def start(self) -> None:
+        self.t0, self.overhead = time.perf_counter(), 0.0
+        self.trace: list[tuple[float, int, int, float, float]] = []
+        self.hits: dict[str, dict] = {}
+        self.timed_out = False
+
+    def elapsed(self) -> float:
+        """Seconds since :meth:`start`, less the tracker's own time."""
+        return time.perf_counter() - self.t0 - self.overhead
+
+    def record(self, u: torch.Tensor, n_f: int, n_j: int) -> None:
+        """One iterate, controls ``u (T, 2)`` with the solver's counters so far."""
+        t_in = time.perf_counter()
+        t = t_in - self.t0 - self.overhead
+        from control.shooting import rollout
+
+        st = self.setting
+        with torch.no_grad():
+            x = rollout(st.f, st.x0, u)
+            c = float(st.cost(x, u))
+        v = st.violation(x)
+        self.trace.append((t, int(n_f), int(n_j), c, v))
+        for name, rule in self.rules.items():
+            if name not in self.hits and rule.met(c, v):
+                self.hits[name] = {"time_ms": 1e3 * t, "n_f": int(n_f), "n_j": int(n_j), "cost": c,
+                                   "violation": v, "iterate": len(self.trace) - 1}  # fmt: skip
+        self.overhead += time.perf_counter() - t_in
+        if self.stop and len(self.hits) == len(self.rules):
+            raise Reached
+        if t > self.max_time_s:
+            self.timed_out = True
+            raise Reached
+
+
+def _tracked(tracker: Tracker | None, out: dict) -> dict:
+    """A solve's result with the tracker's trace and first hits (``time_ms`` etc. at the stop)."""
+    if tracker is None:
+        return out
+    out["trace"] = tracker.trace
+    out["hits"] = tracker.hits
+    out["timed_out"] = tracker.timed_out
+    if "time_ms" not in out:  # stopped by the tracker: the last recorded iterate
+        t, n_f, n_j, c, v = tracker.trace[-1]
+        out.update({"time_ms": 1e3 * t, "n_f": n_f, "n_j": n_j, "cost": c, "violation": v})
+    return out
 
 
 @torch.no_grad()  # timed solves: no graph-connected final pass (issue 15)
-def solve_alspg(setting: Setting, projections: bool) -> dict:
+def solve_alspg(setting: Setting, projections: bool, tracker: Tracker | None = None, **opts: float) -> dict:
+    """ALSPG on ``setting`` (options ``OPTS`` updated by ``opts``); ``tracker`` records every inner
+    iterate (and may stop the solve, see :class:`Tracker`)."""
     cons = setting.proj_constraints() if projections else setting.plain_constraints()
     u0 = torch.zeros(1, setting.T, 2, dtype=D)
+    options = {**OPTS, **opts}
+    if tracker is not None:
+        T = setting.T
+        options["iterate_callback"] = lambda z, nf, nj: tracker.record(z[0].reshape(T, 2), nf[0], nj[0])
+        tracker.start()
     t0 = time.perf_counter()
-    res = solve_shooting(setting.f, setting.x0[None], u0, setting.cost, cons, jacobians=setting.jac, **OPTS)
-    dt = time.perf_counter() - t0
-    return {
+    try:
+        res = solve_shooting(setting.f, setting.x0[None], u0, setting.cost, cons, jacobians=setting.jac, **options)
+    except Reached:
+        return _tracked(tracker, {"converged": False})
+    dt = time.perf_counter() - t0 if tracker is None else tracker.elapsed()
+    return _tracked(tracker, {
         "time_ms": 1e3 * dt, "n_f": int(res.n_f[0]), "n_j": int(res.n_j[0]), "cost": float(res.cost[0]),
         "converged": bool(res.converged[0]), "violation": setting.violation(res.x[0]),
         "path": res.x[0, :, :2].numpy(),
-    }  # fmt: skip
+    })  # fmt: skip
 
 
-def solve_slsqp(setting: Setting, max_outer: int = 30, eps_con: float = 1e-3) -> dict:
-    """Augmented Lagrangian (3.7) with the updates of Algorithm 3 and scipy SLSQP subproblems."""
+def solve_slsqp(
+    setting: Setting, max_outer: int = 30, eps_con: float = 1e-3, tracker: Tracker | None = None
+) -> dict:
+    """Augmented Lagrangian (3.7) with the updates of Algorithm 3 and scipy SLSQP subproblems;
+    ``tracker`` records every SLSQP iterate (scipy's ``callback``) and may stop the solve."""
     from scipy.optimize import minimize
 
     from control.shooting import adjoint_vjp, rollout
@@ -168,12 +300,24 @@ def solve_slsqp(setting: Setting, max_outer: int = 30, eps_con: float = 1e-3) ->
         return val, grad.reshape(-1).numpy()
 
     uf = np.zeros(T * 2)
+    cb = None
+    if tracker is not None:
+
+        def cb(xk: np.ndarray) -> None:
+            tracker.record(torch.tensor(xk, dtype=D).reshape(T, 2), counters["n_f"], counters["n_j"])
+
+        tracker.start()
     t0 = time.perf_counter()
     x_init = rollout(setting.f, setting.x0, torch.zeros(T, 2, dtype=D))
     v_old = np.array([float((x_init[:, :2] - s.project(x_init[:, :2])).norm()) for s in sets])
     converged = False
     for _ in range(max_outer):
-        sol = minimize(fun_and_grad, uf, jac=True, method="SLSQP", options={"maxiter": 500, "ftol": 1e-10})
+        try:
+            sol = minimize(
+                fun_and_grad, uf, jac=True, method="SLSQP", callback=cb, options={"maxiter": 500, "ftol": 1e-10}
+            )
+        except Reached:
+            return _tracked(tracker, {"converged": False})
         uf = sol.x
         u = torch.tensor(uf, dtype=D).reshape(T, 2)
         x = rollout(setting.f, setting.x0, u)
@@ -192,14 +336,14 @@ def solve_slsqp(setting: Setting, max_outer: int = 30, eps_con: float = 1e-3) ->
         if viol <= eps_con and sol.success:
             converged = True
             break
-    dt = time.perf_counter() - t0
+    dt = time.perf_counter() - t0 if tracker is None else tracker.elapsed()
     u = torch.tensor(uf, dtype=D).reshape(T, 2)
     x = rollout(setting.f, setting.x0, u)
-    return {
+    return _tracked(tracker, {
         "time_ms": 1e3 * dt, "n_f": counters["n_f"], "n_j": counters["n_j"],
         "cost": float(setting.cost(x, u)), "converged": converged, "violation": setting.violation(x),
         "path": x[:, :2].numpy(),
-    }  # fmt: skip
+    })  # fmt: skip
 
 
 def _stats(v: Sequence[float]) -> dict:
