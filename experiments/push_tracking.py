@@ -19,6 +19,18 @@ with the trust-region tracking law of Section 6.1.5 (:func:`control.pushing.trus
   curve is a property of it: a disturbance inside ``B_t(r)`` is ignored (feedforward), one outside
   it switches on the offline feedback gains.
 
+Two planning variants (``VARIANTS``), each run through all of the above:
+
+- ``"thesis"``: costs (6.6)–(6.10) as the thesis writes them, the model's uniform-pressure
+  ``c = 0.383 · 2 r_s``.
+- ``"margin"`` (not in the thesis): the running costs plus :class:`CornerMargin` (the pusher centre
+  kept ``d₀ = 1.5 cm`` from the slider's corners) and the model's ``c`` set to the scene's identified
+  ``IDENTIFIED_C``. Why: the thesis-cost plan passes the pusher round a corner exactly on the
+  boundary of the contact region, where the hybrid model is discontinuous, so a 0.01 % model change
+  or a 1 cm disturbance flips the contact mode and its own gains lose the slider; and the scene's
+  slider turns less than the uniform-pressure model predicts. ``margin_sensitivity`` repeats the
+  PyBullet trust-region run for ``d₀`` in ``MARGINS``.
+
 Choices the thesis leaves open (documented here): the trust-region norm weighs the slider position,
 its rotation as arc length (``r_s θ``) and the pusher position; ``r`` is swept over ``RADII`` (the
 Fig. 6.5-like runs use ``r = 5 mm``); the commanded pusher acceleration is clipped to
@@ -42,7 +54,7 @@ from experiments.common import experiment_parser, save_results, single_threaded,
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 from experiments.scenes.pushing import PushingScene, PushingSceneConfig
 
-__all__ = ["TARGET", "RADII", "track", "track_model", "main"]
+__all__ = ["TARGET", "RADII", "VARIANTS", "CornerMargin", "planning_problem", "track", "track_model", "main"]
 
 NAME = "push_tracking"
 TARGET = (0.20, -0.20, math.pi / 2)  # Fig. 6.5
@@ -50,8 +62,63 @@ TOL = (0.03, 0.03, math.radians(5))  # Section 6.1.6 online-tracking tolerance
 THESIS = {"resists_xy_m": 0.04, "resists_theta_rad": 0.117}
 RADIUS = 0.005
 RADII = (0.005, 0.02, 0.05)  # trust-region radii of the Fig. 6.3 sweeps [m, weighted norm]
+#: The scene's limit-surface parameter fitted by ``python -m experiments.push_identify`` (support
+#: "grid": best c of the one-step replays, docs/results/push_identify.json; a test checks the file).
+IDENTIFIED_C = 0.060
+CORNER_MARGIN = 0.015  # d₀ of the "margin" variant [m] (pusher centre to corner)
+MARGINS = (0.015, 0.02, 0.03)  # the margin-sensitivity runs
+#: Planning variants: (corner margin d₀ [m], the model's c [m]).
+VARIANTS = {"thesis": (0.0, PUSHING_PARAMS.c), "margin": (CORNER_MARGIN, IDENTIFIED_C)}
 U_MAX = 1.0
 WEIGHT = torch.tensor([1.0, 1.0, PUSHING_PARAMS.r_s, 1.0, 1.0, 0.0, 0.0], dtype=torch.float64)
+
+
+class CornerMargin:
+    """A running cost plus a margin from the slider's corners (not in the thesis; see the module docstring):
+
+        c(z, u, t) = c_base(z, u, t) + w Σ_k max(0, d₀ − ‖q_f − c_k‖)²,   c_k = (±r_s, ±r_s),
+
+    so the pusher centre passes a corner (a face switch) at ≥ d₀ from it and pushes a face at least
+    ``√(d₀² − r_p²)`` inside its end, away from the boundary ``|p_y| = r_s`` of the contact region
+    where the hybrid model is discontinuous. Derivatives: the base cost's plus the margin's gradient
+    and its Gauss–Newton Hessian ``2w n nᵀ`` (n the unit vector from the corner), so iLQR's
+    ``l_xx`` stays positive semi-definite.
+    """
+
+    def __init__(self, base, r_s: float, d0: float, weight: float = 1e6) -> None:
+        if not (d0 > 0 and weight > 0):
+            raise ValueError(f"d0 and weight must be positive, got {d0!r}, {weight!r}")
+        self.base, self.d0, self.w = base, float(d0), float(weight)
+        self.corners = torch.tensor([[r_s, r_s], [r_s, -r_s], [-r_s, r_s], [-r_s, -r_s]], dtype=torch.float64)
+
+    def _terms(self, z: torch.Tensor):
+        q = z[..., 3:5].unsqueeze(-2) - self.corners.to(z)  # (..., 4, 2)
+        d = q.norm(dim=-1).clamp_min(1e-12)
+        return q, d, (self.d0 - d).clamp_min(0.0)
+
+    def __call__(self, z: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.base(z, u, t) + self.w * (self._terms(z)[2] ** 2).sum(-1)
+
+    def derivatives(self, z: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The base cost's ``(l_x, l_u, l_xx, l_ux, l_uu)`` with the margin added to the q_f block."""
+        lx, lu, lxx, lux, luu = self.base.derivatives(z, u, t)
+        q, d, g = self._terms(z)
+        nrm = q / d.unsqueeze(-1)  # (..., 4, 2)
+        lx, lxx = lx.clone(), lxx.clone()
+        lx[..., 3:5] += (-2 * self.w * g.unsqueeze(-1) * nrm).sum(-2)
+        on = (g > 0).to(z)[..., None, None]
+        lxx[..., 3:5, 3:5] += (2 * self.w * on * nrm.unsqueeze(-1) * nrm.unsqueeze(-2)).sum(-3)
+        return lx, lu, lxx, lux, luu
+
+
+def planning_problem(demos, params, corner_margin: float = 0.0) -> DemoGuidedPushing:
+    """The DS/DC-DDP problems of :mod:`control.pushing`, their running costs wrapped in
+    :class:`CornerMargin` when ``corner_margin > 0``."""
+    prob = DemoGuidedPushing(demos, params=params)
+    if corner_margin > 0:
+        prob.running_ds = CornerMargin(prob.running_ds, params.r_s, corner_margin)
+        prob.running_dc = CornerMargin(prob.running_dc, params.r_s, corner_margin)
+    return prob
 
 
 def track(
@@ -157,50 +224,86 @@ def main(argv: list[str] | None = None) -> dict:
     n_seeds = args.seeds or (1 if args.quick else 3)
     amps_xy = [0.0, 0.04] if args.quick else [0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06]
     start = time.perf_counter()
-    # A physical pusher cannot end inside the slider; plan with the model that says so
-    # (PusherSliderParams.project_contact), or the plan starts sticking contacts 4 mm deep.
-    params = replace(PUSHING_PARAMS, project_contact=not args.no_project_contact)
-    prob = DemoGuidedPushing(load_demos(args.demos), params=params)
-    target = torch.tensor([TARGET], dtype=torch.float64)
-    plan = plan_push(target, prob, "ws", max_iter=iters, max_line_search=3 if args.quick else 6, recursion="sequential")
-    e_plan = (plan.x[0, -1, :3] - target[0]).tolist()
-    dt = prob.dt
-    runs: dict = {}
     from tqdm import tqdm
 
-    for mu in (0.3, 0.5):  # the model's μ_p and a mismatch
-        cfg = PushingSceneConfig(mu_pusher=mu, mu_table=0.35 if mu == 0.3 else 0.5)
-        with PushingScene(cfg, gui=args.gui) as scene:
-            for name, r in (("open_loop", math.inf), ("feedback", 0.0), ("trust_region", RADIUS)):
-                runs[f"mu{mu}_{name}"] = track(scene, plan, r, dt=dt)
-    radii = RADII[:2] if args.quick else RADII
-    sweeps: dict = {"model": {}, "pybullet": {}}
-    for r in tqdm(radii, desc="Fig. 6.3 radii", disable=args.quick):
-        sweeps["model"][str(r)] = _sweep(lambda amp, rng, r=r: track_model(plan, params, r, amp, rng, dt),
-                                         amps_xy, n_seeds, args.seed)  # fmt: skip
+    demos = load_demos(args.demos)
+    target = torch.tensor([TARGET], dtype=torch.float64)
+    radii = (RADIUS,) if args.quick else RADII
+    ls = 3 if args.quick else 6
+
+    def make_plan(margin: float, c: float):
+        # A physical pusher cannot end inside the slider; plan with the model that says so
+        # (PusherSliderParams.project_contact), or the plan starts sticking contacts 4 mm deep.
+        params = replace(PUSHING_PARAMS, project_contact=not args.no_project_contact, c=c)
+        prob = planning_problem(demos, params, margin)
+        return params, prob, plan_push(target, prob, "ws", max_iter=iters, max_line_search=ls)
+
+    variants: dict = {}
+    plans: dict = {}
+    for name, (margin, c) in VARIANTS.items():
+        params, prob, plan = make_plan(margin, c)
+        plans[name] = plan
+        dt = prob.dt
+        runs: dict = {}
+        for mu in (0.3, 0.5):  # the model's μ_p and a mismatch
+            cfg = PushingSceneConfig(mu_pusher=mu, mu_table=0.35 if mu == 0.3 else 0.5)
+            with PushingScene(cfg, gui=args.gui) as scene:
+                for law, r in (("open_loop", math.inf), ("feedback", 0.0), ("trust_region", RADIUS)):
+                    runs[f"mu{mu}_{law}"] = track(scene, plan, r, dt=dt)
+        sweeps: dict = {"model": {}, "pybullet": {}}
+        for r in tqdm(radii, desc=f"Fig. 6.3 radii ({name})", disable=args.quick):
+            def on_model(amp, rng, r=r, plan=plan, params=params, dt=dt):
+                return track_model(plan, params, r, amp, rng, dt)
+
+            sweeps["model"][str(r)] = _sweep(on_model, amps_xy, n_seeds, args.seed)
+            with PushingScene(PushingSceneConfig(), gui=args.gui) as scene:
+
+                def on_scene(amp, rng, r=r, plan=plan, dt=dt, scene=scene):
+                    return track(scene, plan, r, amp, rng, dt)
+
+                sweeps["pybullet"][str(r)] = _sweep(on_scene, amps_xy, n_seeds, args.seed)
+        qf = plan.x[0, :, 3:5].unsqueeze(-2) - torch.tensor([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * params.r_s
+        variants[name] = {
+            "corner_margin_m": margin, "model_c_m": c,
+            "plan_error": (plan.x[0, -1, :3] - target[0]).tolist(),
+            "plan_demo_index": int(plan.demo_index[0]),
+            "plan_min_corner_distance_m": float(qf.norm(dim=-1).min()),
+            "planned_path": plan.x[0, :, :3].tolist(),
+            "runs": runs,
+            "sweeps": sweeps,
+            "resisted": {kind: {r: _resisted(rows) for r, rows in v.items()} for kind, v in sweeps.items()},
+        }  # fmt: skip
+    # How much the margin variant's outcome depends on d₀: the PyBullet trust-region run, no disturbance.
+    sensitivity = []
+    for margin in () if args.quick else MARGINS:
+        params, prob, plan = make_plan(margin, IDENTIFIED_C)
         with PushingScene(PushingSceneConfig(), gui=args.gui) as scene:
-            sweeps["pybullet"][str(r)] = _sweep(lambda amp, rng, r=r: track(scene, plan, r, amp, rng, dt),
-                                                amps_xy, n_seeds, args.seed)  # fmt: skip
-    sweep = sweeps["pybullet"][str(RADIUS)]
-    resisted = [s["x_M"] for s in sweep if s["within_tolerance"] == 1.0]
+            r = track(scene, plan, RADIUS, dt=prob.dt)
+        sensitivity.append({"corner_margin_m": margin, "error": r["error"], "within_tolerance": r["within_tolerance"]})
+    th = variants["thesis"]
+    sweep = th["sweeps"]["pybullet"][str(RADIUS)]
     max_ok = _resisted(sweep)
     metrics = {
         "config": {"target": TARGET, "plan_iters": iters, "seeds": n_seeds, "radius": RADIUS, "radii": list(radii),
-                   "u_max": U_MAX, "horizon": prob.T, "dt": dt, "quick": args.quick, "tolerance": TOL,
-                   "project_contact": params.project_contact},  # fmt: skip
-        "plan_error": e_plan,
-        "plan_demo_index": int(plan.demo_index[0]),
-        "planned_path": plan.x[0, :, :3].tolist(),
-        "runs": runs,
+                   "u_max": U_MAX, "horizon": plans["thesis"].x.shape[1] - 1, "dt": PUSHING_DT, "quick": args.quick,
+                   "tolerance": TOL, "project_contact": not args.no_project_contact,
+                   "variants": {k: {"corner_margin_m": v[0], "model_c_m": v[1]} for k, v in VARIANTS.items()}},
+        "variants": variants,
+        "margin_sensitivity": sensitivity,
+        # the thesis variant at the top level (as before the variants were added)
+        "plan_error": th["plan_error"],
+        "plan_demo_index": th["plan_demo_index"],
+        "planned_path": th["planned_path"],
+        "runs": th["runs"],
         "sweep": sweep,
-        "sweeps": sweeps,
-        "resisted": {kind: {r: _resisted(rows) for r, rows in v.items()} for kind, v in sweeps.items()},
+        "sweeps": th["sweeps"],
+        "resisted": th["resisted"],
         "resisted_xy_m": max_ok,
         "resisted_theta_rad": max_ok * THESIS["resists_theta_rad"] / THESIS["resists_xy_m"],
-        "amplitudes_within_tolerance": resisted,
+        "amplitudes_within_tolerance": [s["x_M"] for s in sweep if s["within_tolerance"] == 1.0],
         "thesis": THESIS,
         "wall_s": time.perf_counter() - start,
-    }
+    }  # fmt: skip
     save_results(args.out, NAME, metrics, _figure(metrics))
     return metrics
 
@@ -209,42 +312,45 @@ def _figure(m: dict):
     use_agg()
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 5, figsize=(25, 4.6))
-    tol_xy = "tolerance 3 cm"
-    for col, kind, where in ((0, "model", "numerical simulation (model as plant)"), (2, "pybullet", "PyBullet")):
-        for j, (r, rows) in enumerate(m["sweeps"][kind].items()):
-            xm = [100 * s["x_M"] for s in rows]
-            e = np.asarray([s["abs_error_mean"] for s in rows])  # (amps, 3)
-            c = f"C{j}"
-            ax[col].plot(xm, 100 * e[:, 0], "o-", color=c, label=f"|x_err|, r = {1000 * float(r):.0f} mm")
-            ax[col].plot(xm, 100 * e[:, 1], "s--", color=c, label=f"|y_err|, r = {1000 * float(r):.0f} mm")
-            ax[col + 1].plot(xm, e[:, 2], "o-", color=c, label=f"|θ_err|, r = {1000 * float(r):.0f} mm")
-        ax[col].axhline(100 * TOL[0], ls=":", color="k", label=tol_xy)
-        ax[col].set_xlabel("disturbance amplitude x_M = y_M [cm]")
-        ax[col].set_ylabel("final position error (mean over seeds) [cm]")
-        ax[col].set_yscale("symlog", linthresh=1.0)
-        ax[col].set_title(f"Fig. 6.3 position errors, {where}", fontsize=9)
-        ax[col].legend(fontsize=7)
-        ax[col + 1].axhline(TOL[2], ls=":", color="k", label="tolerance 5° (0.087 rad)")
-        ax[col + 1].set_xlabel(f"disturbance amplitude x_M [cm] (θ_M = x_M·{THESIS['resists_theta_rad']}/4 cm)")
-        ax[col + 1].set_ylabel("final |θ_err| (mean over seeds) [rad]")
-        ax[col + 1].set_title(f"Fig. 6.3 rotation error, {where}", fontsize=9)
-        ax[col + 1].legend(fontsize=7)
-    p = np.asarray(m["planned_path"])
-    ax[4].plot(100 * p[:, 0], 100 * p[:, 1], "k--", label="plan (model)")
-    styles = {"open_loop": ":", "feedback": "-.", "trust_region": "-"}
-    for key, r in m["runs"].items():
-        mu, name = key.split("_", 1)
-        q = np.asarray(r["path"])
-        ax[4].plot(100 * q[:, 0], 100 * q[:, 1], styles[name], color="C0" if mu == "mu0.3" else "C3",
-                   label=f"{name}, μ_p={mu[2:]}")  # fmt: skip
-    t = m["config"]["target"]
-    ax[4].plot(100 * t[0], 100 * t[1], "k*", ms=12, label="target")
-    ax[4].set_xlabel("x [cm]")
-    ax[4].set_ylabel("y [cm]")
-    ax[4].set_aspect("equal")
-    ax[4].set_title("Fig. 6.5-like slider path in PyBullet (r = 5 mm)", fontsize=9)
-    ax[4].legend(fontsize=7)
+    names = list(m["variants"])
+    fig, axes = plt.subplots(len(names), 5, figsize=(25, 4.6 * len(names)), squeeze=False)
+    for ax, name in zip(axes, names):
+        v = m["variants"][name]
+        tag = f"{name}: d₀ = {100 * v['corner_margin_m']:.1f} cm, c = {100 * v['model_c_m']:.1f} cm"
+        for col, kind, where in ((0, "model", "model as plant"), (2, "pybullet", "PyBullet")):
+            for j, (r, rows) in enumerate(v["sweeps"][kind].items()):
+                xm = [100 * s["x_M"] for s in rows]
+                e = np.asarray([s["abs_error_mean"] for s in rows])  # (amps, 3)
+                c, rl = f"C{j}", f"r = {1000 * float(r):.0f} mm"
+                ax[col].plot(xm, 100 * e[:, 0], "o-", color=c, label=f"|x_err|, {rl}")
+                ax[col].plot(xm, 100 * e[:, 1], "s--", color=c, label=f"|y_err|, {rl}")
+                ax[col + 1].plot(xm, e[:, 2], "o-", color=c, label=f"|θ_err|, {rl}")
+            ax[col].axhline(100 * TOL[0], ls=":", color="k", label="tolerance 3 cm")
+            ax[col].set_xlabel("disturbance amplitude x_M = y_M [cm]")
+            ax[col].set_ylabel("final position error (mean over seeds) [cm]")
+            ax[col].set_yscale("symlog", linthresh=1.0)
+            ax[col].set_title(f"Fig. 6.3 position, {where} ({tag})", fontsize=8)
+            ax[col].legend(fontsize=7)
+            ax[col + 1].axhline(TOL[2], ls=":", color="k", label="tolerance 5° (0.087 rad)")
+            ax[col + 1].set_xlabel(f"disturbance amplitude x_M [cm] (θ_M = x_M·{THESIS['resists_theta_rad']}/4 cm)")
+            ax[col + 1].set_ylabel("final |θ_err| (mean over seeds) [rad]")
+            ax[col + 1].set_title(f"Fig. 6.3 rotation, {where} ({tag})", fontsize=8)
+            ax[col + 1].legend(fontsize=7)
+        p = np.asarray(v["planned_path"])
+        ax[4].plot(100 * p[:, 0], 100 * p[:, 1], "k--", label="plan (model)")
+        styles = {"open_loop": ":", "feedback": "-.", "trust_region": "-"}
+        for key, r in v["runs"].items():
+            mu, law = key.split("_", 1)
+            q = np.asarray(r["path"])
+            ax[4].plot(100 * q[:, 0], 100 * q[:, 1], styles[law], color="C0" if mu == "mu0.3" else "C3",
+                       label=f"{law}, μ_p={mu[2:]}")  # fmt: skip
+        t = m["config"]["target"]
+        ax[4].plot(100 * t[0], 100 * t[1], "k*", ms=12, label="target")
+        ax[4].set_xlabel("x [cm]")
+        ax[4].set_ylabel("y [cm]")
+        ax[4].set_aspect("equal")
+        ax[4].set_title(f"Fig. 6.5-like path in PyBullet, r = 5 mm ({tag})", fontsize=8)
+        ax[4].legend(fontsize=7)
     fig.tight_layout()
     return fig
 

@@ -32,7 +32,10 @@ def test_quick_run(tmp_path):
     assert (tmp_path / "push_tracking.json").exists() and (tmp_path / "push_tracking.png").exists()
     data = json.loads((tmp_path / "push_tracking.json").read_text())
     assert len(data["sweep"]) == 2 and data["sweep"][0]["x_M"] == 0.0
-    assert set(data["sweeps"]) == {"model", "pybullet"} and len(data["sweeps"]["model"]) == 2
+    assert set(data["sweeps"]) == {"model", "pybullet"} and len(data["sweeps"]["model"]) == 1
+    assert set(data["variants"]) == set(push_tracking.VARIANTS)
+    dist = {k: v["plan_min_corner_distance_m"] for k, v in data["variants"].items()}
+    assert dist["margin"] > dist["thesis"]
     assert data["sweeps"]["pybullet"][str(push_tracking.RADIUS)] == data["sweep"]
     T = data["config"]["horizon"]
     for r in res["runs"].values():
@@ -60,6 +63,40 @@ def test_model_plant_open_loop_reproduces_the_plan_and_radius_switches_feedback(
     np.testing.assert_allclose(ol["error"][:2], e_plan[:2], atol=1e-9)
     fb = push_tracking.track_model(plan, params, 0.0, (0.01, 0.01, 0.03), np.random.default_rng(0))
     assert fb["inside_fraction"] == 0.0 and all(math.isfinite(v) for v in fb["error"])
+
+
+def test_corner_margin_derivatives_match_autodiff_and_the_identified_c_matches_its_fit():
+    """CornerMargin's gradient equals autodiff of its value; its Hessian block is the Gauss-Newton one
+    (PSD); IDENTIFIED_C is the best fit recorded by experiments.push_identify."""
+    from pathlib import Path
+
+    import torch
+
+    from control.pushing import PUSHING_PARAMS, DemoGuidedPushing
+    from experiments.push_demonstrator import DEMO_PATH, load_demos
+
+    prob = DemoGuidedPushing(load_demos(DEMO_PATH))
+    cost = push_tracking.CornerMargin(prob.running_ds, PUSHING_PARAMS.r_s, 0.02)
+    g = torch.Generator().manual_seed(0)
+    z = prob.augment(torch.zeros(7, dtype=torch.float64), torch.zeros(40, 3, dtype=torch.float64),
+                     torch.zeros(40, dtype=torch.long))  # fmt: skip
+    z[:, 3:5] = 0.06 * torch.sign(torch.randn(40, 2, generator=g, dtype=torch.float64)) + 0.015 * torch.randn(
+        40, 2, generator=g, dtype=torch.float64
+    )  # near the corners, inside and outside the margin
+    u = torch.randn(40, 2, generator=g, dtype=torch.float64)
+    t = torch.zeros(40, dtype=torch.long)
+    lx, lu, lxx, lux, luu = cost.derivatives(z, u, t)
+    gz = torch.func.vmap(torch.func.grad(lambda zz, uu, tt: cost(zz, uu, tt)))(z, u, t)
+    gu = torch.func.vmap(torch.func.grad(lambda uu, zz, tt: cost(zz, uu, tt)))(u, z, t)
+    torch.testing.assert_close(lx[:, :7], gz[:, :7], rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(lu, gu, rtol=1e-10, atol=1e-8)
+    active = (cost._terms(z)[2] > 0).any(-1)
+    assert 5 < int(active.sum()) < 40
+    assert bool((torch.linalg.eigvalsh(lxx[:, 3:5, 3:5]) >= -1e-9).all())
+    fits = json.loads((Path(__file__).parents[2] / "docs/results/push_identify.json").read_text())["fits"]
+    assert push_tracking.IDENTIFIED_C == fits["grid"]["best_c"]
+    with pytest.raises(ValueError, match="d0"):
+        push_tracking.CornerMargin(prob.running_ds, 0.06, 0.0)
 
 
 def test_grid_support_touches_the_table_at_many_points():
