@@ -164,6 +164,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--targets", type=int, default=None, help="number of random targets (100; quick 3)")
     parser.add_argument("--max-iter", type=int, default=None, help="iLQR iterations per stage (100; quick 2)")
     parser.add_argument("--max-line-search", type=int, default=None, help="step lengths 2^0..2^-(n-1) (10; quick 3)")
+    for flag in ("armijo", "mu_init", "mu_max"):
+        parser.add_argument(f"--{flag.replace('_', '-')}", type=float, default=None,
+                            help=f"ilqr's {flag} (ablations; default {SOLVER[flag]:g})")  # fmt: skip
     parser.add_argument("--demos", default=str(DEMO_PATH), help="demonstration file")
     parser.add_argument("--methods", default="ds,dc,ws,ddp", help="comma-separated subset of ddp,ds,dc,ws")
     parser.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -175,6 +178,9 @@ def main(argv: list[str] | None = None) -> dict:
     solver = dict(SOLVER)
     solver["max_iter"] = args.max_iter or (2 if args.quick else SOLVER["max_iter"])
     solver["max_line_search"] = args.max_line_search or (3 if args.quick else SOLVER["max_line_search"])
+    for flag in ("armijo", "mu_init", "mu_max"):
+        if getattr(args, flag) is not None:
+            solver[flag] = getattr(args, flag)
     methods = [PushMethod.parse(m).value for m in args.methods.split(",")]
     demos = load_demos(args.demos)
     prob = DemoGuidedPushing(demos)

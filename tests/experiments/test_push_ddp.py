@@ -134,3 +134,9 @@ def test_every_method_gets_the_same_solver_settings(monkeypatch, tmp_path):
     expected = dict(push_ddp.SOLVER)
     for _, kw in calls:
         assert kw == expected
+    calls.clear()  # an ablation's settings also reach every method
+    ablation = ["--armijo", "1e-4", "--max-iter", "3", "--methods", "ds,ddp"]
+    push_ddp.main(["--targets", "2", "--out", str(tmp_path), *ablation])
+    assert [m for m, _ in calls] == ["ds", "ddp"]
+    for _, kw in calls:
+        assert kw == {**expected, "armijo": 1e-4, "max_iter": 3}
