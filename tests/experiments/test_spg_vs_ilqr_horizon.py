@@ -16,6 +16,16 @@ def test_quick_run(tmp_path):
     # Both solvers minimise the same objective from the same start: their optima agree.
     for T in data["horizons"]:
         for ri, rs in zip(res["runs"]["ilqr"][str(T)], res["runs"]["spg"][str(T)]):
-            assert ri["converged"]
-            assert abs(ri["cost"] - rs["cost"]) <= 0.05 * ri["cost"] + 1e-6
+            assert ri["own"]["converged"]
+            assert abs(ri["own"]["cost"] - rs["own"]["cost"]) <= 0.05 * ri["own"]["cost"] + 1e-6
+            # equal-cost rule: each timed run stops at the same accuracy, within 1 % of the better cost
+            for r in (ri, rs):
+                assert r["reached_target"] and r["cost"] <= r["target"] * (1 + 1e-12)
+                assert r["limit"] <= r["own"]["iterations"]
     assert set(data["time_ratio_ilqr_over_spg"]) == {str(T) for T in data["horizons"]}
+
+
+def test_iteration_limit():
+    assert exp.iteration_limit([5.0, 3.0, 2.5, 2.0], 2.6) == 2
+    assert exp.iteration_limit([5.0, 3.0], 1.0) is None
+    assert exp.iteration_limit([1.0, 3.0], 1.0) == 0
