@@ -165,6 +165,9 @@ def bench_obstacles(
                 r["c_s"] = reference_cost(r["trace"], viol_tol)
             ref[s].append(r)
     c_star = [float(np.nanmin([ref[s][k]["c_s"] for s in OBSTACLE_SOLVERS])) for k in range(n_settings)]
+    for s in OBSTACLE_SOLVERS:
+        print(f"   reference {s}: c_s " + ", ".join(f"{r['c_s']:.3e}" for r in ref[s])
+              + "; n_f " + ", ".join(str(r["n_f"]) for r in ref[s]), flush=True)  # fmt: skip
     timed = []
     for _ in tqdm(range(repeats), desc="timed repeats"):
         rep: dict = {s: [] for s in OBSTACLE_SOLVERS}
@@ -175,6 +178,9 @@ def bench_obstacles(
                     rules["own"] = FirstHit(ref[s][k]["c_s"], rel_tol, viol_tol)
                 # the solves are deterministic: a rule the reference trace never met is not waited for
                 rules = {n: ru for n, ru in rules.items() if ru.first(ref[s][k]["trace"]) is not None}
+                if not rules:  # neither rule is ever met by this solver on this setting
+                    rep[s].append({"hits": {}})
+                    continue
                 r = _solve_tracked(s, st, Tracker(st, rules, stop=True, max_time_s=budget_s))
                 rep[s].append({k2: v for k2, v in r.items() if k2 not in ("trace", "path")})
         timed.append(rep)

@@ -164,19 +164,28 @@ class Humanoid:
 
     def features(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """CoM ``(*B, 3)``, right-hand position ``(*B, 3)``, feet poses ``(*B, 24)`` (positions and
-        flattened rotations of both feet)."""
-        fr = self.frames(q)
-        com = 0.0
-        for name, mass, ipos in self.bodies:
-            T = fr[name]
-            com = com + mass * (T[..., :3, :3] @ ipos + T[..., :3, 3])
-        com = com / self.mass
-        Th = fr[self.hand_body]
+        flattened rotations of both feet).
+
+        From the chain's stacked transforms (``forward_kinematics_tensor``, gathered once) rather
+        than :meth:`frames`' dict of per-frame ``Transform3d`` objects: the same values, about 3×
+        cheaper with a gradient (the IK's hot path)."""
+        if not hasattr(self, "_frame_index"):
+            idx = {n: i for i, n in self.chain.idx_to_frame.items()}
+            self._frame_index = idx
+            self._mass_frames = torch.tensor([idx[n] for n, _, _ in self.bodies])
+            self._masses = torch.tensor([m for _, m, _ in self.bodies], dtype=D)
+            self._ipos = torch.stack([p for _, _, p in self.bodies])  # (nb, 3)
+        idx = self._frame_index
+        lead = q.shape[:-1]
+        T = self.chain.forward_kinematics_tensor(q.reshape(-1, self.dof))  # (F, N, 4, 4)
+        Tb = T[self._mass_frames]  # (nb, N, 4, 4)
+        pts = (Tb[..., :3, :3] @ self._ipos[:, None, :, None]).squeeze(-1) + Tb[..., :3, 3]
+        com = (self._masses[:, None, None] * pts).sum(0) / self.mass
+        Th = T[idx[self.hand_body]]
         hand = Th[..., :3, :3] @ self.hand_offset + Th[..., :3, 3]
-        feet = torch.cat(
-            [torch.cat([fr[b][..., :3, 3], fr[b][..., :3, :3].flatten(-2)], -1) for b in self.foot_bodies], -1
-        )
-        return com, hand, feet
+        feet = torch.cat([torch.cat([T[idx[b]][..., :3, 3], T[idx[b]][..., :3, :3].flatten(-2)], -1)
+                          for b in self.foot_bodies], -1)  # fmt: skip
+        return com.reshape(*lead, 3), hand.reshape(*lead, 3), feet.reshape(*lead, 24)
 
 
 def solve(hum: Humanoid, q0: torch.Tensor, mode: str, task: dict, **opts) -> dict:

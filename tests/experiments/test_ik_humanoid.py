@@ -32,6 +32,14 @@ def test_kinematics_and_com_match_mujoco(hum):
             i = mujoco.mj_name2id(hum.model, mujoco.mjtObj.mjOBJ_BODY, name)
             np.testing.assert_allclose(frames[name][b, :3, 3].numpy(), data.xpos[i], atol=1e-6)
         np.testing.assert_allclose(com[b].numpy(), data.subtree_com[1], atol=1e-6)  # torso subtree = all
+        i = mujoco.mj_name2id(hum.model, mujoco.mjtObj.mjOBJ_BODY, hum.hand_body)  # the split model's
+        hand = data.xpos[i] + data.xmat[i].reshape(3, 3) @ hum.hand_offset.numpy()
+        np.testing.assert_allclose(hum.features(q)[1][b].numpy(), hand, atol=1e-6)
+        feet = hum.features(q)[2][b].numpy()
+        for k, name in enumerate(hum.foot_bodies):  # the bodies that carry the feet's geoms
+            i = mujoco.mj_name2id(hum.model, mujoco.mjtObj.mjOBJ_BODY, name)
+            np.testing.assert_allclose(feet[12 * k:12 * k + 3], data.xpos[i], atol=1e-6)
+            np.testing.assert_allclose(feet[12 * k + 3:12 * k + 12], data.xmat[i], atol=1e-6)
 
 
 def test_split_keeps_single_joint_bodies():
