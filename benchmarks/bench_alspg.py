@@ -205,7 +205,7 @@ def plot_obstacles(obs: dict, path) -> None:
     import matplotlib.pyplot as plt
 
     n = len(obs["c_star"])
-    fig, axes = plt.subplots(1, n, figsize=(3.3 * n, 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, n, figsize=(4.0 * n, 3.4), squeeze=False)
     for k, ax in enumerate(axes[0]):
         for s, c in zip(OBSTACLE_SOLVERS, ("C0", "C1", "C2")):
             a = np.asarray(obs["reference"][s][k]["curve_t_nf_nj_cost_viol"])
