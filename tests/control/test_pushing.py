@@ -318,12 +318,16 @@ def test_costs_match_a_numpy_evaluation():
     assert c_sw > 0 and c_ve > 0
 
 
-@pytest.mark.slow  # DDP solves: too slow to verify on the loaded shared machine (issue-11 report)
+#: Crocoddyl's DDP settings as used by experiments.push_ddp (10 step lengths, acceptance 0.1).
+CROCODDYL = {"max_line_search": 10, "armijo": 0.1, "mu_init": 1e-9, "mu_max": 1e9}
+
+
+@pytest.mark.parametrize("settings", [{}, CROCODDYL], ids=["default", "crocoddyl"])
 @pytest.mark.parametrize("method", ["ddp", "ds", "dc", "ws"])
-def test_each_variant_decreases_its_own_cost(method):
+def test_each_variant_decreases_its_own_cost(method, settings):
     demos = _demos()
     targets = torch.tensor([[0.1, 0.01, 0.1], [0.08, 0.03, -0.3]], dtype=D)
-    plan = plan_push(targets, demos, method, max_iter=4)
+    plan = plan_push(targets, demos, method, max_iter=4, **settings)
     for stage in plan.stages:
         costs = torch.stack([h["cost"] for h in stage.history])  # (iters+1, B)
         assert bool((costs[1:] <= costs[:-1] + 1e-9 * costs[:-1].abs()).all())  # monotone
@@ -334,7 +338,6 @@ def test_each_variant_decreases_its_own_cost(method):
     assert plan.x.shape == (2, 25, 7) and plan.K.shape == (2, 24, 2, 7)
 
 
-@pytest.mark.slow  # DDP solves: too slow to verify on the loaded shared machine (issue-11 report)
 def test_plan_is_batch_consistent():
     demos = _demos()
     targets = torch.tensor([[0.1, 0.01, 0.1], [0.08, 0.03, -0.3]], dtype=D)
