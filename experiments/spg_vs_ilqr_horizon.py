@@ -137,8 +137,10 @@ def _plot(res: dict):
         m = np.array([res["summary"][solver][str(T)]["time_s"]["mean"] for T in Ts])
         s = np.array([res["summary"][solver][str(T)]["time_s"]["std"] for T in Ts])
         ax.errorbar(Ts, m, yerr=s, color=color, marker="o", capsize=3, label=label)
-    ax.set_xlabel("horizon T (timesteps)")
-    ax.set_ylabel("convergence time (s)")
+    ax.set_xlabel("horizon T [time steps]")
+    rule = res["config"].get("rule", "own")
+    ax.set_ylabel("time to within 1 % of the better final cost [s]" if rule == "equal_cost"
+                  else "convergence time (own stopping test) [s]")  # fmt: skip
     ax.set_title("Fig. 3.2: 7-DoF reaching, mean ± std over goals")
     ax.legend()
     fig.tight_layout()
