@@ -353,13 +353,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     use_agg()
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(8, 3.4))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, key in zip(axes, ("n_f", "n_j")):
-        means = [out[m][key]["mean"] for m in ("proj", "h")]
-        stds = [out[m][key]["std"] for m in ("proj", "h")]
-        ax.bar(["projections", "all in h(·)"], means, yerr=stds, color=["C0", "C1"], capsize=4,
-               label="mean ± std over starts")  # fmt: skip
-        ax.set_title(f"{key} ({hum.dof}-DoF humanoid, {done} of {n} starts)")
+        for i, (m, lab) in enumerate((("proj", "projections"), ("h", "all in h(·)"))):
+            ax.bar([i], [out[m][key]["mean"]], yerr=[out[m][key]["std"]], color=f"C{i}", capsize=4,
+                   label=f"{lab}: mean ± std over {done} starts")  # fmt: skip
+        ax.errorbar([0.25, 1.25], [THESIS[m][key][0] for m in ("proj", "h")],
+                    yerr=[THESIS[m][key][1] for m in ("proj", "h")], fmt="kx", capsize=3,
+                    label="thesis (32-DoF TALOS, 1000 starts)")  # fmt: skip
+        ax.set_xticks([0, 1], ["projections", "all in h(·)"])
+        ax.set_title(f"{key}, {hum.dof}-DoF humanoid, {done} of {n} starts", fontsize=10)
         ax.set_ylabel(("objective evaluations" if key == "n_f" else "gradient evaluations") + " (count)")
         ax.legend(fontsize=7)
     save_results(args.out, NAME, metrics, fig)
