@@ -23,7 +23,8 @@ n_f = 897.64 ± 82.84, n_j = 883.44 ± 81.7 (projections) vs 6459.4 ± 3756.8 / 
 from 1000 random initial configurations.
 
 The starts are solved as one batch per chunk (ALSPG is batched; each start keeps its own counters,
-so n_f does not depend on the chunking, but a chunk runs until its slowest start stops). With
+so n_f depends on the chunking only through round-off — the batched kinematics round differently,
+e.g. start 0: n_f 6840 in its chunk, 6879 alone — but a chunk runs until its slowest start stops). With
 ``--chunk N --resume DIR`` every chunk of N starts writes ``DIR/chunk_XXXX.json`` (per-start n_f,
 n_j, convergence, success) and a rerun skips the chunks already there; the summary is over the
 chunks finished (``inits_done``), so a long 1000-start run can be stopped and resumed:
