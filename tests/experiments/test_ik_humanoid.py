@@ -58,3 +58,20 @@ def test_quick_run(tmp_path):
         s = data["summary"][mode]
         assert s["n_f"]["mean"] >= s["n_j"]["mean"] / 2 > 0
         assert 0.0 <= s["success_rate"] <= 1.0
+
+
+def test_solve_chunks_resumes_and_rejects_other_starts(hum, tmp_path):
+    import pytest
+
+    task = exp.make_task(hum)
+    q0 = hum.lower + (hum.upper - hum.lower) * torch.rand(3, hum.dof, generator=torch.Generator().manual_seed(1),
+                                                          dtype=torch.float64)  # fmt: skip
+    opts = dict(exp.OPTS, max_outer=1, max_inner=3)
+    part, done = exp.solve_chunks(hum, q0, task, opts, 2, tmp_path, max_chunks=1)  # 1 of the 2 chunks
+    assert done == 2 and sorted(p.name for p in tmp_path.iterdir()) == ["chunk_0000.json"]
+    full, done = exp.solve_chunks(hum, q0, task, opts, 2, tmp_path)  # resumes: solves chunk 1 only
+    assert done == 3 and len(full["proj"]["n_f"]) == 3 and full["proj"]["n_f"][:2] == part["proj"]["n_f"]
+    alone = exp.solve(hum, q0[2:], "h", task, **opts)["res"]  # the last chunk is that start alone
+    assert full["h"]["n_f"][2] == int(alone.n_f[0])
+    with pytest.raises(ValueError, match="other starts"):
+        exp.solve_chunks(hum, q0.flip(0), task, opts, 2, tmp_path)
