@@ -49,12 +49,20 @@ import numpy as np
 import torch
 
 from control.dynamics import pusher_slider_step
-from control.pushing import PUSHING_DT, PUSHING_PARAMS, DemoGuidedPushing, PushPlan, plan_push, trust_region_control
+from control.pushing import (
+    PUSHING_DT,
+    PUSHING_PARAMS,
+    DemoGuidedPushing,
+    PushPlan,
+    plan_push,
+    pose_errors,
+    trust_region_control,
+)
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 from experiments.scenes.pushing import PushingScene, PushingSceneConfig
 
-__all__ = ["TARGET", "RADII", "VARIANTS", "CornerMargin", "planning_problem", "track", "track_model", "main"]
+__all__ = ["TARGET", "RADII", "VARIANTS", "corners", "CornerMargin", "planning_problem", "track", "track_model", "main"]
 
 NAME = "push_tracking"
 TARGET = (0.20, -0.20, math.pi / 2)  # Fig. 6.5
@@ -73,6 +81,11 @@ U_MAX = 1.0
 WEIGHT = torch.tensor([1.0, 1.0, PUSHING_PARAMS.r_s, 1.0, 1.0, 0.0, 0.0], dtype=torch.float64)
 
 
+def corners(r_s: float) -> torch.Tensor:
+    """The square slider's corners ``(±r_s, ±r_s)`` in its frame ``F_s``, ``(4, 2)`` float64."""
+    return r_s * torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], dtype=torch.float64)
+
+
 class CornerMargin:
     """A running cost plus a margin from the slider's corners (not in the thesis; see the module docstring):
 
@@ -89,7 +102,7 @@ class CornerMargin:
         if not (d0 > 0 and weight > 0):
             raise ValueError(f"d0 and weight must be positive, got {d0!r}, {weight!r}")
         self.base, self.d0, self.w = base, float(d0), float(weight)
-        self.corners = torch.tensor([[r_s, r_s], [r_s, -r_s], [-r_s, r_s], [-r_s, -r_s]], dtype=torch.float64)
+        self.corners = corners(r_s)
 
     def _terms(self, z: torch.Tensor):
         q = z[..., 3:5].unsqueeze(-2) - self.corners.to(z)  # (..., 4, 2)
@@ -149,9 +162,7 @@ def track(
         scene.step(np.clip(u.numpy(), -U_MAX, U_MAX), dt)
         path.append(scene.state())
     path = np.array(path)
-    tgt = plan.targets[0].numpy()
-    e = path[-1, :3] - tgt
-    e[2] = math.atan2(math.sin(e[2]), math.cos(e[2]))
+    e = pose_errors(torch.from_numpy(path[-1, :3]), plan.targets[0]).numpy()
     return {
         "path": path[:, :3].tolist(),
         "error": e.tolist(),
@@ -181,8 +192,7 @@ def track_model(
         u, inside = trust_region_control(xm, x_hat[t], u_hat[t], K[t], zero, radius, WEIGHT)
         inside_steps += int(inside)
         x = pusher_slider_step(x, u.clamp(-U_MAX, U_MAX), dt, params)
-    e = (x[:3] - plan.targets[0]).numpy()
-    e[2] = math.atan2(math.sin(e[2]), math.cos(e[2]))
+    e = pose_errors(x[:3], plan.targets[0]).numpy()
     return {"error": e.tolist(), "within_tolerance": bool(np.all(np.abs(e) < np.array(TOL))),
             "inside_fraction": inside_steps / u_hat.shape[0]}  # fmt: skip
 
@@ -262,7 +272,7 @@ def main(argv: list[str] | None = None) -> dict:
                     return track(scene, plan, r, amp, rng, dt)
 
                 sweeps["pybullet"][str(r)] = _sweep(on_scene, amps_xy, n_seeds, args.seed)
-        qf = plan.x[0, :, 3:5].unsqueeze(-2) - torch.tensor([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * params.r_s
+        qf = plan.x[0, :, 3:5].unsqueeze(-2) - corners(params.r_s)
         variants[name] = {
             "corner_margin_m": margin, "model_c_m": c,
             "plan_error": (plan.x[0, -1, :3] - target[0]).tolist(),
