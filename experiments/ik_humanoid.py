@@ -29,7 +29,8 @@ e.g. start 0: n_f 6840 in its chunk, 6879 alone — but a chunk runs until its s
 n_j, convergence, success) and a rerun skips the chunks already there; the summary is over the
 chunks finished (``inits_done``), so a long 1000-start run can be stopped and resumed:
 
-    python -m experiments.ik_humanoid --inits 1000 --chunk 25 --resume /work/runs/ik1000 --out docs/results
+    python -m experiments.ik_humanoid --inits 1000 --chunk 25 --resume docs/results/ik_humanoid_chunks \
+        --out docs/results
 """
 
 from __future__ import annotations
