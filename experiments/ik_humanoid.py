@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from control.compiled_kinematics import TreeKinematics, forward_kinematics
 from control.projections import Bounds, BoxInside, QuadricShell, ZeroSet
 from control.spg import Constraint, alspg
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
@@ -168,18 +169,31 @@ class Humanoid:
         """CoM ``(*B, 3)``, right-hand position ``(*B, 3)``, feet poses ``(*B, 24)`` (positions and
         flattened rotations of both feet).
 
-        From the chain's stacked transforms (``forward_kinematics_tensor``, gathered once) rather
-        than :meth:`frames`' dict of per-frame ``Transform3d`` objects: the same values, about 3×
-        cheaper with a gradient (the IK's hot path)."""
-        if not hasattr(self, "_frame_index"):
+        From the chain's stacked transforms (:func:`control.compiled_kinematics.forward_kinematics`:
+        the chain's ``forward_kinematics_tensor`` compiled, with an exact backward) rather than
+        :meth:`frames`' dict of per-frame ``Transform3d`` objects: the same values, ~7× cheaper with
+        a gradient than the chain's own stacked path (the IK's hot path)."""
+        if not hasattr(self, "_feature_map"):
             idx = {n: i for i, n in self.chain.idx_to_frame.items()}
             self._frame_index = idx
             self._mass_frames = torch.tensor([idx[n] for n, _, _ in self.bodies])
             self._masses = torch.tensor([m for _, m, _ in self.bodies], dtype=D)
             self._ipos = torch.stack([p for _, _, p in self.bodies])  # (nb, 3)
-        idx = self._frame_index
+            self._tree = TreeKinematics.from_chain(self.chain)
+            # the features are linear in the transforms' entries: one (F·16, 30) map, read off the
+            # formula of :meth:`features_of_transforms` by its (constant) Jacobian
+            F = len(idx)
+            jac = torch.func.jacrev(lambda T: torch.cat(self.features_of_transforms(T[:, None]), -1)[0])
+            self._feature_map = jac(torch.zeros(F, 4, 4, dtype=D)).reshape(30, F * 16).T.contiguous()
         lead = q.shape[:-1]
-        T = self.chain.forward_kinematics_tensor(q.reshape(-1, self.dof))  # (F, N, 4, 4)
+        T = forward_kinematics(self.chain, q.reshape(-1, self.dof), self._tree)  # (F, N, 4, 4)
+        f = T.permute(1, 0, 2, 3).reshape(T.shape[1], -1) @ self._feature_map  # (N, 30)
+        return f[:, :3].reshape(*lead, 3), f[:, 3:6].reshape(*lead, 3), f[:, 6:].reshape(*lead, 24)
+
+    def features_of_transforms(self, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`features` from the stacked transforms ``T (F, N, 4, 4)``: CoM = mass-weighted mean of
+        the bodies' CoMs ``R_b c_b + t_b``, hand = ``R_h o + t_h``, feet = positions and rotations."""
+        idx = self._frame_index
         Tb = T[self._mass_frames]  # (nb, N, 4, 4)
         pts = (Tb[..., :3, :3] @ self._ipos[:, None, :, None]).squeeze(-1) + Tb[..., :3, 3]
         com = (self._masses[:, None, None] * pts).sum(0) / self.mass
@@ -187,7 +201,7 @@ class Humanoid:
         hand = Th[..., :3, :3] @ self.hand_offset + Th[..., :3, 3]
         feet = torch.cat([torch.cat([T[idx[b]][..., :3, 3], T[idx[b]][..., :3, :3].flatten(-2)], -1)
                           for b in self.foot_bodies], -1)  # fmt: skip
-        return com.reshape(*lead, 3), hand.reshape(*lead, 3), feet.reshape(*lead, 24)
+        return com, hand, feet
 
 
 def solve(hum: Humanoid, q0: torch.Tensor, mode: str, task: dict, **opts) -> dict:
@@ -260,6 +274,36 @@ def _per_start(r: dict) -> dict:
             "time_s": r["time_s"]}  # fmt: skip
 
 
+KINEMATICS = "compiled-fk/exact-vjp"  # written into every chunk's key: chunks of another path do not mix
+
+
+def _claim(path: Path) -> bool:
+    """Atomically claim ``path`` (a chunk's ``.claim`` file) for this process: ``O_EXCL`` creation,
+    so two workers on one resume folder never solve the same chunk. A claim left by a dead process
+    on this host is taken over; a live one (or one from another host) is respected."""
+    import os
+    import socket
+
+    me = f"{socket.gethostname()} {os.getpid()}"
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                host, pid = path.read_text().split()
+                alive = host != socket.gethostname() or Path(f"/proc/{int(pid)}").exists()
+            except (OSError, ValueError):  # being written right now, or torn: leave it
+                return False
+            if alive:
+                return False
+            path.unlink(missing_ok=True)  # its owner died: take it over
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(me)
+        return True
+    return False
+
+
 def solve_chunks(
     hum: Humanoid, q0: torch.Tensor, task: dict, opts: dict, chunk: int, resume: Path | None = None,
     max_chunks: int | None = None,
@@ -267,12 +311,16 @@ def solve_chunks(
     """Both formulations on ``q0 (n, dof)`` in chunks of ``chunk`` starts (one batch each).
 
     With ``resume`` a folder, each chunk is read from / written to ``resume/chunk_XXXX.json`` (a
-    chunk written by another ``q0`` or ``opts`` raises ``ValueError``). ``max_chunks`` limits the
-    chunks solved in this call. Returns the per-start lists ``{mode: {n_f, n_j, converged, success,
+    chunk written for another ``q0``, ``opts`` or kinematics path raises ``ValueError``); a chunk
+    being solved is claimed by ``resume/chunk_XXXX.claim`` so that several workers can share one
+    folder (each skips the chunks another one holds). ``max_chunks`` limits the chunks solved in
+    this call. Returns the per-start lists ``{mode: {n_f, n_j, converged, success,
     outer_iterations}}`` over the finished chunks (in order, up to the first missing one) and the
     number of starts in them.
     """
     from tqdm import tqdm
+
+    from experiments.common import atomic_write_json
 
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
@@ -280,33 +328,63 @@ def solve_chunks(
     n_chunks = -(-n // chunk)
     if resume is not None:
         resume.mkdir(parents=True, exist_ok=True)
-    out = {m: {k: [] for k in ("n_f", "n_j", "converged", "success", "outer_iterations")} for m in ("proj", "h")}
-    times = {"proj": 0.0, "h": 0.0}
-    done = solved = 0
+
+    def key_of(q: torch.Tensor) -> dict:
+        return {"q0_sum": float(q.sum()), "size": int(q.shape[0]), "kinematics": KINEMATICS,
+                "opts": {k: float(v) for k, v in opts.items()}}  # fmt: skip
+
+    def check(data: dict, key: dict, path: Path) -> dict:
+        k = data["key"]
+        if (k["size"] != key["size"] or abs(k["q0_sum"] - key["q0_sum"]) > 1e-9 * (1 + abs(key["q0_sum"]))
+                or k["opts"] != key["opts"] or k.get("kinematics") != key["kinematics"]):  # fmt: skip
+            raise ValueError(f"{path} was written for other starts, options or kinematics; use another resume folder")
+        return data
+
+    results: dict[int, dict] = {}
+    solved = 0
     for c in tqdm(range(n_chunks), desc="IK chunks"):
         q = q0[c * chunk:(c + 1) * chunk]
-        key = {"q0_sum": float(q.sum()), "size": int(q.shape[0]), "opts": {k: float(v) for k, v in opts.items()}}
-        path = None if resume is None else resume / f"chunk_{c:04d}.json"
-        if path is not None and path.exists():
-            data = json.loads(path.read_text())
-            if data["key"]["size"] != key["size"] or abs(data["key"]["q0_sum"] - key["q0_sum"]) > 1e-9 * (
-                1 + abs(key["q0_sum"])
-            ) or data["key"]["opts"] != key["opts"]:
-                raise ValueError(f"{path} was written for other starts or options; use another resume folder")
-        else:
+        key = key_of(q)
+        if resume is None:
             if max_chunks is not None and solved >= max_chunks:
                 break
-            data = {"key": key, **{m: _per_start(solve(hum, q, m, task, **opts)) for m in ("proj", "h")}}
+            results[c] = {"key": key, **{m: _per_start(solve(hum, q, m, task, **opts)) for m in ("proj", "h")}}
             solved += 1
-            if path is not None:
-                from experiments.common import atomic_write_json
-
-                atomic_write_json(path, data)
+            continue
+        path = resume / f"chunk_{c:04d}.json"
+        if path.exists():
+            results[c] = check(json.loads(path.read_text()), key, path)
+            continue
+        if max_chunks is not None and solved >= max_chunks:
+            break
+        claim = path.with_suffix(".claim")
+        if not _claim(claim):
+            continue  # another worker holds it
+        try:
+            if path.exists():  # finished between our check and our claim
+                results[c] = check(json.loads(path.read_text()), key, path)
+                continue
+            data = {"key": key, **{m: _per_start(solve(hum, q, m, task, **opts)) for m in ("proj", "h")}}
+            atomic_write_json(path, data)
+            results[c] = data
+            solved += 1
+        finally:
+            claim.unlink(missing_ok=True)
+    out = {m: {k: [] for k in ("n_f", "n_j", "converged", "success", "outer_iterations")} for m in ("proj", "h")}
+    times = {"proj": 0.0, "h": 0.0}
+    done = 0
+    for c in range(n_chunks):  # the summary: finished chunks in order, up to the first missing one
+        path = None if resume is None else resume / f"chunk_{c:04d}.json"
+        if c not in results and path is not None and path.exists():  # written meanwhile by another worker
+            results[c] = check(json.loads(path.read_text()), key_of(q0[c * chunk:(c + 1) * chunk]), path)
+        if c not in results:
+            break
+        data = results[c]
         for m in ("proj", "h"):
             for k in out[m]:
                 out[m][k].extend(data[m][k])
             times[m] += data[m]["time_s"]
-        done += key["size"]
+        done += data["key"]["size"]
     for m in ("proj", "h"):
         out[m]["time_s"] = times[m]
     return out, done

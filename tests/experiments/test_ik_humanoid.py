@@ -1,6 +1,7 @@
 """experiments.ik_humanoid: split-joint kinematics vs MuJoCo, and the --quick run."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -75,3 +76,37 @@ def test_solve_chunks_resumes_and_rejects_other_starts(hum, tmp_path):
     assert full["h"]["n_f"][2] == int(alone.n_f[0])
     with pytest.raises(ValueError, match="other starts"):
         exp.solve_chunks(hum, q0.flip(0), task, opts, 2, tmp_path)
+
+
+def test_workers_share_a_resume_folder_through_claims(hum, tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    task = exp.make_task(hum)
+    q0 = hum.lower + (hum.upper - hum.lower) * torch.rand(4, hum.dof, generator=torch.Generator().manual_seed(2),
+                                                          dtype=torch.float64)  # fmt: skip
+    opts = dict(exp.OPTS, max_outer=1, max_inner=3)
+    live = tmp_path / "chunk_0000.claim"
+    live.write_text(f"{socket.gethostname()} {os.getpid()}")  # held by a live worker (this one)
+    part, done = exp.solve_chunks(hum, q0, task, opts, 2, tmp_path)
+    assert done == 0 and (tmp_path / "chunk_0001.json").exists() and not (tmp_path / "chunk_0000.json").exists()
+    assert live.exists() and not (tmp_path / "chunk_0001.claim").exists()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    live.write_text(f"{socket.gethostname()} {int(dead.stdout)}")  # its worker died: taken over
+    full, done = exp.solve_chunks(hum, q0, task, opts, 2, tmp_path)
+    assert done == 4 and not live.exists() and (tmp_path / "chunk_0000.json").exists()
+    data = json.loads((tmp_path / "chunk_0000.json").read_text())
+    data["key"].pop("kinematics")  # a chunk of the earlier (chain) kinematics path does not mix
+    (tmp_path / "chunk_0000.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="kinematics"):
+        exp.solve_chunks(hum, q0, task, opts, 2, tmp_path)
+
+
+def test_feature_map_equals_the_formula(hum):
+    q = hum.lower + (hum.upper - hum.lower) * torch.rand(4, hum.dof, generator=torch.Generator().manual_seed(3),
+                                                         dtype=torch.float64)  # fmt: skip
+    fast = hum.features(q)
+    T = hum.chain.forward_kinematics_tensor(q, analytical_grad=False)
+    for a, b in zip(fast, hum.features_of_transforms(T)):
+        torch.testing.assert_close(a, b, atol=1e-13, rtol=0)
