@@ -50,6 +50,8 @@ __all__ = [
     "PushMethod",
     "PushDemo",
     "PushCostConfig",
+    "CornerMargin",
+    "slider_corners",
     "PushPlan",
     "DemoGuidedPushing",
     "initial_state",
@@ -226,6 +228,8 @@ class PushCostConfig:
     """Weights of Eqs. (6.6)–(6.10) (Section 6.1.6) and the control box ``u_l``.
 
     ``u_l`` (the thesis gives no value) is the half width of the acceleration box [m/s²].
+    ``corner_margin > 0`` (``d₀`` [m], not in the thesis) adds :class:`CornerMargin` with weight
+    ``corner_weight`` to both running costs; the default ``0`` is the thesis's costs.
     """
 
     scale: float = 1e6
@@ -234,9 +238,11 @@ class PushCostConfig:
     R_du: float = 100.0
     R_dv: float = 100.0
     u_l: tuple[float, float] = (0.5, 0.5)
+    corner_margin: float = 0.0
+    corner_weight: float = 1e6
 
     def __post_init__(self) -> None:
-        for name in ("scale", "R", "K", "R_du", "R_dv"):
+        for name in ("scale", "R", "K", "R_du", "R_dv", "corner_margin", "corner_weight"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a non-negative finite float, got {v!r}")
@@ -269,6 +275,50 @@ def pusher_slider_jacobians(
     A = J[..., :7].reshape(*lead, 7, 7)
     B = J[..., 7:].reshape(*lead, 7, 2)
     return A, B
+
+
+def slider_corners(r_s: float) -> torch.Tensor:
+    """The square slider's corners ``(±r_s, ±r_s)`` in its frame ``F_s``, ``(4, 2)`` float64."""
+    return r_s * torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], dtype=torch.float64)
+
+
+class CornerMargin:
+    """A running cost plus a margin from the slider's corners (not in the thesis):
+
+        c(z, u, t) = c_base(z, u, t) + w Σ_k max(0, d₀ − ‖q_f − c_k‖)²,   c_k = (±r_s, ±r_s),
+
+    so the pusher centre passes a corner (a face switch) at ≥ d₀ from it and pushes a face at least
+    ``√(d₀² − r_p²)`` inside its end, away from the boundary ``|p_y| = r_s`` of the contact region
+    where the hybrid model is discontinuous (``experiments.push_tracking`` measures why that
+    matters for tracking). Derivatives: the base cost's plus the margin's gradient and its
+    Gauss–Newton Hessian ``2w n nᵀ`` (n the unit vector from the corner), so iLQR's ``l_xx`` stays
+    positive semi-definite.
+    """
+
+    def __init__(self, base, r_s: float, d0: float, weight: float = 1e6) -> None:
+        if not (d0 > 0 and weight > 0):
+            raise ValueError(f"d0 and weight must be positive, got {d0!r}, {weight!r}")
+        self.base, self.d0, self.w = base, float(d0), float(weight)
+        self.corners = slider_corners(r_s)
+
+    def _terms(self, z: torch.Tensor):
+        q = z[..., 3:5].unsqueeze(-2) - self.corners.to(z)  # (..., 4, 2)
+        d = q.norm(dim=-1).clamp_min(1e-12)
+        return q, d, (self.d0 - d).clamp_min(0.0)
+
+    def __call__(self, z: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.base(z, u, t) + self.w * (self._terms(z)[2] ** 2).sum(-1)
+
+    def derivatives(self, z: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The base cost's ``(l_x, l_u, l_xx, l_ux, l_uu)`` with the margin added to the q_f block."""
+        lx, lu, lxx, lux, luu = self.base.derivatives(z, u, t)
+        q, d, g = self._terms(z)
+        nrm = q / d.unsqueeze(-1)  # (..., 4, 2)
+        lx, lxx = lx.clone(), lxx.clone()
+        lx[..., 3:5] += (-2 * self.w * g.unsqueeze(-1) * nrm).sum(-2)
+        on = (g > 0).to(z)[..., None, None]
+        lxx[..., 3:5, 3:5] += (2 * self.w * on * nrm.unsqueeze(-1) * nrm.unsqueeze(-2)).sum(-3)
+        return lx, lu, lxx, lux, luu
 
 
 class _RunningCost:
@@ -372,6 +422,10 @@ class DemoGuidedPushing:
         self.u_l = torch.tensor(self.config.u_l, dtype=dd)
         self.n = 10 + self.n_d
         self.running_ds, self.running_dc = _RunningCost(self, False), _RunningCost(self, True)
+        if self.config.corner_margin > 0:
+            d0, w = self.config.corner_margin, self.config.corner_weight
+            self.running_ds = CornerMargin(self.running_ds, params.r_s, d0, w)
+            self.running_dc = CornerMargin(self.running_dc, params.r_s, d0, w)
         self.terminal_cost = _TerminalCost(self)
 
     # ------------------------------------------------------------------ augmented problem

@@ -23,7 +23,7 @@ Two planning variants (``VARIANTS``), each run through all of the above:
 
 - ``"thesis"``: costs (6.6)–(6.10) as the thesis writes them, the model's uniform-pressure
   ``c = 0.383 · 2 r_s``.
-- ``"margin"`` (not in the thesis): the running costs plus :class:`CornerMargin` (the pusher centre
+- ``"margin"`` (not in the thesis): the running costs plus :class:`control.pushing.CornerMargin` (the pusher centre
   kept ``d₀ = 1.5 cm`` from the slider's corners) and the model's ``c`` set to the scene's identified
   ``IDENTIFIED_C``. Why: the thesis-cost plan passes the pusher round a corner exactly on the
   boundary of the contact region, where the hybrid model is discontinuous, so a 0.01 % model change
@@ -53,16 +53,18 @@ from control.pushing import (
     PUSHING_DT,
     PUSHING_PARAMS,
     DemoGuidedPushing,
+    PushCostConfig,
     PushPlan,
     plan_push,
     pose_errors,
+    slider_corners,
     trust_region_control,
 )
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 from experiments.scenes.pushing import PushingScene, PushingSceneConfig
 
-__all__ = ["TARGET", "RADII", "VARIANTS", "corners", "CornerMargin", "planning_problem", "track", "track_model", "main"]
+__all__ = ["TARGET", "RADII", "VARIANTS", "planning_problem", "track", "track_model", "main"]
 
 NAME = "push_tracking"
 TARGET = (0.20, -0.20, math.pi / 2)  # Fig. 6.5
@@ -81,57 +83,10 @@ U_MAX = 1.0
 WEIGHT = torch.tensor([1.0, 1.0, PUSHING_PARAMS.r_s, 1.0, 1.0, 0.0, 0.0], dtype=torch.float64)
 
 
-def corners(r_s: float) -> torch.Tensor:
-    """The square slider's corners ``(±r_s, ±r_s)`` in its frame ``F_s``, ``(4, 2)`` float64."""
-    return r_s * torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], dtype=torch.float64)
-
-
-class CornerMargin:
-    """A running cost plus a margin from the slider's corners (not in the thesis; see the module docstring):
-
-        c(z, u, t) = c_base(z, u, t) + w Σ_k max(0, d₀ − ‖q_f − c_k‖)²,   c_k = (±r_s, ±r_s),
-
-    so the pusher centre passes a corner (a face switch) at ≥ d₀ from it and pushes a face at least
-    ``√(d₀² − r_p²)`` inside its end, away from the boundary ``|p_y| = r_s`` of the contact region
-    where the hybrid model is discontinuous. Derivatives: the base cost's plus the margin's gradient
-    and its Gauss–Newton Hessian ``2w n nᵀ`` (n the unit vector from the corner), so iLQR's
-    ``l_xx`` stays positive semi-definite.
-    """
-
-    def __init__(self, base, r_s: float, d0: float, weight: float = 1e6) -> None:
-        if not (d0 > 0 and weight > 0):
-            raise ValueError(f"d0 and weight must be positive, got {d0!r}, {weight!r}")
-        self.base, self.d0, self.w = base, float(d0), float(weight)
-        self.corners = corners(r_s)
-
-    def _terms(self, z: torch.Tensor):
-        q = z[..., 3:5].unsqueeze(-2) - self.corners.to(z)  # (..., 4, 2)
-        d = q.norm(dim=-1).clamp_min(1e-12)
-        return q, d, (self.d0 - d).clamp_min(0.0)
-
-    def __call__(self, z: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return self.base(z, u, t) + self.w * (self._terms(z)[2] ** 2).sum(-1)
-
-    def derivatives(self, z: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The base cost's ``(l_x, l_u, l_xx, l_ux, l_uu)`` with the margin added to the q_f block."""
-        lx, lu, lxx, lux, luu = self.base.derivatives(z, u, t)
-        q, d, g = self._terms(z)
-        nrm = q / d.unsqueeze(-1)  # (..., 4, 2)
-        lx, lxx = lx.clone(), lxx.clone()
-        lx[..., 3:5] += (-2 * self.w * g.unsqueeze(-1) * nrm).sum(-2)
-        on = (g > 0).to(z)[..., None, None]
-        lxx[..., 3:5, 3:5] += (2 * self.w * on * nrm.unsqueeze(-1) * nrm.unsqueeze(-2)).sum(-3)
-        return lx, lu, lxx, lux, luu
-
-
 def planning_problem(demos, params, corner_margin: float = 0.0) -> DemoGuidedPushing:
-    """The DS/DC-DDP problems of :mod:`control.pushing`, their running costs wrapped in
-    :class:`CornerMargin` when ``corner_margin > 0``."""
-    prob = DemoGuidedPushing(demos, params=params)
-    if corner_margin > 0:
-        prob.running_ds = CornerMargin(prob.running_ds, params.r_s, corner_margin)
-        prob.running_dc = CornerMargin(prob.running_dc, params.r_s, corner_margin)
-    return prob
+    """The DS/DC-DDP problems of :mod:`control.pushing`, their running costs with
+    :class:`control.pushing.CornerMargin` (``d₀ = corner_margin``) when ``corner_margin > 0``."""
+    return DemoGuidedPushing(demos, params=params, config=PushCostConfig(corner_margin=corner_margin))
 
 
 def track(
@@ -272,7 +227,7 @@ def main(argv: list[str] | None = None) -> dict:
                     return track(scene, plan, r, amp, rng, dt)
 
                 sweeps["pybullet"][str(r)] = _sweep(on_scene, amps_xy, n_seeds, args.seed)
-        qf = plan.x[0, :, 3:5].unsqueeze(-2) - corners(params.r_s)
+        qf = plan.x[0, :, 3:5].unsqueeze(-2) - slider_corners(params.r_s)
         variants[name] = {
             "corner_margin_m": margin, "model_c_m": c,
             "plan_error": (plan.x[0, -1, :3] - target[0]).tolist(),

@@ -12,6 +12,7 @@ from torch.func import jacrev
 from control.dynamics import PushMode, contact_face, motion_cone, pusher_slider_mode, pusher_slider_step
 from control.pushing import (
     PUSHING_PARAMS,
+    CornerMargin,
     DemoGuidedPushing,
     PushCostConfig,
     PushDemo,
@@ -21,6 +22,7 @@ from control.pushing import (
     plan_push,
     pose_errors,
     pusher_slider_jacobians,
+    slider_corners,
     soft_threshold,
     switch_weights,
     terminal_weights,
@@ -192,6 +194,37 @@ def test_cost_derivatives_match_autodiff():
     vx, Vxx = prob.terminal_cost.derivatives(z[-1])
     torch.testing.assert_close(vx[:7], jacrev(prob.terminal)(z[-1])[:7])
     torch.testing.assert_close(Vxx[:7, :7], hessian(prob.terminal)(z[-1])[:7, :7])
+
+
+def test_corner_margin_derivatives_match_autodiff():
+    """CornerMargin: value = base + w Σ max(0, d0 − ‖q_f − c_k‖)² (numpy), gradient = autodiff of the
+    value, Hessian block the PSD Gauss–Newton one; the config wires it into both running costs."""
+    prob = DemoGuidedPushing(_demos(), config=PushCostConfig(corner_margin=0.02, corner_weight=1e5))
+    assert isinstance(prob.running_ds, CornerMargin) and isinstance(prob.running_dc, CornerMargin)
+    cost, base = prob.running_dc, prob.running_dc.base
+    g = torch.Generator().manual_seed(0)
+    z = prob.augment(initial_state(), torch.zeros(40, 3, dtype=D), torch.zeros(40, dtype=torch.long))
+    z[:, 3:5] = 0.06 * torch.sign(torch.randn(40, 2, generator=g, dtype=D)) + 0.015 * torch.randn(
+        40, 2, generator=g, dtype=D
+    )  # near the corners, inside and outside the margin
+    u = torch.randn(40, 2, generator=g, dtype=D)
+    t = torch.full((40,), 3, dtype=torch.long)
+    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * P.r_s
+    d = np.linalg.norm(z[:, None, 3:5].numpy() - corners[None], axis=-1)
+    want = base(z, u, t).numpy() + 1e5 * (np.maximum(0.0, 0.02 - d) ** 2).sum(-1)
+    np.testing.assert_allclose(cost(z, u, t).numpy(), want, rtol=1e-12)
+    np.testing.assert_allclose(slider_corners(P.r_s).numpy(), corners)
+    lx, lu, lxx, lux, luu = cost.derivatives(z, u, t)
+    gz = torch.func.vmap(torch.func.grad(lambda zz, uu, tt: cost(zz, uu, tt)))(z, u, t)
+    gu = torch.func.vmap(torch.func.grad(lambda uu, zz, tt: cost(zz, uu, tt)))(u, z, t)
+    torch.testing.assert_close(lx[:, :7], gz[:, :7], rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(lu, gu, rtol=1e-10, atol=1e-8)
+    assert 5 < int((d < 0.02).any(-1).sum()) < 40
+    assert bool((torch.linalg.eigvalsh(lxx[:, 3:5, 3:5]) >= -1e-9).all())
+    with pytest.raises(ValueError, match="d0"):
+        CornerMargin(prob.running_ds, 0.06, 0.0)
+    with pytest.raises(ValueError, match="corner_margin"):
+        PushCostConfig(corner_margin=-1.0)
 
 
 def test_face_switch_is_a_rotation_of_the_left_face():

@@ -65,38 +65,21 @@ def test_model_plant_open_loop_reproduces_the_plan_and_radius_switches_feedback(
     assert fb["inside_fraction"] == 0.0 and all(math.isfinite(v) for v in fb["error"])
 
 
-def test_corner_margin_derivatives_match_autodiff_and_the_identified_c_matches_its_fit():
-    """CornerMargin's gradient equals autodiff of its value; its Hessian block is the Gauss-Newton one
-    (PSD); IDENTIFIED_C is the best fit recorded by experiments.push_identify."""
+def test_identified_c_matches_its_fit_and_the_margin_variant_wraps_the_costs():
+    """IDENTIFIED_C is the best fit recorded by experiments.push_identify; the margin variant's
+    problem carries control.pushing.CornerMargin on both running costs."""
     from pathlib import Path
 
-    import torch
-
-    from control.pushing import PUSHING_PARAMS, DemoGuidedPushing
+    from control.pushing import PUSHING_PARAMS, CornerMargin
     from experiments.push_demonstrator import DEMO_PATH, load_demos
 
-    prob = DemoGuidedPushing(load_demos(DEMO_PATH))
-    cost = push_tracking.CornerMargin(prob.running_ds, PUSHING_PARAMS.r_s, 0.02)
-    g = torch.Generator().manual_seed(0)
-    z = prob.augment(torch.zeros(7, dtype=torch.float64), torch.zeros(40, 3, dtype=torch.float64),
-                     torch.zeros(40, dtype=torch.long))  # fmt: skip
-    z[:, 3:5] = 0.06 * torch.sign(torch.randn(40, 2, generator=g, dtype=torch.float64)) + 0.015 * torch.randn(
-        40, 2, generator=g, dtype=torch.float64
-    )  # near the corners, inside and outside the margin
-    u = torch.randn(40, 2, generator=g, dtype=torch.float64)
-    t = torch.zeros(40, dtype=torch.long)
-    lx, lu, lxx, lux, luu = cost.derivatives(z, u, t)
-    gz = torch.func.vmap(torch.func.grad(lambda zz, uu, tt: cost(zz, uu, tt)))(z, u, t)
-    gu = torch.func.vmap(torch.func.grad(lambda uu, zz, tt: cost(zz, uu, tt)))(u, z, t)
-    torch.testing.assert_close(lx[:, :7], gz[:, :7], rtol=1e-10, atol=1e-8)
-    torch.testing.assert_close(lu, gu, rtol=1e-10, atol=1e-8)
-    active = (cost._terms(z)[2] > 0).any(-1)
-    assert 5 < int(active.sum()) < 40
-    assert bool((torch.linalg.eigvalsh(lxx[:, 3:5, 3:5]) >= -1e-9).all())
     fits = json.loads((Path(__file__).parents[2] / "docs/results/push_identify.json").read_text())["fits"]
     assert push_tracking.IDENTIFIED_C == fits["grid"]["best_c"]
-    with pytest.raises(ValueError, match="d0"):
-        push_tracking.CornerMargin(prob.running_ds, 0.06, 0.0)
+    prob = push_tracking.planning_problem(load_demos(DEMO_PATH), PUSHING_PARAMS, 0.015)
+    assert isinstance(prob.running_ds, CornerMargin) and isinstance(prob.running_dc, CornerMargin)
+    assert prob.running_ds.d0 == 0.015
+    plain = push_tracking.planning_problem(load_demos(DEMO_PATH), PUSHING_PARAMS, 0.0)
+    assert not isinstance(plain.running_ds, CornerMargin)
 
 
 def test_grid_support_touches_the_table_at_many_points():
