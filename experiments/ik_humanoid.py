@@ -23,11 +23,16 @@ n_f = 897.64 ± 82.84, n_j = 883.44 ± 81.7 (projections) vs 6459.4 ± 3756.8 / 
 from 1000 random initial configurations.
 
 The starts are solved as one batch per chunk (ALSPG is batched; each start keeps its own counters,
-so n_f depends on the chunking only through round-off — the batched kinematics round differently,
-e.g. start 0: n_f 6840 in its chunk, 6879 alone — but a chunk runs until its slowest start stops). With
-``--chunk N --resume DIR`` every chunk of N starts writes ``DIR/chunk_XXXX.json`` (per-start n_f,
-n_j, convergence, success) and a rerun skips the chunks already there; the summary is over the
-chunks finished (``inits_done``), so a long 1000-start run can be stopped and resumed:
+so n_f depends on the chunking only through round-off — the batched kinematics round differently —
+but a chunk runs until its slowest start stops). The kinematics are the chain's, compiled
+(:mod:`control.compiled_kinematics`, exact reverse mode; ≈ 3× cheaper per evaluation than
+pytorch-kinematics' own batched path, whose analytical gradient is ~1e-6 off on this model's
+float32 axes). With ``--chunk N --resume DIR`` every chunk of N starts writes
+``DIR/chunk_XXXX.json`` (per-start n_f, n_j, convergence, success; keyed by the starts, the
+options and the kinematics path) and a rerun skips the chunks already there; several workers can
+share ``DIR`` (a chunk being solved is claimed by ``DIR/chunk_XXXX.claim``); the summary is over
+the chunks finished in order (``inits_done``), so a long 1000-start run can be stopped, resumed and
+spread over the cores (run the command once per core):
 
     python -m experiments.ik_humanoid --inits 1000 --chunk 25 --resume docs/results/ik_humanoid_chunks \
         --out docs/results
