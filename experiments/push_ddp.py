@@ -30,16 +30,17 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from control.pushing import DemoGuidedPushing, PushMethod, PushPlan, plan_push, pose_errors
+from control.pushing import DemoGuidedPushing, PushCostConfig, PushMethod, PushPlan, plan_push, pose_errors
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 
-__all__ = ["THESIS", "SOLVER", "sample_targets", "summarize", "merge", "main"]
+__all__ = ["THESIS", "SOLVER", "sample_targets", "summarize", "paired_success_test", "ordering", "merge", "main"]
 
 NAME = "push_ddp"
 #: Table 6.1 (x_err, y_err in cm, θ_err in rad: mean ± std; success rate).
@@ -129,10 +130,32 @@ def _figure(results: dict, methods: list[str], n_curves: int):
     return fig
 
 
-def _ordering(results: dict) -> bool:
-    return all(k in results for k in ("ws", "dc", "ds", "ddp")) and (
-        results["ws"]["success"] >= results["dc"]["success"] >= results["ds"]["success"] > results["ddp"]["success"]
-    )
+def paired_success_test(a: Sequence[bool], b: Sequence[bool]) -> dict:
+    """Exact one-sided McNemar test that method ``a`` succeeds more often than ``b`` on the same
+    targets: under H₀ the discordant targets split Binomial(n₁₀ + n₀₁, ½); returns ``n10`` (a only),
+    ``n01`` (b only) and ``p = P(X ≥ n10)``."""
+    if len(a) != len(b):
+        raise ValueError(f"a and b must be per-target lists of one length, got {len(a)} and {len(b)}")
+    n10 = sum(bool(x) and not bool(y) for x, y in zip(a, b))
+    n01 = sum(bool(y) and not bool(x) for x, y in zip(a, b))
+    n = n10 + n01
+    p = sum(math.comb(n, k) for k in range(n10, n + 1)) / 2**n if n else 1.0
+    return {"n10": n10, "n01": n01, "p": float(p)}
+
+
+def ordering(results: dict, alpha: float = 0.05) -> dict | None:
+    """Table 6.1's ordering WS ≥ DC ≥ DS ≫ DDP on the measured success rates: the three ``≥`` on the
+    rates, ``≫`` read as significantly more successes on the same targets (:func:`paired_success_test`,
+    one-sided, level ``alpha``). ``None`` unless all four methods ran."""
+    if not all(k in results for k in ("ws", "dc", "ds", "ddp")):
+        return None
+    r = {m: results[m]["success"] for m in ("ws", "dc", "ds", "ddp")}
+    tests = {f"{a}_over_{b}": paired_success_test(results[a]["succeeded"], results[b]["succeeded"])
+             for a, b in (("ds", "ddp"), ("dc", "ddp"), ("ws", "ddp"), ("dc", "ds"), ("ws", "dc"))}  # fmt: skip
+    out = {"ws_ge_dc": r["ws"] >= r["dc"], "dc_ge_ds": r["dc"] >= r["ds"],
+           "ds_gg_ddp": tests["ds_over_ddp"]["p"] < alpha, "alpha": alpha, "paired_tests": tests}  # fmt: skip
+    out["holds"] = bool(out["ws_ge_dc"] and out["dc_ge_ds"] and out["ds_gg_ddp"])
+    return out
 
 
 def merge(paths: list, out) -> dict:
@@ -141,19 +164,21 @@ def merge(paths: list, out) -> dict:
     runs = [json.loads(Path(f).read_text()) for f in paths]
     if not runs:
         raise ValueError("merge needs at least one push_ddp.json")
-    keys = ("targets", "solver", "horizon", "dt")
-    config = dict(runs[0]["config"])
+    keys = ("targets", "solver", "horizon", "dt", "corner_margin")
+    defaults = {"corner_margin": 0.0}  # runs written before the option had the thesis's costs
+    config = {**defaults, **runs[0]["config"]}
     for f, r in zip(paths, runs):
-        if any(r["config"].get(k) != config.get(k) for k in keys):
+        if any(r["config"].get(k, defaults.get(k)) != config.get(k) for k in keys):
             raise ValueError(f"{f}: its targets or solver settings differ from {paths[0]}'s")
     results: dict = {}
     for r in runs:
         results.update(r["results"])
     order = [m for m in ("ds", "dc", "ws", "ddp") if m in results]
     config["methods"] = order
-    metrics = {"config": config, "results": results, "thesis": THESIS, "merged_from": [str(f) for f in paths],
+    sources = [s for f, r in zip(paths, runs) for s in r.get("merged_from", [str(f)])]
+    metrics = {"config": config, "results": results, "thesis": THESIS, "merged_from": sources,
                "wall_s": sum(r["wall_s"] for r in runs)}  # fmt: skip
-    metrics["ordering_ws_ge_dc_ge_ds_gt_ddp"] = _ordering(results)
+    metrics["ordering"] = ordering(results)
     save_results(out, NAME, metrics, _figure(results, order, min(10, config["n_targets"])))
     return metrics
 
@@ -168,6 +193,9 @@ def main(argv: list[str] | None = None) -> dict:
         parser.add_argument(f"--{flag.replace('_', '-')}", type=float, default=None,
                             help=f"ilqr's {flag} (ablations; default {SOLVER[flag]:g})")  # fmt: skip
     parser.add_argument("--demos", default=str(DEMO_PATH), help="demonstration file")
+    parser.add_argument("--corner-margin", type=float, default=0.0,
+                        help="d0 [m] of control.pushing.CornerMargin on the running costs (ablation, not in "
+                             "the thesis; default 0: the thesis's costs)")  # fmt: skip
     parser.add_argument("--methods", default="ds,dc,ws,ddp", help="comma-separated subset of ddp,ds,dc,ws")
     parser.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                         help="join the methods of these push_ddp.json runs into --out (no solve)")  # fmt: skip
@@ -183,12 +211,15 @@ def main(argv: list[str] | None = None) -> dict:
             solver[flag] = getattr(args, flag)
     methods = [PushMethod.parse(m).value for m in args.methods.split(",")]
     demos = load_demos(args.demos)
-    prob = DemoGuidedPushing(demos)
+    if not (math.isfinite(args.corner_margin) and args.corner_margin >= 0):
+        parser.error(f"--corner-margin must be a non-negative number, got {args.corner_margin}")
+    prob = DemoGuidedPushing(demos, config=PushCostConfig(corner_margin=args.corner_margin))
     targets = sample_targets(n, args.seed)
     config = {"targets": targets.tolist(), "n_targets": n, "max_iter": solver["max_iter"],
               "max_line_search": solver["max_line_search"], "solver": solver,
               "horizon": prob.T, "dt": prob.dt, "demo_final_poses": prob.keys.tolist(),
-              "demo_events": prob.events, "quick": args.quick, "methods": methods}  # fmt: skip
+              "demo_events": prob.events, "quick": args.quick, "methods": methods,
+              "corner_margin": args.corner_margin}  # fmt: skip
     results: dict = {}
     plans: dict[str, PushPlan] = {}
     start = time.perf_counter()
@@ -204,7 +235,7 @@ def main(argv: list[str] | None = None) -> dict:
         results[m] = summarize(plans[m])
         metrics = {"config": config, "results": results, "thesis": THESIS, "wall_s": time.perf_counter() - start}
         save_results(args.out, NAME, metrics)  # partial results after every method
-    metrics["ordering_ws_ge_dc_ge_ds_gt_ddp"] = _ordering(results)
+    metrics["ordering"] = ordering(results)
     save_results(args.out, NAME, metrics, _figure(results, order, min(10, n)))
     return metrics
 

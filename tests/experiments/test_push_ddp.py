@@ -90,28 +90,53 @@ def test_targets_in_task_space():
         push_ddp.sample_targets(0)
 
 
-def _fake_run(path, methods, solver=None, targets=((0.1, 0.0, 0.2), (0.0, 0.1, -0.3))):
-    res = {m: {"success": s, "cost_history": [[10.0, 5.0, 1.0]] * 2, "time_per_target_s": 1.0, "iterations": 2}
-           for m, s in methods.items()}  # fmt: skip
-    cfg = {"targets": [list(t) for t in targets], "n_targets": len(targets), "horizon": 640, "dt": 0.05,
-           "solver": solver or dict(push_ddp.SOLVER), "methods": list(methods)}  # fmt: skip
+def _fake_run(path, methods, solver=None, n=8):
+    res = {m: {"success": sum(ok) / n, "succeeded": list(ok), "cost_history": [[10.0, 5.0, 1.0]] * n,
+               "time_per_target_s": 1.0, "iterations": 2} for m, ok in methods.items()}  # fmt: skip
+    targets = [[0.01 * i, 0.0, 0.1] for i in range(n)]
+    cfg = {"targets": targets, "n_targets": n, "horizon": 640, "dt": 0.05,
+           "solver": solver or dict(push_ddp.SOLVER), "methods": list(methods), "corner_margin": 0.0}  # fmt: skip
     path.write_text(json.dumps({"config": cfg, "results": res, "wall_s": 3.0}))
     return path
 
 
+ALL, NONE, HALF = [True] * 8, [False] * 8, [True] * 4 + [False] * 4
+
+
 def test_merge_joins_runs_of_the_same_targets_and_settings(tmp_path):
-    a = _fake_run(tmp_path / "a.json", {"ds": 0.5, "ddp": 0.0})
-    b = _fake_run(tmp_path / "b.json", {"dc": 0.5, "ws": 1.0})
+    a = _fake_run(tmp_path / "a.json", {"ds": [True] * 6 + [False] * 2, "ddp": NONE})
+    b = _fake_run(tmp_path / "b.json", {"dc": [True] * 7 + [False], "ws": ALL})
     out = push_ddp.main(["--merge", str(a), str(b), "--out", str(tmp_path / "m")])
     data = json.loads((tmp_path / "m" / "push_ddp.json").read_text())
     assert data["config"]["methods"] == ["ds", "dc", "ws", "ddp"] == out["config"]["methods"]
-    assert data["ordering_ws_ge_dc_ge_ds_gt_ddp"] is True and data["wall_s"] == 6.0
+    assert data["ordering"]["holds"] is True and data["wall_s"] == 6.0
+    assert data["ordering"]["paired_tests"]["ds_over_ddp"] == {"n10": 6, "n01": 0, "p": 1 / 64}
+    assert data["merged_from"] == [str(a), str(b)]
     assert (tmp_path / "m" / "push_ddp.png").exists()
-    c = _fake_run(tmp_path / "c.json", {"ds": 0.5}, solver={**push_ddp.SOLVER, "max_iter": 30})
+    c = _fake_run(tmp_path / "c.json", {"ds": HALF}, solver={**push_ddp.SOLVER, "max_iter": 30})
     with pytest.raises(ValueError, match="solver settings differ"):
         push_ddp.merge([a, c], tmp_path / "m2")
-    d = _fake_run(tmp_path / "d.json", {"dc": 0.5, "ws": 0.4})
-    assert push_ddp.merge([a, d], tmp_path / "m3")["ordering_ws_ge_dc_ge_ds_gt_ddp"] is False
+    d = _fake_run(tmp_path / "d.json", {"dc": ALL, "ws": [True] * 7 + [False]})
+    assert push_ddp.merge([a, d], tmp_path / "m3")["ordering"]["ws_ge_dc"] is False
+    # DS ahead of DDP on the rates but not significantly (2 discordant targets): "≫" fails
+    e = _fake_run(tmp_path / "e.json", {"ds": [True] * 2 + [False] * 6, "ddp": NONE})
+    m = push_ddp.merge([e, b], tmp_path / "m4")["ordering"]
+    assert m["dc_ge_ds"] and not m["ds_gg_ddp"] and not m["holds"]
+
+
+def test_paired_success_test_matches_scipy_binomtest():
+    from scipy.stats import binomtest
+
+    g = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = g.random(60) < g.random(), g.random(60) < g.random()
+        r = push_ddp.paired_success_test(a.tolist(), b.tolist())
+        n10, n01 = int((a & ~b).sum()), int((b & ~a).sum())
+        assert (r["n10"], r["n01"]) == (n10, n01)
+        want = binomtest(n10, n10 + n01, 0.5, alternative="greater").pvalue if n10 + n01 else 1.0
+        assert r["p"] == pytest.approx(want, rel=1e-12)
+    with pytest.raises(ValueError, match="one length"):
+        push_ddp.paired_success_test([True], [True, False])
 
 
 def test_every_method_gets_the_same_solver_settings(monkeypatch, tmp_path):
