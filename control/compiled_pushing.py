@@ -30,7 +30,7 @@ import torch
 
 from control.compiled import HAVE_NUMBA, njit
 
-__all__ = ["available", "step", "jacobians"]
+__all__ = ["available", "step", "jacobians", "kernel_args", "step_array", "jacobians_array"]
 
 _STICK, _UP, _DN, _SEP = 0, 1, 2, 3  # control.dynamics.PushMode
 _H = 1e-30  # complex step
@@ -207,3 +207,29 @@ def jacobians(x: torch.Tensor, u: torch.Tensor, dt: float, params) -> tuple[torc
     B = np.empty((xf.shape[0], 7, 2))
     _jac_kernel(xf, uf, *_args(params, dt), A, B)
     return torch.from_numpy(A).reshape(*lead, 7, 7), torch.from_numpy(B).reshape(*lead, 7, 2)
+
+
+def kernel_args(params, dt: float) -> tuple:
+    """The scalar arguments of the kernels for ``params`` and ``dt`` (compute once per model)."""
+    return _args(params, dt)
+
+
+def step_array(x: np.ndarray, u: np.ndarray, dt: float, params, args: tuple | None = None,
+               out: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """:func:`step` on C-contiguous float64 numpy arrays ``x (N, 7)``, ``u (N, 2)`` → ``(N, 7)``, no
+    torch round trip (for per-node callers such as a Crocoddyl action model: pass ``args =
+    kernel_args(params, dt)`` and an ``out`` buffer to skip the per-call conversions)."""
+    out = np.empty((x.shape[0], 7)) if out is None else out
+    _step_kernel(x, u, *(args or _args(params, dt)), out)
+    return out
+
+
+def jacobians_array(
+    x: np.ndarray, u: np.ndarray, dt: float, params, args: tuple | None = None,
+    A: np.ndarray | None = None, B: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """:func:`jacobians` on C-contiguous float64 numpy arrays: ``A (N, 7, 7)``, ``B (N, 7, 2)``."""
+    A = np.empty((x.shape[0], 7, 7)) if A is None else A
+    B = np.empty((x.shape[0], 7, 2)) if B is None else B
+    _jac_kernel(x, u, *(args or _args(params, dt)), A, B)
+    return A, B
