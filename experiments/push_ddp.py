@@ -11,8 +11,9 @@ Figures: (a) Table 6.1's success rates, measured vs thesis; (b) Fig. 6.1-like co
 reaching error per iteration is not recorded by the solver, so we plot the cost relative to the
 initial guess per iteration (for DS/WS the cost is dominated by the reaching term
 ``c_re``); (c) Fig. 6.2-like solve time per target (batch wall time / number of targets) and
-iterations. Deviations: DS-MIP (casadi+Bonmin) is not run (see the report in the README);
-Crocoddyl's FDDP is replaced by the library's iLQR.
+iterations. Deviations: DS-MIP (casadi+Bonmin) is :mod:`experiments.push_mip` (see the README);
+Crocoddyl's FDDP is replaced by the library's iLQR here — ``benchmarks/bench_push_fddp.py`` solves
+the same problems with Crocoddyl's FDDP itself (the thesis's solver) for comparison.
 
 Solver settings (every method, the plain-DDP baseline included): those of Crocoddyl's DDP/FDDP,
 which the thesis used for DS-DDP (:data:`SOLVER`): at most 100 iterations per stage (``solve``'s
