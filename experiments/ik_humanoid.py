@@ -30,7 +30,7 @@ pytorch-kinematics' own batched path, whose analytical gradient is ~1e-6 off on 
 float32 axes). With ``--chunk N --resume DIR`` every chunk of N starts writes
 ``DIR/chunk_XXXX.json`` (per-start n_f, n_j, convergence, success; keyed by the starts, the
 options and the kinematics path) and a rerun skips the chunks already there; several workers can
-share ``DIR`` (a chunk being solved is claimed by ``DIR/chunk_XXXX.claim``); the summary is over
+share ``DIR`` (a chunk being solved is locked through ``DIR/chunk_XXXX.claim``); the summary is over
 the chunks finished in order (``inits_done``), so a long 1000-start run can be stopped, resumed and
 spread over the cores (run the command once per core):
 
@@ -282,31 +282,19 @@ def _per_start(r: dict) -> dict:
 KINEMATICS = "compiled-fk/exact-vjp"  # written into every chunk's key: chunks of another path do not mix
 
 
-def _claim(path: Path) -> bool:
-    """Atomically claim ``path`` (a chunk's ``.claim`` file) for this process: ``O_EXCL`` creation,
-    so two workers on one resume folder never solve the same chunk. A claim left by a dead process
-    on this host is taken over; a live one (or one from another host) is respected."""
-    import os
-    import socket
+def _claim(path: Path):
+    """Claim a chunk for this process: an exclusive, non-blocking advisory lock on ``path`` (its
+    ``.claim`` file; ``filelock``, ``flock`` on POSIX), held while the chunk is solved, so two workers
+    on one resume folder never solve the same chunk. The OS drops the lock of a worker that dies, so
+    its claim is simply taken over. Returns the held lock, or ``None`` when another worker holds it."""
+    from filelock import FileLock, Timeout
 
-    me = f"{socket.gethostname()} {os.getpid()}"
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            try:
-                host, pid = path.read_text().split()
-                alive = host != socket.gethostname() or Path(f"/proc/{int(pid)}").exists()
-            except (OSError, ValueError):  # being written right now, or torn: leave it
-                return False
-            if alive:
-                return False
-            path.unlink(missing_ok=True)  # its owner died: take it over
-            continue
-        with os.fdopen(fd, "w") as fh:
-            fh.write(me)
-        return True
-    return False
+    lock = FileLock(str(path), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        return None
+    return lock
 
 
 def solve_chunks(
@@ -317,11 +305,11 @@ def solve_chunks(
 
     With ``resume`` a folder, each chunk is read from / written to ``resume/chunk_XXXX.json`` (a
     chunk written for another ``q0``, ``opts`` or kinematics path raises ``ValueError``); a chunk
-    being solved is claimed by ``resume/chunk_XXXX.claim`` so that several workers can share one
-    folder (each skips the chunks another one holds). ``max_chunks`` limits the chunks solved in
-    this call. Returns the per-start lists ``{mode: {n_f, n_j, converged, success,
-    outer_iterations}}`` over the finished chunks (in order, up to the first missing one) and the
-    number of starts in them.
+    being solved is locked through ``resume/chunk_XXXX.claim`` (:func:`_claim`) so that several
+    workers can share one folder (each skips the chunks another one holds; a dead worker's lock is
+    released by the OS). ``max_chunks`` limits the chunks solved in this call. Returns the
+    per-start lists ``{mode: {n_f, n_j, converged, success, outer_iterations}}`` over the finished
+    chunks (in order, up to the first missing one) and the number of starts in them.
     """
     from tqdm import tqdm
 
@@ -363,7 +351,8 @@ def solve_chunks(
         if max_chunks is not None and solved >= max_chunks:
             break
         claim = path.with_suffix(".claim")
-        if not _claim(claim):
+        lock = _claim(claim)
+        if lock is None:
             continue  # another worker holds it
         try:
             if path.exists():  # finished between our check and our claim
@@ -374,6 +363,7 @@ def solve_chunks(
             results[c] = data
             solved += 1
         finally:
+            lock.release()
             claim.unlink(missing_ok=True)
     out = {m: {k: [] for k in ("n_f", "n_j", "converged", "success", "outer_iterations")} for m in ("proj", "h")}
     times = {"proj": 0.0, "h": 0.0}

@@ -1,7 +1,6 @@
 """experiments.ik_humanoid: split-joint kinematics vs MuJoCo, and the --quick run."""
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -79,23 +78,22 @@ def test_solve_chunks_resumes_and_rejects_other_starts(hum, tmp_path):
 
 
 def test_workers_share_a_resume_folder_through_claims(hum, tmp_path):
-    import socket
-    import subprocess
-    import sys
+    from filelock import FileLock
 
     task = exp.make_task(hum)
     q0 = hum.lower + (hum.upper - hum.lower) * torch.rand(4, hum.dof, generator=torch.Generator().manual_seed(2),
                                                           dtype=torch.float64)  # fmt: skip
     opts = dict(exp.OPTS, max_outer=1, max_inner=3)
-    live = tmp_path / "chunk_0000.claim"
-    live.write_text(f"{socket.gethostname()} {os.getpid()}")  # held by a live worker (this one)
+    claim = tmp_path / "chunk_0000.claim"
+    held = FileLock(str(claim), timeout=0)
+    held.acquire()  # another worker is solving chunk 0
     part, done = exp.solve_chunks(hum, q0, task, opts, 2, tmp_path)
     assert done == 0 and (tmp_path / "chunk_0001.json").exists() and not (tmp_path / "chunk_0000.json").exists()
-    assert live.exists() and not (tmp_path / "chunk_0001.claim").exists()
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    live.write_text(f"{socket.gethostname()} {int(dead.stdout)}")  # its worker died: taken over
+    assert not (tmp_path / "chunk_0001.claim").exists()
+    held.release()  # that worker died: its claim file is left, unlocked, and taken over
+    assert claim.exists()
     full, done = exp.solve_chunks(hum, q0, task, opts, 2, tmp_path)
-    assert done == 4 and not live.exists() and (tmp_path / "chunk_0000.json").exists()
+    assert done == 4 and not claim.exists() and (tmp_path / "chunk_0000.json").exists()
     data = json.loads((tmp_path / "chunk_0000.json").read_text())
     data["key"].pop("kinematics")  # a chunk of the earlier (chain) kinematics path does not mix
     (tmp_path / "chunk_0000.json").write_text(json.dumps(data))
