@@ -1,12 +1,21 @@
 """benchmarks.bench_push_fddp: the Crocoddyl action models equal the library's pushing OCP."""
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
-from benchmarks import bench_push_fddp as bench
 from control.pushing import DemoGuidedPushing, initial_state
 from experiments.push_demonstrator import DEMO_PATH, load_demos
+
+# benchmarks/ is a folder of scripts, not an installed package: load the file itself
+_spec = importlib.util.spec_from_file_location(
+    "bench_push_fddp", Path(__file__).resolve().parents[2] / "benchmarks" / "bench_push_fddp.py"
+)
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
 
 
 @pytest.fixture(scope="module")
