@@ -49,7 +49,7 @@ def _crocoddyl():
     return crocoddyl
 
 
-@njit(cache=True)
+@njit(cache=False)  # no on-disk cache: the script is also loaded by path (tests), not as a package
 def _running_cost(x, u, mu, w, ud, u_l, R, K, R_dv, R_du, dc, derivs, lx, lu, lxx, luu):  # pragma: no cover
     """Running cost (6.6) (``dc`` False) or (6.7)–(6.10) at one node; with ``derivs`` its gradient and
     (diagonal) Hessian into ``lx (7), lu (2), lxx (7), luu (2)``. Returns the cost."""
