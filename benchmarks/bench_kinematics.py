@@ -58,9 +58,9 @@ def bench(repeats: int = 7) -> dict:
             q = (2 * torch.rand(B, n, generator=g, dtype=torch.float64) - 1).requires_grad_()
             G = torch.randn(chain.forward_kinematics_tensor(q.detach()).shape, generator=g, dtype=torch.float64)
             paths = {
-                "compiled": lambda x: forward_kinematics(chain, x, tree),
-                "chain_analytical": lambda x: chain.forward_kinematics_tensor(x),
-                "chain_autograd": lambda x: chain.forward_kinematics_tensor(x, analytical_grad=False),
+                "compiled": lambda x, c=chain, t=tree: forward_kinematics(c, x, t),
+                "chain_analytical": lambda x, c=chain: c.forward_kinematics_tensor(x),
+                "chain_autograd": lambda x, c=chain: c.forward_kinematics_tensor(x, analytical_grad=False),
             }
             ref_T = paths["chain_autograd"](q)
             ref_g = torch.autograd.grad((ref_T * G).sum(), q)[0]
@@ -77,8 +77,8 @@ def bench(repeats: int = 7) -> dict:
             for _ in range(repeats):
                 for p, f in paths.items():
                     with torch.no_grad():
-                        times[p]["fwd"].append(_time(lambda f=f: f(q.detach()), inner))
-                    times[p]["fwd_bwd"].append(_time(lambda f=f: (f(q) * G).sum().backward(), inner))
+                        times[p]["fwd"].append(_time(lambda f=f, q=q: f(q.detach()), inner))
+                    times[p]["fwd_bwd"].append(_time(lambda f=f, q=q, G=G: (f(q) * G).sum().backward(), inner))
             med = {p: {k: statistics.median(v) for k, v in d.items()} for p, d in times.items()}
             rec["median_s"] = med
             rec["ratio_over_compiled"] = {p: {k: med[p][k] / med["compiled"][k] for k in ("fwd", "fwd_bwd")}
