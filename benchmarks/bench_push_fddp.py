@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -157,7 +156,7 @@ def run(n_targets: int = 100, methods: tuple[str, ...] = ("ds", "ddp"), solver: 
     from tqdm import tqdm
 
     from control.pushing import DemoGuidedPushing, initial_state, knn_retrieve, pose_errors
-    from experiments.push_ddp import sample_targets
+    from experiments.push_ddp import sample_targets, success_mask
     from experiments.push_demonstrator import DEMO_PATH, load_demos
 
     if "ws" in methods and "dc" not in methods:
@@ -178,7 +177,7 @@ def run(n_targets: int = 100, methods: tuple[str, ...] = ("ds", "ddp"), solver: 
             if m == "dc":
                 dc_u[i] = r["u"]
             e = pose_errors(torch.from_numpy(r["x"][-1, :3]), targets[i]).numpy()
-            ok = bool(abs(e[0]) < 0.01 and abs(e[1]) < 0.01 and abs(e[2]) < math.radians(5))
+            ok = bool(success_mask(e))
             recs.append({"error": e.tolist(), "succeeded": ok, "cost": r["cost"], "iterations": r["iterations"],
                          "time_s": r["time_s"]})  # fmt: skip
         e = np.array([r["error"] for r in recs])

@@ -41,7 +41,8 @@ from control.pushing import DemoGuidedPushing, PushCostConfig, PushMethod, PushP
 from experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from experiments.push_demonstrator import DEMO_PATH, load_demos
 
-__all__ = ["THESIS", "SOLVER", "sample_targets", "summarize", "paired_success_test", "ordering", "merge", "main"]
+__all__ = ["THESIS", "SOLVER", "sample_targets", "summarize", "success_mask", "paired_success_test", "ordering",
+           "merge", "main"]
 
 NAME = "push_ddp"
 #: Table 6.1 (x_err, y_err in cm, θ_err in rad: mean ± std; success rate).
@@ -70,10 +71,17 @@ def sample_targets(n: int, seed: int = 0) -> torch.Tensor:
     return (2 * torch.rand(n, 3, generator=g, dtype=torch.float64) - 1) * torch.tensor(TASK_SPACE, dtype=torch.float64)
 
 
+def success_mask(e: np.ndarray) -> np.ndarray:
+    """Section 6.1.6's success rule on final pose errors ``e (..., 3)`` (x, y in m, θ in rad):
+    ``|x|, |y| < 1 cm`` and ``|θ| < 5°``; returns a boolean ``(...)`` array."""
+    e = np.asarray(e)
+    return (np.abs(e[..., 0]) < 0.01) & (np.abs(e[..., 1]) < 0.01) & (np.abs(e[..., 2]) < math.radians(5))
+
+
 def summarize(plan: PushPlan) -> dict:
     """Per-axis error mean ± std (cm, cm, rad), success rate and per-target records."""
     e = pose_errors(plan.x[:, -1, :3], plan.targets).numpy()  # (B, 3)
-    succ = (np.abs(e[:, 0]) < 0.01) & (np.abs(e[:, 1]) < 0.01) & (np.abs(e[:, 2]) < math.radians(5))
+    succ = success_mask(e)
     costs = torch.stack(plan.cost_history).numpy()  # (iters+1, B)
     B = e.shape[0]
     return {
