@@ -1,17 +1,18 @@
 """Chapter 3 speed ratios, all measured in one run (Tables 3.2–3.3, Fig. 3.2).
 
 1. Push MPC (Table 3.2): ALSPG vs iLQR, total solver time of the MPC loop on the pusher-slider
-   (``experiments.push_mpc.run_mpc``), averaged over goals. Thesis: 14.5 / 2.93 = 4.9×, goal ≥ 5×.
+   (``anticipatory.experiments.alspg.push_mpc.run_mpc``), averaged over goals. Thesis: 14.5 / 2.93 = 4.9×, goal ≥ 5×.
 2. Obstacles (Table 3.3): ALSPG-Proj vs SLSQP-Proj (thesis 1.7×) and vs ALSPG-WoProj (thesis 7.1×)
-   with the functions of ``experiments.obstacles``, under one stopping rule for the three solvers
+   with the functions of ``anticipatory.experiments.alspg.obstacles``, under one stopping rule for the three solvers
    (below).
 3. Unconstrained 7-DoF reaching (Fig. 3.2): SPG optimal control vs iLQR at T = 1000 and 5000
-   (``experiments.spg_vs_ilqr_horizon.solve_reach``).
+   (``anticipatory.experiments.alspg.spg_vs_ilqr_horizon.solve_reach``).
 
 Ratios are ``reference time / ours`` (> 1: ALSPG/SPG faster).
 
 Table 3.3's stopping rule (issue 12). Each solver stops by its own test in the thesis (and in
-``experiments.obstacles``): ALSPG by a projected-gradient test on the controls, SLSQP by its ``ftol``;
+``anticipatory.experiments.alspg.obstacles``): ALSPG by a projected-gradient test on the controls, SLSQP by its
+``ftol``;
 these tests are not comparable, so the table is re-measured under one rule:
 
 1. Reference pass (untimed), per setting and solver: a long solve with the solver's own inner
@@ -47,7 +48,7 @@ import torch
 
 
 def bench_push(n_goals: int, mpc_iters: int) -> dict:
-    from experiments.push_mpc import PushTask, make_goals, run_mpc
+    from anticipatory.experiments.alspg.push_mpc import PushTask, make_goals, run_mpc
 
     goals = make_goals(n_goals, 0)
     out = {}
@@ -66,7 +67,7 @@ REF_VIOL = 1e-4  # violation (m) of the iterates that define a solver's limit c_
 
 
 def _solve_tracked(name: str, setting, tracker) -> dict:
-    from experiments.obstacles import FAIR_OPTS, SLSQP_FAIR, solve_alspg, solve_slsqp
+    from anticipatory.experiments.alspg.obstacles import FAIR_OPTS, SLSQP_FAIR, solve_alspg, solve_slsqp
 
     if name == "slsqp_proj":
         return solve_slsqp(setting, tracker=tracker, **SLSQP_FAIR)
@@ -152,7 +153,7 @@ def bench_obstacles(
     one solve; a reference solve that hits it keeps the limit reached so far)."""
     from tqdm import tqdm
 
-    from experiments.obstacles import FirstHit, Tracker, make_settings, solve_alspg
+    from anticipatory.experiments.alspg.obstacles import FirstHit, Tracker, make_settings, solve_alspg
 
     settings = make_settings(n_settings, 0)
     solve_alspg(settings[0], True, max_outer=2)  # warm-up, not timed
@@ -199,7 +200,7 @@ def bench_obstacles(
 
 def plot_obstacles(obs: dict, path) -> None:
     """Cost curves of the reference solves (cost vs n_f, one panel per setting) with c* and 1.01 c*."""
-    from experiments.common import use_agg
+    from anticipatory.experiments.common import use_agg
 
     use_agg()
     import matplotlib.pyplot as plt
@@ -225,8 +226,8 @@ def plot_obstacles(obs: dict, path) -> None:
 
 
 def bench_reach(horizons: tuple[int, ...], n_goals: int) -> dict:
-    from control.robot import Panda
-    from experiments.spg_vs_ilqr_horizon import ReachTask, make_goals, solve_reach
+    from anticipatory.control.robots.panda import Panda
+    from anticipatory.experiments.alspg.spg_vs_ilqr_horizon import ReachTask, make_goals, solve_reach
 
     panda = Panda(dtype=torch.float64)
     goals = make_goals(n_goals, 0, panda)
@@ -284,7 +285,7 @@ def _print_push(push: dict, n: int) -> None:
 
 def write_json(path, obj: dict) -> None:
     """``obj`` as indented JSON at ``path`` (atomic; tensors/arrays/NaN made JSON-safe)."""
-    from experiments.common import atomic_write_json
+    from anticipatory.experiments.common import atomic_write_json
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(path, obj)

@@ -1,7 +1,7 @@
 """BGMM conditional predictive + epistemic Rényi entropy on a state grid: batched torch vs per-point numpy.
 
-The model is a :class:`lfd.bgmm.BayesianGMM` on a 2-D state → 2-D action dataset (the reaching
-demonstrations of ``experiments/reaching_2d.py``). On a G × G grid of states (default 100 × 100) it
+The model is a :class:`anticipatory.lfd.bgmm.BayesianGMM` on a 2-D state → 2-D action dataset (the reaching
+demonstrations of ``experiments/policies/reaching_2d.py``). On a G × G grid of states (default 100 × 100) it
 computes the conditional Student-t predictive (Eqs. 7.6–7.11), its epistemic part moment-matched
 to a GMM (7.14, Section 7.3.2) and that GMM's quadratic Rényi entropy (7.15–7.16) — the map of
 Fig. 7.2c. The reference is a per-point numpy implementation in the style of pbdlib (a Python
@@ -23,7 +23,7 @@ import torch
 
 
 def _data(seed: int = 0) -> np.ndarray:
-    from experiments.reaching_2d import demonstrate
+    from anticipatory.experiments.policies.reaching_2d import demonstrate
 
     rng = np.random.default_rng(seed)
     starts = [[1.0, 2.0], [1.0, 8.5], [5.2, 1.0], [9.0, 1.5], [5.0, 9.0], [2.0, 5.0]]
@@ -84,8 +84,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from sklearn.mixture import BayesianGaussianMixture
 
-    from lfd.bgmm import BayesianGMM
-    from lfd.entropy import renyi2_entropy
+    from anticipatory.lfd.bgmm import BayesianGMM
+    from anticipatory.lfd.entropy import renyi2_entropy
 
     X = _data()
     # --- fit time: ours (sklearn fit + buffers) vs sklearn alone, best of ``repeats``

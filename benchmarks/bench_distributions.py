@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from scipy.special import logsumexp
 
-from lfd.distributions import GaussianMixture
-from lfd.entropy import renyi2_entropy
+from anticipatory.lfd.distributions import GaussianMixture
+from anticipatory.lfd.entropy import renyi2_entropy
 
 K, D, DI = 10, 14, 7
 

@@ -1,6 +1,6 @@
-"""Batched forward kinematics (+ VJP): :mod:`control.compiled_kinematics` vs pytorch-kinematics.
+"""Batched forward kinematics (+ VJP): :mod:`anticipatory.control.robots.compiled_kinematics` vs pytorch-kinematics.
 
-Two chains — the split 21-joint MuJoCo humanoid of :mod:`experiments.ik_humanoid` (42 frames) and
+Two chains — the split 21-joint MuJoCo humanoid of :mod:`anticipatory.experiments.ik.humanoid` (42 frames) and
 the 7-joint Panda of pybullet_data — at batch sizes 1, 25 (the IK chunk) and 256; float64, one
 thread. Per configuration, interleaved repeats of (a) the compiled path, (b) the chain's
 ``forward_kinematics_tensor`` with its analytical backward (its default), (c) the chain with plain
@@ -21,7 +21,7 @@ import time
 
 import torch
 
-from experiments.common import atomic_write_json
+from anticipatory.experiments.common import atomic_write_json
 
 BATCHES = (1, 25, 256)
 
@@ -30,7 +30,7 @@ def _chains() -> dict:
     import pybullet_data
     import pytorch_kinematics as pk
 
-    from experiments.ik_humanoid import Humanoid
+    from anticipatory.experiments.ik.humanoid import Humanoid
 
     urdf = open(f"{pybullet_data.getDataPath()}/franka_panda/panda.urdf", "rb").read()
     return {"humanoid_21dof": Humanoid().chain,
@@ -46,7 +46,7 @@ def _time(fn, n: int) -> float:
 
 def bench(repeats: int = 7) -> dict:
     """Time every chain × batch × path (module docstring); returns the nested records."""
-    from control.compiled_kinematics import TreeKinematics, forward_kinematics
+    from anticipatory.control.robots.compiled_kinematics import TreeKinematics, forward_kinematics
 
     torch.set_num_threads(1)
     out = {}

@@ -1,7 +1,7 @@
 """Optimal-control solvers against Crocoddyl (issue 12): a 7-joint double-integrator LQ problem.
 
 Problem: x = [q, q̇] (14), u = q̈ (7), exact zero-order-hold double integrator
-(:func:`control.dynamics.double_integrator`, dt = 0.01 s), Crocoddyl's LQR cost
+(:func:`anticipatory.control.dynamics.double_integrator`, dt = 0.01 s), Crocoddyl's LQR cost
 ``½xᵀQx + qᵀx + ½uᵀRu`` with ``q = −Q x_goal`` (Q = diag(1 × 7, 0.1 × 7), R = 1e-3 I, terminal
 100 I), zero initial controls, x₀ = 0, goals drawn per problem (seeded); with bounds |u_i| ≤ 2,
 which are active at the start of every solution.
@@ -12,10 +12,10 @@ own test (found by untimed runs; printed as ``limit/own-test iterations`` with t
 
 Solvers:
 
-- ours: :func:`control.ilqr.ilqr` (``recursion`` auto → the compiled CPU kernels of
-  :mod:`control.compiled` when numba is installed, else the parallel-in-time scan from
-  ``control.scan.SCAN_MIN_HORIZON`` steps), with :class:`~control.shooting.LinearDynamics` and
-  :class:`~control.ilqr.QuadraticRunningCost` (exact derivatives, as Crocoddyl's ``ActionModelLQR``),
+- ours: :func:`anticipatory.control.ilqr.ilqr` (``recursion`` auto → the compiled CPU kernels of
+  :mod:`anticipatory.control.compiled` when numba is installed, else the parallel-in-time scan from
+  ``anticipatory.control.scan.SCAN_MIN_HORIZON`` steps), with :class:`~anticipatory.control.shooting.LinearDynamics` and
+  :class:`~anticipatory.control.ilqr.QuadraticRunningCost` (exact derivatives, as Crocoddyl's ``ActionModelLQR``),
   under ``torch.no_grad()`` (the graph-connected final pass of a grad-mode call is not timed);
   bounds by the control-bounded DDP of the same function; a batch as one call.
 - ours, sequential / scan: the same with ``recursion="sequential"`` (eager-torch per-step loops) and
@@ -42,10 +42,10 @@ import time
 import numpy as np
 import torch
 
-from control.dynamics import double_integrator
-from control.ilqr import QuadraticRunningCost, QuadraticTerminalCost, ilqr
-from control.shooting import LinearDynamics
-from experiments.common import atomic_write_json
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.ilqr import QuadraticRunningCost, QuadraticTerminalCost, ilqr
+from anticipatory.control.shooting import LinearDynamics
+from anticipatory.experiments.common import atomic_write_json
 
 D = torch.float64
 N_JOINTS, DT, U_MAX = 7, 0.01, 2.0

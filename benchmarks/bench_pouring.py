@@ -96,8 +96,8 @@ def _scenes(dims: int, changes: tuple = ()):
     ``changes``: ``((field, value), ...)`` applied to the fast scene's config (``--fast-dt`` …)."""
     key = (dims, changes)
     if key not in _CACHE:
-        from experiments.pouring.make_database import load_database
-        from experiments.scenes.pouring import PouringConfig, PouringScene
+        from anticipatory.experiments.pouring.database import load_database
+        from anticipatory.experiments.pouring.scene import PouringConfig, PouringScene
 
         db = load_database(ROOT / "data" / f"pouring_{dims}d.npz")
         fast_cfg = PouringConfig(**db["meta"]["scene"])  # what PouringTask builds: the fast defaults
@@ -110,8 +110,8 @@ def _scenes(dims: int, changes: tuple = ()):
 
 def _job(job: tuple) -> dict:
     """One context, reference then fast: ``(kind, dims, index, grasp, task_seed, fast_changes)``."""
-    from experiments.pouring.task import context_seed
-    from experiments.scenes.pouring import ee_pose_from_tilt
+    from anticipatory.experiments.pouring.database import context_seed
+    from anticipatory.experiments.pouring.scene import ee_pose_from_tilt
 
     kind, dims, i, grasp, task_seed, changes = job
     db, ref, fast, shifted = _scenes(dims, changes)
@@ -150,8 +150,8 @@ def main(argv=None) -> dict:
 
     from tqdm import tqdm
 
-    from experiments.pouring.make_database import load_database
-    from experiments.scenes.pouring import PouringConfig
+    from anticipatory.experiments.pouring.database import load_database
+    from anticipatory.experiments.pouring.scene import PouringConfig
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--contexts", type=int, default=25, help="contexts per database (default 25 + 25)")

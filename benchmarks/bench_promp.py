@@ -1,14 +1,14 @@
 """ProMP fit + via-point conditioning vs dfki's ``movement_primitives`` ProMP, and one controller step.
 
 1. 100 demonstrations (T = 200, D = 7) are fitted and the model is conditioned on a via-point, by
-   ``lfd.promp.ProMP`` and by ``movement_primitives.promp.ProMP`` on the same data with the same
+   ``anticipatory.lfd.promp.ProMP`` and by ``movement_primitives.promp.ProMP`` on the same data with the same
    basis (20 normalised RBFs, dfki's width ``h = −1/(8 M² ln 0.7)``, ridge 1e-12). dfki's
    least-squares pipeline is ``weights()`` per demonstration, the sample mean/covariance
    (``np.cov``) and ``from_weight_distribution`` — its ``imitate()`` is an EM fit of a different
    model and is not compared. Reported: best-of-N wall times, the speed ratio, and the max abs
    difference of the conditioned mean trajectory and variances.
 2. One step of the proposed 2-mode controller for the 7-DoF Panda (joint-space ProMP, 12 RBFs per
-   dimension, ``control.robot.Panda`` dynamics): with the dynamics model call, and with ``M``,
+   dimension, ``anticipatory.control.robots.panda.Panda`` dynamics): with the dynamics model call, and with ``M``,
    ``C``, ``g`` given (the controller's own cost). Goal ≤ 1 ms.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_promp.py [--repeat N]``.
@@ -37,7 +37,7 @@ def best_time(fn, repeat: int) -> float:
 def bench_fit_condition(repeat: int) -> dict:
     from movement_primitives.promp import ProMP as DfkiProMP
 
-    from lfd.promp import ProMP
+    from anticipatory.lfd.promp import ProMP
 
     rng = np.random.default_rng(0)
     N, T, D, M = 100, 200, 7, 20
@@ -76,9 +76,9 @@ def bench_fit_condition(repeat: int) -> dict:
 
 
 def bench_controller(repeat: int) -> dict:
-    from control.robot import Panda
-    from lfd.impedance import ProbabilisticImpedanceController, robot_dynamics
-    from lfd.promp import ProMP
+    from anticipatory.control.robots.panda import Panda
+    from anticipatory.lfd.impedance import ProbabilisticImpedanceController, robot_dynamics
+    from anticipatory.lfd.promp import ProMP
 
     torch.manual_seed(0)
     robot = Panda()

@@ -1,8 +1,8 @@
 """Table 6.1 with the thesis's own solver: Crocoddyl's FDDP on the DS/DC/WS-DDP problems (peer).
 
-Section 6.1.6 solves DS-DDP with Crocoddyl's FDDP; :mod:`experiments.push_ddp` solves every method
+Section 6.1.6 solves DS-DDP with Crocoddyl's FDDP; :mod:`anticipatory.experiments.pushing.ddp` solves every method
 with the library's iLQR under Crocoddyl's settings. Here the same problems — the hybrid
-pusher-slider of Appendix A (the compiled step of :mod:`control.compiled_pushing` and its
+pusher-slider of Appendix A (the compiled step of :mod:`anticipatory.control.compiled_pushing` and its
 Jacobians with the mode held fixed), the costs (6.6)–(6.10) with the gains of Section 6.1.6, the
 k-NN retrieved demonstration (6.4)–(6.5), the same targets (``push_ddp.sample_targets``, seed 0)
 — are Crocoddyl action models (``ActionModelAbstract`` subclassed in Python, one per node) solved
@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from control.compiled import njit
-from experiments.common import atomic_write_json
+from anticipatory.control.compiled import njit
+from anticipatory.experiments.common import atomic_write_json
 
 METHODS = ("ds", "dc", "ws", "ddp")
 
@@ -84,7 +84,7 @@ def _running_cost(x, u, mu, w, ud, u_l, R, K, R_dv, R_du, dc, derivs, lx, lu, lx
 def make_models(prob, target: np.ndarray, demo: int, dc: bool) -> tuple[list, object]:
     """Crocoddyl running models (``T``) and the terminal model of ``prob``'s DS (``dc=False``) or DC
     cost for one ``target (3,)`` and retrieved demonstration index ``demo``."""
-    from control.compiled_pushing import jacobians_array, kernel_args, step_array
+    from anticipatory.control.compiled_pushing import jacobians_array, kernel_args, step_array
 
     crocoddyl = _crocoddyl()
     cfg, params, dt = prob.config, prob.params, prob.dt
@@ -155,9 +155,9 @@ def run(n_targets: int = 100, methods: tuple[str, ...] = ("ds", "ddp"), solver: 
     """Every method on the first ``n_targets`` of ``push_ddp.sample_targets(100, seed)``."""
     from tqdm import tqdm
 
-    from control.pushing import DemoGuidedPushing, initial_state, knn_retrieve, pose_errors
-    from experiments.push_ddp import sample_targets, success_mask
-    from experiments.push_demonstrator import DEMO_PATH, load_demos
+    from anticipatory.control.pushing import DemoGuidedPushing, initial_state, knn_retrieve, pose_errors
+    from anticipatory.experiments.pushing.ddp import sample_targets, success_mask
+    from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
 
     if "ws" in methods and "dc" not in methods:
         raise ValueError("ws needs dc in the same run (DC's solution starts WS)")
@@ -196,7 +196,7 @@ def run(n_targets: int = 100, methods: tuple[str, ...] = ("ds", "ddp"), solver: 
 
 def compare(out: dict, path: str | Path) -> dict:
     """Per-target agreement with a ``push_ddp.json`` of the library's iLQR on the same targets."""
-    from experiments.push_ddp import paired_success_test
+    from anticipatory.experiments.pushing.ddp import paired_success_test
 
     ref = json.loads(Path(path).read_text())
     n = len(out["targets"])

@@ -1,8 +1,8 @@
 """Table 3.2: push MPC with ALSPG vs iLQR, at the thesis's size (10 goals), 3 timed repeats.
 
-The MPC loop of :func:`experiments.push_mpc.run_mpc` (horizon 60, at most 120 MPC steps, each solve
+The MPC loop of :func:`anticipatory.experiments.alspg.push_mpc.run_mpc` (horizon 60, at most 120 MPC steps, each solve
 stopped by the solver's own test or after ``--mpc-iters`` iterations — the same budget for both
-solvers, as in the thesis), on the goals of :func:`experiments.push_mpc.make_goals` (the thesis's
+solvers, as in the thesis), on the goals of :func:`anticipatory.experiments.alspg.push_mpc.make_goals` (the thesis's
 ``(0.1, 0.1, π/3)`` and 9 seeded random poses). Both solvers use the same rollouts and trajectory
 linearisations (compiled with numba installed); iLQR gets the exact derivatives of the quadratic
 costs. Per repeat the goals run in turn with iLQR then ALSPG on each (machine load falls on both);
@@ -21,7 +21,7 @@ import statistics
 import numpy as np
 import torch
 
-from experiments.common import atomic_write_json
+from anticipatory.experiments.common import atomic_write_json
 
 THESIS = {"ilqr_s": 14.5, "alspg_s": 2.93, "ratio": 14.5 / 2.93}
 SOLVERS = ("ilqr", "alspg")
@@ -32,7 +32,7 @@ def bench_table32(n_goals: int = 10, repeats: int = 3, mpc_iters: int = 5, horiz
     """Run the timed repeats; returns per-repeat records and the summary (see the module docstring)."""
     from tqdm import tqdm
 
-    from experiments.push_mpc import PushTask, make_goals, run_mpc
+    from anticipatory.experiments.alspg.push_mpc import PushTask, make_goals, run_mpc
 
     if n_goals < 1 or repeats < 1 or mpc_iters < 1:
         raise ValueError("n_goals, repeats and mpc_iters must be positive")

@@ -1,10 +1,10 @@
-"""Benchmark of control/sls.py (thesis Chapter 4): dense vs structured eSLS/iSLS on the 31-D Panda
+"""Benchmark of control/sls/__init__.py (thesis Chapter 4): dense vs structured eSLS/iSLS on the 31-D Panda
 problem at N = 26, 101, 201, 401 (time and peak memory), eSLS against a dense numpy direct solve of
 (4.9), and fast feedforward adaptation (Section 4.3.2) against a re-solve.
 
-* "dense": :func:`control.sls.esls` with ``method="dense"`` — stacked ``Sx``, ``Φx`` and ``Q``
+* "dense": :func:`anticipatory.control.sls.esls` with ``method="dense"`` — stacked ``Sx``, ``Φx`` and ``Q``
   ``(N*nx)^2`` (1.2 GB each in float64 at N = 401, 31-D state).
-* "structured": ``method="structured"`` (:mod:`control.sls_structured`) — no ``(N*nx)^2`` matrix.
+* "structured": ``method="structured"`` (:mod:`anticipatory.control.sls.structured`) — no ``(N*nx)^2`` matrix.
 * "numpy direct" (mug problem): the same maths the straightforward way in numpy — ``H`` and
   ``G = Su'QSx`` formed densely, one ``np.linalg.solve`` per block column on its trailing block
   (A.22), ``Φx = Sx + Su Φu`` (A.23), ``K = Φu Φx^{-1}`` by a dense general solve.
@@ -30,7 +30,7 @@ import time
 import numpy as np
 import torch
 
-from control.sls import esls, precision_matmul
+from anticipatory.control.sls import esls, precision_matmul
 
 D = torch.float64
 
@@ -76,8 +76,8 @@ def numpy_direct_esls(A_t: np.ndarray, B_t: np.ndarray, Q: np.ndarray, R: np.nda
 
 
 def mug_problem():
-    from control.dynamics import double_integrator
-    from control.sls import Correlation, Viapoint, build_precision
+    from anticipatory.control.dynamics import double_integrator
+    from anticipatory.control.sls import Correlation, Viapoint, build_precision
 
     N, nx = 101, 6
     A, B = double_integrator(3, 0.01)
@@ -92,10 +92,10 @@ def mug_problem():
 
 
 def panda_problem(N: int):
-    """The 31-D linearised Panda problem of experiments/sls_pick_place.py at the initial nominal."""
-    from control.robot import EEFrame, Panda
-    from control.sls import _linearize  # the iSLS linearisation step (torch.func)
-    from experiments.sls_pick_place import NU, PickPlaceTask
+    """The 31-D linearised Panda problem of experiments/sls/pick_place.py at the initial nominal."""
+    from anticipatory.control.robots.panda import EEFrame, Panda
+    from anticipatory.control.sls import _linearize  # the iSLS linearisation step (torch.func)
+    from anticipatory.experiments.sls.pick_place import NU, PickPlaceTask
 
     model = Panda(ee_frame=EEFrame.GRASP, finger_width=0.04)
     task = PickPlaceTask(model, N=N)  # Q is a BlockPrecision
@@ -157,7 +157,7 @@ def one(N: int, method: str, check: bool) -> dict:
         )
         # the dense solver against itself with another association order of H = Su'Q Su: the
         # rounding floor of this problem (cond(H) ~ 7e7 at N = 101)
-        from control.sls import stacked_transfer_matrices, trailing_cholesky, trailing_solve
+        from anticipatory.control.sls import stacked_transfer_matrices, trailing_cholesky, trailing_solve
 
         Qd = Q.to_dense()
         _, Su = stacked_transfer_matrices(A, B)

@@ -4,7 +4,7 @@ On a CPU, a horizon-T solve spends its time in T tiny per-step operations (a Ric
 handful of 14 × 14 products): eager torch pays ~5–10 µs of dispatch per op, the compiled C++ of a
 peer such as Crocoddyl ~1 µs per node operation. These kernels run the same recursions, one
 machine-code loop over problems × time steps, through `numba <https://numba.pydata.org>`_ (an
-optional dependency, the ``fast`` extra): :func:`control.ilqr.ilqr` uses them for its no-grad
+optional dependency, the ``fast`` extra): :func:`anticipatory.control.ilqr.ilqr` uses them for its no-grad
 iterations on CPU tensors when numba is installed (``recursion="compiled"``, the ``"auto"``
 choice on a CPU), and the torch recursions otherwise; a graph-connected pass at the solution always
 uses torch.
@@ -13,9 +13,9 @@ Kernels (every array float32 or float64, any strides — the constant Jacobians 
 stride-0 views):
 
 - :func:`riccati_backward`: the backward pass of iLQR (``Q_uu + μ I`` by Cholesky) and of
-  control-bounded DDP (Tassa, Mansard & Todorov 2014: the box QP of :func:`control.boxqp.box_qp`
+  control-bounded DDP (Tassa, Mansard & Todorov 2014: the box QP of :func:`anticipatory.control.boxqp.box_qp`
   per step, free rows of ``K`` from the free block), the same arithmetic as
-  ``control.ilqr._sequential_backward`` (equal to round-off, tested). A batch of unbounded problems
+  ``anticipatory.control.ilqr._sequential_backward`` (equal to round-off, tested). A batch of unbounded problems
   that share their quadratic terms (``A, B, l_xx, l_ux, l_uu, V_T`` broadcast along the problem
   axis, e.g. one system and cost towards many goals or from many starts) runs the matrix Riccati
   recursion once and only the vector one per problem: the gains ``K`` are the same for all.
@@ -85,7 +85,7 @@ def _cho_solve(L, R):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _free_solve(H, free, R, Hf, L):  # pragma: no cover - compiled
-    """``R ← H_ff⁻¹ R_f`` with zero clamped rows (``control.boxqp.free_solve``); False if not PD."""
+    """``R ← H_ff⁻¹ R_f`` with zero clamped rows (``anticipatory.control.boxqp.free_solve``); False if not PD."""
     m = H.shape[0]
     for i in range(m):
         for j in range(m):
@@ -123,7 +123,7 @@ def _qp_value(H, g, z):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _box_qp(H, g, lo, hi, x, side, max_iter, tol, n_alpha, armijo):  # pragma: no cover - compiled
-    """One box QP ``min ½xᵀHx + gᵀx, lo ≤ x ≤ hi`` by projected Newton, as :func:`control.boxqp.box_qp`
+    """One box QP ``min ½xᵀHx + gᵀx, lo ≤ x ≤ hi`` by projected Newton, as :func:`anticipatory.control.boxqp.box_qp`
     (the same iteration, stopping test and step lengths); ``x`` holds the warm start on entry and
     the solution on exit, ``side`` the clamped sides (−1 lo, +1 hi, 0 free)."""
     m = g.shape[0]

@@ -1,12 +1,12 @@
 """Compiled CPU kernels of the hybrid pusher-slider step (Appendix A, Eq. A.3) and its Jacobians.
 
 A demonstration-guided DDP plan of Section 6.1 rolls the hybrid model out over 640 steps several
-times per iteration; in eager torch each explicit-Euler step of :func:`control.dynamics.
+times per iteration; in eager torch each explicit-Euler step of :func:`anticipatory.control.dynamics.
 pusher_slider_step` is ~60 tiny ops (≈ 1.6 ms per step on this CPU, for one problem or a hundred),
 so a rollout costs ≈ 1 s and the forward-mode Jacobians along it ≈ 2–3 s. These kernels run the
 same arithmetic as one machine-code loop over the batch (numba, the optional ``fast`` extra):
 
-- :func:`step` — ``x_{t+1} = x_t + dt · g_j(x_t, u_t)`` with the face of :func:`control.dynamics.
+- :func:`step` — ``x_{t+1} = x_t + dt · g_j(x_t, u_t)`` with the face of :func:`anticipatory.control.dynamics.
   contact_face`, the mode of Table A.1 and the optional projection of a penetrating pusher back on
   its face (``PusherSliderParams.project_contact``), equal to the torch step to round-off (tested).
 - :func:`jacobians` — ``A = ∂x_{t+1}/∂x_t`` (7 × 7) and ``B = ∂x_{t+1}/∂u_t`` (7 × 2) with the face,
@@ -16,7 +16,8 @@ same arithmetic as one machine-code loop over the batch (numba, the optional ``f
   analytic, so the derivative is exact to round-off (no subtraction, ``h = 1e-30``), not a finite
   difference.
 
-:func:`control.dynamics.pusher_slider_step` and :func:`control.pushing.pusher_slider_jacobians`
+:func:`anticipatory.control.dynamics.pusher_slider_step` and
+:func:`anticipatory.control.pushing.pusher_slider_jacobians`
 dispatch here for float64 CPU tensors outside autograd and ``torch.func`` transforms when numba is
 installed (:func:`available`); everything else takes the torch path.
 """
@@ -28,11 +29,11 @@ import math
 import numpy as np
 import torch
 
-from control.compiled import HAVE_NUMBA, njit
+from anticipatory.control.compiled import HAVE_NUMBA, njit
 
 __all__ = ["available", "step", "jacobians", "kernel_args", "step_array", "jacobians_array"]
 
-_STICK, _UP, _DN, _SEP = 0, 1, 2, 3  # control.dynamics.PushMode
+_STICK, _UP, _DN, _SEP = 0, 1, 2, 3  # anticipatory.control.dynamics.PushMode
 _H = 1e-30  # complex step
 
 
@@ -191,7 +192,7 @@ def _args(params, dt):
 
 
 def step(x: torch.Tensor, u: torch.Tensor, dt: float, params) -> torch.Tensor:
-    """Compiled :func:`control.dynamics.pusher_slider_step`: ``x (..., 7)``, ``u (..., 2)`` float64
+    """Compiled :func:`anticipatory.control.dynamics.pusher_slider_step`: ``x (..., 7)``, ``u (..., 2)`` float64
     CPU → ``(..., 7)`` (broadcast batch shapes)."""
     lead, xf, uf = _flat(x, u)
     out = np.empty_like(xf)
@@ -200,7 +201,7 @@ def step(x: torch.Tensor, u: torch.Tensor, dt: float, params) -> torch.Tensor:
 
 
 def jacobians(x: torch.Tensor, u: torch.Tensor, dt: float, params) -> tuple[torch.Tensor, torch.Tensor]:
-    """Compiled :func:`control.pushing.pusher_slider_jacobians`: ``A (..., 7, 7)``, ``B (..., 7, 2)``
+    """Compiled :func:`anticipatory.control.pushing.pusher_slider_jacobians`: ``A (..., 7, 7)``, ``B (..., 7, 2)``
     of the step at ``x (..., 7)``, ``u (..., 2)`` (face, mode and projection case held fixed)."""
     lead, xf, uf = _flat(x, u)
     A = np.empty((xf.shape[0], 7, 7))

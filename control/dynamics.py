@@ -14,7 +14,7 @@ from enum import IntEnum
 
 import torch
 
-from control import compiled_pushing
+from anticipatory.control import compiled_pushing
 
 __all__ = [
     "double_integrator",
@@ -382,7 +382,7 @@ def pusher_slider_step(
     """One explicit-Euler step ``x_{t+1} = x_t + dt · g_j(x_t, u_t)`` of Eq. (A.3).
 
     Float64 CPU tensors outside autograd and ``torch.func`` run the compiled kernel of
-    :mod:`control.compiled_pushing` when numba is installed (the same arithmetic, equal to round-off).
+    :mod:`anticipatory.control.compiled_pushing` when numba is installed (the same arithmetic, equal to round-off).
 
     Args:
         x: ``(..., 7)`` (layout in :func:`pusher_slider_xdot`); u: ``(..., 2)``; dt: step [s].

@@ -6,7 +6,7 @@ Problem (Eqs. 6.1–6.2), batched over independent problems ``*B``::
            (optionally u_lower ≤ u_t ≤ u_upper).
 
 Each iteration linearises the dynamics (``A_t = ∂f/∂x``, ``B_t = ∂f/∂u``; constant and never
-recomputed for :class:`~control.shooting.LinearDynamics`) and takes a second-order expansion of the
+recomputed for :class:`~anticipatory.control.shooting.LinearDynamics`) and takes a second-order expansion of the
 costs (``torch.func`` vmapped over time and problems, or the costs' own ``derivatives`` method, see
 :class:`QuadraticRunningCost`), runs the Riccati-like backward pass (second-order dynamics terms
 dropped: iLQR) and a backtracking forward pass
@@ -19,7 +19,7 @@ backward pass meets a non-positive-definite ``Q_uu`` or the line search fails, a
 successful step.
 
 Control bounds (control-bounded DDP, Tassa, Mansard & Todorov, ICRA 2014): ``k_t`` solves the box QP
-``min ½kᵀQ_uu k + Q_uᵀk, u_lower − û_t ≤ k ≤ u_upper − û_t`` (:func:`control.boxqp.box_qp`), the rows
+``min ½kᵀQ_uu k + Q_uᵀk, u_lower − û_t ≤ k ≤ u_upper − û_t`` (:func:`anticipatory.control.boxqp.box_qp`), the rows
 of ``K_t`` of clamped controls are zero and its free rows are ``−Q_ff⁻¹ Q_fx``; the forward pass
 clamps the controls. With ``bounded_start="saturated"`` (the default) the first iteration is a
 saturated-LQR step instead: the unconstrained Riccati gains, with the controls clamped inside the
@@ -30,17 +30,17 @@ Armijo test only at small ``α``; the saturated closed loop lands near the bound
 Crocoddyl's BoxFDDP takes the same step while its iterate is flagged infeasible (its usual start).
 
 Recursions (``recursion``): ``"sequential"`` runs the textbook per-step loops; ``"scan"`` the
-parallel-in-time ones of :mod:`control.scan` (the Riccati pass by the associative scan of Särkkä &
+parallel-in-time ones of :mod:`anticipatory.control.scan` (the Riccati pass by the associative scan of Särkkä &
 García-Fernández 2023; with bounds, repeated with the clamped sets fixed until they agree with the
 box QPs — then it equals the sequential pass; linear dynamics: closed-loop and open-loop rollouts as
 affine scans, all line-search steps at once); ``"auto"`` picks ``"compiled"`` on a CPU with numba
-installed, else the scan from :data:`control.scan.SCAN_MIN_HORIZON` steps. Two documented
+installed, else the scan from :data:`anticipatory.control.scan.SCAN_MIN_HORIZON` steps. Two documented
 differences of the scan path: μ is added
 to ``l_uu`` (so the value function includes ``½ μ‖δu‖²``; with ``μ = 0`` both are equal to round-off),
 and for linear dynamics with bounds the forward pass clamps ``û + α(k + K δx_lin)`` of the
 unclamped linear closed loop (then rolls the clamped controls out exactly) instead of clamping
 inside the loop. The scan needs ``l_uu + μI ≻ 0``; otherwise that pass falls back to the sequential
-one. ``"compiled"`` runs the sequential recursions as machine code (:mod:`control.compiled`, needs
+one. ``"compiled"`` runs the sequential recursions as machine code (:mod:`anticipatory.control.compiled`, needs
 numba: the ``fast`` extra): the backward pass always, the rollouts for linear dynamics (a nonlinear
 ``dynamics`` callable is still called step by step); it is the ``"auto"`` choice on a CPU when numba
 is installed — there the per-step cost, not the horizon's depth, is what matters.
@@ -49,7 +49,7 @@ Gradients (issue 15): the iterations run under ``torch.no_grad``. When grad mode
 a final pass at the solution recomputes ``x`` (a rollout from the given ``x0`` with the returned
 ``u``), the cost, and ``K``, ``k`` (derivatives and backward pass) with autograd, so they are
 graph-connected to ``x0`` and to tensors the callables close over; ``u`` itself is the solver's
-(detached) optimum — differentiate the solution map with :mod:`control.implicit`. Call under
+(detached) optimum — differentiate the solution map with :mod:`anticipatory.control.implicit`. Call under
 ``torch.no_grad()`` to skip that pass.
 
 Counting: ``n_f`` counts objective evaluations (one rollout of ``T`` dynamics steps plus the costs),
@@ -66,10 +66,10 @@ import torch
 from torch import Tensor
 from torch.func import jacfwd, jacrev, vmap
 
-from control import compiled
-from control.boxqp import box_qp, free_solve
-from control.scan import affine_recursion, lqr_backward, use_scan
-from control.shooting import LinearDynamics
+from anticipatory.control import compiled
+from anticipatory.control.boxqp import box_qp, free_solve
+from anticipatory.control.scan import affine_recursion, lqr_backward, use_scan
+from anticipatory.control.shooting import LinearDynamics
 
 __all__ = [
     "ILQRResult",
@@ -193,8 +193,8 @@ def rollout(dynamics: Dynamics, x0: Tensor, u: Tensor) -> Tensor:
         x0: ``(*B, n)``; u: ``(*B, T, m)``.
 
     Returns:
-        ``(*B, T+1, n)``. For :class:`~control.shooting.LinearDynamics` with a long horizon, an
-        affine scan (:func:`control.scan.affine_recursion`).
+        ``(*B, T+1, n)``. For :class:`~anticipatory.control.shooting.LinearDynamics` with a long horizon, an
+        affine scan (:func:`anticipatory.control.scan.affine_recursion`).
     """
     if isinstance(dynamics, LinearDynamics) and use_scan(u.shape[-2], u.device):
         A, B = dynamics.mats(x0)
@@ -295,7 +295,7 @@ def ilqr(
     Args:
         dynamics: discrete dynamics ``f(x (..., n), u (..., m)) -> (..., n)``; must work on any
             leading batch shape (it is vmapped for the Jacobians unless it is a
-            :class:`~control.shooting.LinearDynamics` or ``jacobians`` is given).
+            :class:`~anticipatory.control.shooting.LinearDynamics` or ``jacobians`` is given).
         running_cost: ``c_t(x (..., n), u (..., m), t (...) long) -> (...)``; if it has a method
             ``derivatives(x, u, t) -> (l_x, l_u, l_xx, l_ux, l_uu)`` (e.g.
             :class:`QuadraticRunningCost`), that is used instead of autodiff.
@@ -381,7 +381,7 @@ def ilqr(
 
 
 def _use_compiled(recursion: str, device: torch.device) -> bool:
-    """Whether ``recursion`` selects the compiled CPU kernels of :mod:`control.compiled`."""
+    """Whether ``recursion`` selects the compiled CPU kernels of :mod:`anticipatory.control.compiled`."""
     if recursion == "compiled":
         if not compiled.HAVE_NUMBA:
             raise ValueError('recursion="compiled" needs numba: pip install -e ".[fast]"')

@@ -1,6 +1,7 @@
 """Differentiating nonlinear optimal-control solutions: iLQR/DDP and SPG/ALSPG shooting.
 
-The solvers (:func:`control.ilqr.ilqr`, :func:`control.shooting.solve_shooting`) return a numerical
+The solvers (:func:`anticipatory.control.ilqr.ilqr`, :func:`anticipatory.control.shooting.solve_shooting`) return a
+numerical
 solution. This module re-attaches gradients to it by differentiating the *optimality conditions*
 at the solution (implicit function theorem), through a custom :class:`torch.autograd.Function`:
 the solver itself is never differentiated, so its iterations, line searches and ``no_grad``
@@ -75,13 +76,13 @@ import torch
 from torch import Tensor
 from torch.func import hessian, jacrev, vmap
 
-from control.ilqr import ilqr as _ilqr
-from control.ilqr import rollout as _ilqr_rollout
-from control.ilqr import trajectory_cost as _trajectory_cost
-from control.options import Option
-from control.projections import Projection
-from control.shooting import TrajectoryConstraint, linearize, solve_shooting
-from control.shooting import rollout as _shooting_rollout
+from anticipatory.control.ilqr import ilqr as _ilqr
+from anticipatory.control.ilqr import rollout as _ilqr_rollout
+from anticipatory.control.ilqr import trajectory_cost as _trajectory_cost
+from anticipatory.control.options import Option
+from anticipatory.control.projections import Projection
+from anticipatory.control.shooting import TrajectoryConstraint, linearize, solve_shooting
+from anticipatory.control.shooting import rollout as _shooting_rollout
 
 __all__ = [
     "GradMode",
@@ -114,15 +115,15 @@ class DifferentiableSolution:
 
     Attributes:
         x: states, graph-connected; iLQR ``(*B, T+1, n)`` (``x_0`` first), shooting ``(*B, T, dx)``
-            (``x_1 … x_T``, as :class:`~control.shooting.ShootingResult`).
+            (``x_1 … x_T``, as :class:`~anticipatory.control.shooting.ShootingResult`).
         u: controls ``(*B, T, m)``, graph-connected.
         K, k: the solver's feedback gains (iLQR, detached; ``None`` for shooting).
         converged: ``(*B,)`` bool, from the solver.
         stationarity: ``(*B,)`` max-norm of the KKT stationarity residual at the solution (the
             implicit gradient is exact only when it is ≈ 0); NaN for ``"unroll"``.
         mode: the :class:`GradMode` used.
-        solution: the solver's own result (:class:`~control.ilqr.ILQRResult` or
-            :class:`~control.shooting.ShootingResult`).
+        solution: the solver's own result (:class:`~anticipatory.control.ilqr.ILQRResult` or
+            :class:`~anticipatory.control.shooting.ShootingResult`).
     """
 
     x: Tensor
@@ -329,10 +330,10 @@ def ilqr_implicit(
     mode: GradMode | str = GradMode.IMPLICIT,
     terminal_vmap: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Attach implicit gradients to a solved OCP ``(x, u)`` (e.g. from :func:`control.ilqr.ilqr`).
+    """Attach implicit gradients to a solved OCP ``(x, u)`` (e.g. from :func:`anticipatory.control.ilqr.ilqr`).
 
     Args:
-        dynamics, running_cost, terminal_cost: as for :func:`control.ilqr.ilqr` (stage-wise costs;
+        dynamics, running_cost, terminal_cost: as for :func:`anticipatory.control.ilqr.ilqr` (stage-wise costs;
             twice differentiable; ``torch.func``-transformable).
         x0: ``(*B, n)`` (may require grad).
         x: ``(*B, T+1, n)``, u: ``(*B, T, m)``: the solution (detached internally).
@@ -417,7 +418,7 @@ def ilqr_differentiable(
     unroll_iters: int = 50,
     **ilqr_options: Any,
 ) -> DifferentiableSolution:
-    """Solve with :func:`control.ilqr.ilqr` and return a graph-connected solution.
+    """Solve with :func:`anticipatory.control.ilqr.ilqr` and return a graph-connected solution.
 
     Gradients of ``x``/``u`` reach ``x0`` and ``params`` by implicit differentiation of the KKT
     conditions with the second-order dynamics terms (``"implicit"``, exact at a converged strict
@@ -426,10 +427,10 @@ def ilqr_differentiable(
 
     Args:
         dynamics, running_cost, terminal_cost, x0 ``(*B, n)``, u_init ``(*B, T, m)``: as for
-            :func:`control.ilqr.ilqr`.
+            :func:`anticipatory.control.ilqr.ilqr`.
         params: tensors the callables close over that should receive gradients.
         mode: :class:`GradMode`.
-        ilqr_options: forwarded to :func:`control.ilqr.ilqr` (e.g. ``tol``, ``max_iter``). A tight
+        ilqr_options: forwarded to :func:`anticipatory.control.ilqr.ilqr` (e.g. ``tol``, ``max_iter``). A tight
             ``tol`` (≈1e-10) makes the implicit gradient accurate.
 
     Returns:
@@ -735,7 +736,7 @@ def shooting_differentiable(
     unroll_iters: int = 200,
     **solver_options: Any,
 ) -> DifferentiableSolution:
-    """Solve with :func:`control.shooting.solve_shooting` (SPG/ALSPG) and return a graph-connected
+    """Solve with :func:`anticipatory.control.shooting.solve_shooting` (SPG/ALSPG) and return a graph-connected
     solution (see :func:`shooting_implicit` and the module docstring for the modes).
 
     ``"unroll"`` runs ``unroll_iters`` differentiable projected-gradient steps from ``u0`` (SPG

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from control.validation import check_same_dtype, check_tensor
+from anticipatory.control.validation import check_same_dtype, check_tensor
 
 __all__ = [
     "transfer_matrices",

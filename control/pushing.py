@@ -1,14 +1,14 @@
 """Demonstration-guided DDP for long-horizon planar pushing (thesis Section 6.1).
 
 The system is the pusher-slider of Appendix A.1 with its four interaction modes (sticking, sliding
-up/down, separation) and face switching (:mod:`control.dynamics`): state
+up/down, separation) and face switching (:mod:`anticipatory.control.dynamics`): state
 ``x = [q_s (x, y, θ), q_f (2), v (2)]`` (slider pose in the world frame, pusher position and
 velocity in the slider frame ``F_s``), control ``u`` = pusher acceleration in ``F_s``.
 
 - :func:`knn_retrieve` — the demonstration whose final slider pose is closest to the target,
   Eqs. (6.4)–(6.5) (Minkowski ``p``-distance, ``p = 2``).
 - :class:`DemoGuidedPushing` — the optimal control problems on the library's iLQR
-  (:func:`control.ilqr.ilqr`): DS-DDP cost (6.6), DC-DDP cost (6.7)–(6.10); all targets of a batch
+  (:func:`anticipatory.control.ilqr.ilqr`): DS-DDP cost (6.6), DC-DDP cost (6.7)–(6.10); all targets of a batch
   are solved together (each problem carries its target and the one-hot index of its retrieved
   demonstration as constant extra states, so the costs stay time-indexed callables).
 - :func:`plan_push` — DS-DDP (6.1.2), DC-DDP (6.1.3), WS-DDP (6.1.4, DC-DDP's solution as the
@@ -33,16 +33,16 @@ from dataclasses import dataclass, field
 import torch
 from torch.func import jvp
 
-from control import compiled_pushing
-from control.dynamics import (
+from anticipatory.control import compiled_pushing
+from anticipatory.control.dynamics import (
     PusherSliderParams,
     PushMode,
     contact_face,
     pusher_slider_mode,
     pusher_slider_step,
 )
-from control.ilqr import ILQRResult, ilqr
-from control.options import Option
+from anticipatory.control.ilqr import ILQRResult, ilqr
+from anticipatory.control.options import Option
 
 __all__ = [
     "PUSHING_PARAMS",
@@ -253,13 +253,13 @@ class PushCostConfig:
 def pusher_slider_jacobians(
     x: torch.Tensor, u: torch.Tensor, dt: float, params: PusherSliderParams = PUSHING_PARAMS
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``A = ∂f/∂x (..., 7, 7)``, ``B = ∂f/∂u (..., 7, 2)`` of :func:`control.dynamics.pusher_slider_step`.
+    """``A = ∂f/∂x (..., 7, 7)``, ``B = ∂f/∂u (..., 7, 2)`` of :func:`anticipatory.control.dynamics.pusher_slider_step`.
 
     Forward-mode AD: one ``jvp`` on the batch stacked 9 times (one block per input direction); the
     step is written for any batch shape, so this avoids ``vmap`` (whose per-sample fallbacks for
     the mode selection are slow). Within a mode the derivatives are exact; the mode is held fixed.
     Float64 CPU tensors outside autograd take the compiled complex-step kernel of
-    :mod:`control.compiled_pushing` when numba is installed (the same derivatives to round-off).
+    :mod:`anticipatory.control.compiled_pushing` when numba is installed (the same derivatives to round-off).
     """
     if compiled_pushing.available(x, u):
         return compiled_pushing.jacobians(x, u, dt, params)
@@ -289,7 +289,7 @@ class CornerMargin:
 
     so the pusher centre passes a corner (a face switch) at ≥ d₀ from it and pushes a face at least
     ``√(d₀² − r_p²)`` inside its end, away from the boundary ``|p_y| = r_s`` of the contact region
-    where the hybrid model is discontinuous (``experiments.push_tracking`` measures why that
+    where the hybrid model is discontinuous (``anticipatory.experiments.pushing.tracking`` measures why that
     matters for tracking). Derivatives: the base cost's plus the margin's gradient and its
     Gauss–Newton Hessian ``2w n nᵀ`` (n the unit vector from the corner), so iLQR's ``l_xx`` stays
     positive semi-definite.
@@ -558,7 +558,7 @@ def plan_push(
         demo_index: ``(B,)`` demonstration per target; default k-NN (6.4).
         dc_plan: for ``"ws"``, a DC-DDP plan of the same targets to start from (its stage is
             reused instead of solved again; ``time_s`` and ``iterations`` then include its own).
-        **ilqr_kwargs: passed to :func:`control.ilqr.ilqr`.
+        **ilqr_kwargs: passed to :func:`anticipatory.control.ilqr.ilqr`.
 
     Returns:
         :class:`PushPlan`.

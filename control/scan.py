@@ -1,6 +1,7 @@
 """Parallel-in-time (associative-scan) linear recursions over the horizon.
 
-The solvers of :mod:`control.ilqr` and :mod:`control.shooting` run three linear recursions over
+The solvers of :mod:`anticipatory.control.ilqr` and :mod:`anticipatory.control.shooting` run three linear
+recursions over
 time: the Riccati/LQR backward pass, affine rollouts ``x_{t+1} = M_t x_t + c_t`` (linear dynamics,
 the closed-loop forward pass of linear iLQR) and the adjoint recursion of Eqs. (3.11–3.12),
 ``λ_t = y_t + A_{t+1}ᵀ λ_{t+1}``. Written sequentially, each issues ``O(T)`` tiny tensor ops; as an

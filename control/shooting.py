@@ -38,9 +38,9 @@ import torch
 from torch import Tensor
 from torch.func import jacrev, vmap
 
-from control.projections import Bounds, BoxInside, Projection
-from control.scan import affine_recursion, use_scan
-from control.spg import ALSPGResult, Constraint, SPGResult, alspg, spg
+from anticipatory.control.projections import Bounds, BoxInside, Projection
+from anticipatory.control.scan import affine_recursion, use_scan
+from anticipatory.control.spg import ALSPGResult, Constraint, SPGResult, alspg, spg
 
 __all__ = [
     "rollout",
@@ -78,7 +78,7 @@ class LinearDynamics:
     """x_{t+1} = A x_t + B u_t as a callable ``f(x (*, dx), u (*, du)) -> (*, dx)``.
 
     Solvers recognise it: its Jacobians are the constant ``A``, ``B`` (never recomputed), and the
-    rollouts/adjoints/closed-loop passes are linear recursions (:mod:`control.scan`). ``A``, ``B``
+    rollouts/adjoints/closed-loop passes are linear recursions (:mod:`anticipatory.control.scan`). ``A``, ``B``
     may require grad (the results are then differentiable in them).
 
     Args:
@@ -123,7 +123,7 @@ def linear_dynamics(A: Tensor, B: Tensor) -> tuple[LinearDynamics, Jacobians]:
 def rollout(dynamics: Dynamics, x0: Tensor, u: Tensor, recursion: str = "auto") -> Tensor:
     """F(x₀, u) of (3.9): states x₁ … x_T, shape ``(*B, T, dx)`` for ``x0 (*B, dx)``, ``u (*B, T, du)``.
 
-    For :class:`LinearDynamics`, an affine scan (:func:`control.scan.affine_recursion`) when
+    For :class:`LinearDynamics`, an affine scan (:func:`anticipatory.control.scan.affine_recursion`) when
     ``recursion`` (``"auto"``: by horizon, ``"scan"``, ``"sequential"``) says so.
     """
     if isinstance(dynamics, LinearDynamics) and use_scan(u.shape[-2], u.device, recursion):
@@ -164,7 +164,7 @@ def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor, recursion: str = "auto") -> Ten
 
     Args:
         A: ``(*B, T, dx, dx)``; B: ``(*B, T, dx, du)``; y: ``(*B, T, dx)``.
-        recursion: ``"auto"`` (scan from :data:`control.scan.SCAN_MIN_HORIZON` steps), ``"scan"`` or
+        recursion: ``"auto"`` (scan from :data:`anticipatory.control.scan.SCAN_MIN_HORIZON` steps), ``"scan"`` or
             ``"sequential"``.
 
     Returns:
@@ -173,7 +173,7 @@ def adjoint_vjp(A: Tensor, B: Tensor, y: Tensor, recursion: str = "auto") -> Ten
     T = y.shape[-2]
     if A.shape[-3] != T or B.shape[-3] != T:
         raise ValueError(f"A, B and y must share the horizon T = {T}: {tuple(A.shape)}, {tuple(B.shape)}")
-    if use_scan(T, y.device, recursion):  # the same recursion as a reversed affine scan (control.scan)
+    if use_scan(T, y.device, recursion):  # the same recursion as a reversed affine scan (anticipatory.control.scan)
         M = torch.cat([A[..., 1:, :, :].mT, A.new_zeros(A.shape[:-3] + (1,) + A.shape[-2:])], -3)  # A_{t+1}ᵀ
         lam = affine_recursion(M, y, reverse=True)  # (*B, T, dx)
         return (lam.unsqueeze(-2) @ B).squeeze(-2)
@@ -206,8 +206,8 @@ class ShootingResult:
         u: ``(*B, T, du)`` (the solver's optimum, detached); x: ``(*B, T, dx)`` (x₁ … x_T); cost:
         ``(*B,)`` — x and cost come from a final rollout from the given ``x0`` that is graph-connected
         when grad mode is on (to x0 and tensors the callables close over); converged, n_f, n_j:
-        ``(*B,)``; solver: the underlying :class:`~control.spg.SPGResult` or
-        :class:`~control.spg.ALSPGResult` (decision variable flattened to ``(*B, T·du)``).
+        ``(*B,)``; solver: the underlying :class:`~anticipatory.control.spg.SPGResult` or
+        :class:`~anticipatory.control.spg.ALSPGResult` (decision variable flattened to ``(*B, T·du)``).
     """
 
     u: Tensor
@@ -242,7 +242,7 @@ def gauss_newton_diagonal(
     ``N_s = H_s + A_sᵀ N_{s+1} A_s`` (one backward recursion; exact for linear dynamics and a
     quadratic cost). The blocks come from ``dx + du`` Hessian-vector products (a probe ``e_i`` at every
     step at once, valid because the cost is separable in time). Used as ``1 / diag`` for
-    :func:`control.spg.spg`'s ``scale`` (a Jacobi-preconditioned SPG: controls early in the horizon
+    :func:`anticipatory.control.spg.spg`'s ``scale`` (a Jacobi-preconditioned SPG: controls early in the horizon
     move many states, so the Hessian's diagonal spans orders of magnitude along the horizon).
 
     Args:
@@ -299,8 +299,8 @@ def solve_shooting(
         scaling: None, or ``"gauss_newton"``: SPG in the metric of the inverse Gauss–Newton diagonal at
             ``u0`` (:func:`gauss_newton_diagonal`; for a cost separable in time). Only without
             ``constraints`` (SPG) and with ``control_set`` None or a box
-            (:class:`~control.projections.BoxInside`), where the scaled projection stays exact.
-        solver_options: forwarded to :func:`control.spg.spg` / :func:`control.spg.alspg`.
+            (:class:`~anticipatory.control.projections.BoxInside`), where the scaled projection stays exact.
+        solver_options: forwarded to :func:`anticipatory.control.spg.spg` / :func:`anticipatory.control.spg.alspg`.
 
     Returns:
         :class:`ShootingResult`.

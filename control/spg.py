@@ -11,7 +11,7 @@ API
 
 ``spg(fun, x0, project=None, grad=None, ...) -> SPGResult``
     Algorithm 2: min f(x) s.t. x ∈ C (Eq. 3.2). ``fun(x: (*B, n)) -> (*B,)``; ``project`` is a
-    :class:`control.projections.Projection` or a callable ``(*B, n) -> (*B, n)`` (None:
+    :class:`anticipatory.control.projections.Projection` or a callable ``(*B, n) -> (*B, n)`` (None:
     unconstrained); ``grad(x) -> (*B, n)`` defaults to autograd of ``fun``. Alternating spectral
     steps (3.5), initial-step heuristic, stopping test ‖Π(x − ∇f) − x‖_∞ ≤ ε.
 
@@ -19,13 +19,13 @@ API
     Algorithm 3 on problems of the form (3.6): min_{x ∈ D} f(x) s.t. gᵢ(x) ∈ Cᵢ. ``constraints`` is a
     sequence of :class:`Constraint` ``(fun=gᵢ, set=Cᵢ)`` with ``gᵢ(x: (*B, n)) -> (*B, *Sᵢ)`` (the
     set's projection acts on the last dimension). Equality constraints h(x) = 0 are
-    :func:`equality_constraint` (a :class:`~control.projections.ZeroSet`); inequalities g(x) ≤ 0 are
+    :func:`equality_constraint` (a :class:`~anticipatory.control.projections.ZeroSet`); inequalities g(x) ≤ 0 are
     turned into equalities by Theorem 1 with :func:`inequality_constraint` (``InequalityMode``
     ``COMBINED``: one constraint Σᵢ max(0, gᵢ(x)) = 0; ``SEPARATE``: max(0, gᵢ(x)) = 0 for each i, each
     with its own multiplier). The gradient of the augmented Lagrangian (3.7) uses (3.8): no gradient
     of any projection is needed. By default it is obtained by one autograd backward pass of
     f(x) + Σᵢ ⟨gᵢ(x), cᵢ⟩ with the cotangents cᵢ = ρᵢ rᵢ held constant; a problem with a structured
-    Jacobian (e.g. the direct-shooting adjoint recursion of :mod:`control.shooting`) passes
+    Jacobian (e.g. the direct-shooting adjoint recursion of :mod:`anticipatory.control.shooting`) passes
     ``value_and_vjp(x) -> (f(x), [gᵢ(x)], pullback)`` with ``pullback(cotangents) = ∇f(x) + Σᵢ Jᵢᵀ cᵢ``.
 
 Counters: ``n_f`` counts evaluations of the objective (for ALSPG: of the augmented Lagrangian,
@@ -42,8 +42,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from control.options import Option
-from control.projections import Bounds, BoxInside, Projection, ZeroSet
+from anticipatory.control.options import Option
+from anticipatory.control.projections import Bounds, BoxInside, Projection, ZeroSet
 
 __all__ = [
     "Constraint",
@@ -78,7 +78,7 @@ class Constraint:
 
     Attributes:
         fun: g, mapping ``x: (*B, n)`` to ``(*B, *S)``; ``set.project`` acts on the last dimension.
-        set: the set C (any :class:`~control.projections.Projection`).
+        set: the set C (any :class:`~anticipatory.control.projections.Projection`).
         name: label used in the history.
     """
 
@@ -418,12 +418,12 @@ def spg(
     """Spectral projected gradient descent, Algorithm 2, on min f(x) s.t. x ∈ C (Eq. 3.2).
 
     ``scale`` (beyond the thesis, issue 12): a positive diagonal D ``(*B, n)`` (e.g. the inverse of a
-    Hessian diagonal, :func:`control.shooting.gauss_newton_diagonal`). Algorithm 2 then runs on
+    Hessian diagonal, :func:`anticipatory.control.shooting.gauss_newton_diagonal`). Algorithm 2 then runs on
     ``y = D^{-1/2} x``: steps ``Π(x − γ D ∇f) − x`` and the spectral steps of
     :func:`spectral_step` in that metric. The projection stays exact only when C is separable — a
     box, whose projection in any diagonal metric is the same clipping — so ``scale`` needs
-    ``project`` to be None, :class:`~control.projections.Bounds`,
-    :class:`~control.projections.BoxInside`, or a callable with the
+    ``project`` to be None, :class:`~anticipatory.control.projections.Bounds`,
+    :class:`~anticipatory.control.projections.BoxInside`, or a callable with the
     attribute ``separable = True``; anything else raises ``ValueError``. The stopping test is the
     unscaled one below, so scaled and unscaled runs stop by the same rule.
 

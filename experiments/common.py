@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from lfd.io import atomic_write_bytes, to_jsonable
+from anticipatory.lfd.io import atomic_write_bytes, to_jsonable
 
 __all__ = [
     "experiment_parser",

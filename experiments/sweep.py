@@ -1,9 +1,9 @@
 """Repetitions x strategies of an active-learning study, on a process pool or a Ray cluster.
 
-``python -m experiments.sweep --task MODULE:CLASS [--task-kwargs JSON] [--strategies ...]
+``python -m anticipatory.experiments.sweep --task MODULE:CLASS [--task-kwargs JSON] [--strategies ...]
 [--reps 20] [--iterations 20] [--workers N | --serial | --ray auto|ADDRESS] [--checkpoint DIR]``
 
-Each job is one active-learning run (:class:`lfd.context_active.ActiveLearningSession`) for one
+Each job is one active-learning run (:class:`anticipatory.lfd.context_active.ActiveLearningSession`) for one
 strategy and one repetition seed; the seed of repetition ``r`` is shared by all strategies, so they
 start from the same random initial demonstrations. A job depends only on its arguments (every
 random draw comes from its own seeded generator), so the results are identical whichever backend
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from experiments.common import experiment_parser, save_results, seeds
+from anticipatory.experiments.common import experiment_parser, save_results, seeds
 
 __all__ = ["Job", "load_task", "run_job", "run_sweep", "main"]
 
@@ -61,7 +61,7 @@ class Job:
 
 def run_job(job: Job) -> dict[str, Any]:
     """Run (or resume) one job; returns its history and timing."""
-    from lfd.context_active import ActiveLearningSession, LoopConfig
+    from anticipatory.lfd.context_active import ActiveLearningSession, LoopConfig
 
     task = load_task(job.task, job.task_kwargs)
     cfg = LoopConfig(strategy=job.strategy, seed=job.seed, **job.loop)
@@ -137,7 +137,8 @@ def make_jobs(task: str, task_kwargs: dict[str, Any], strategies: Sequence[str],
 
 def main(argv=None) -> dict:
     parser = experiment_parser("sweep", "Repetitions x strategies of an active-learning study.")
-    parser.add_argument("--task", default="experiments.pouring.task:SyntheticTiltTask", help="MODULE:CLASS")
+    parser.add_argument("--task", default="anticipatory.experiments.pouring.task:SyntheticTiltTask",
+        help="MODULE:CLASS")
     parser.add_argument("--task-kwargs", default="{}", help="JSON dict of task constructor arguments")
     parser.add_argument("--strategies", nargs="+", default=["ours", "random", "gp", "conkey19"])
     parser.add_argument("--reps", type=int, default=20)

@@ -1,6 +1,6 @@
 """The same sweep on the process pool and on a local Ray cluster: the results must be identical.
 
-``python -m experiments.sweep_backends [--quick] [--out DIR]`` runs a subset of the 1D pouring study
+``python -m anticipatory.experiments.sweep_backends [--quick] [--out DIR]`` runs a subset of the 1D pouring study
 (physics-free database task, every strategy, ``--reps`` repetitions, ``--iterations`` requests) on
 both backends and writes ``DIR/sweep_backends.json`` with the per-run equality check. Needs
 ``pip install anticipatory[cluster]`` (Ray).
@@ -11,8 +11,8 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from experiments.common import experiment_parser, save_results
-from experiments.sweep import make_jobs, run_sweep
+from anticipatory.experiments.common import experiment_parser, save_results
+from anticipatory.experiments.sweep import make_jobs, run_sweep
 
 __all__ = ["main"]
 
@@ -27,7 +27,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--iterations", type=int, default=5)
     args = parser.parse_args(argv)
     reps, iters = (1, 2) if args.quick else (args.reps, args.iterations)
-    jobs = make_jobs("experiments.pouring.task:PouringDatabaseTask", {"dims": 1, "n_test": 5},
+    jobs = make_jobs("anticipatory.experiments.pouring.task:PouringDatabaseTask", {"dims": 1, "n_test": 5},
                      ["ours", "random", "gp", "conkey19"], reps, iters, args.seed)
     t0 = time.perf_counter()
     pool = run_sweep(jobs, "process", workers=2, progress=False)

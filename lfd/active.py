@@ -41,10 +41,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from lfd.bgmm import BayesianGMM
-from lfd.distributions import Gaussian, GaussianMixture
-from lfd.entropy import renyi2_entropy
-from lfd.linalg import check_finite
+from anticipatory.lfd.bgmm import BayesianGMM
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture
+from anticipatory.lfd.entropy import renyi2_entropy
+from anticipatory.lfd.linalg import check_finite
 
 __all__ = [
     "UncertaintyMaps",

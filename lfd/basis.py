@@ -5,7 +5,7 @@ A trajectory of ``T`` steps and ``D`` dimensions is written as ``τ = Φ w`` wit
 velocities and accelerations are ``q = Φ(t) w``, ``q̇ = Φ̇(t) w``, ``q̈ = Φ̈(t) w`` (Eq. 6.13);
 time derivatives follow from phase derivatives through ``dz/dt = 1 / duration``.
 
-Conventions (used by :mod:`lfd.promp` and :mod:`lfd.impedance`):
+Conventions (used by :mod:`anticipatory.lfd.promp` and :mod:`anticipatory.lfd.impedance`):
 
 - weights ``w`` are the row-major flattening of an ``(M, D)`` matrix ``W``: ``w[m*D + d] = W[m, d]``
   (this is what ``Φ¹ᵈ ⊗ I_D`` multiplies), so ``Φ w`` is the row-major flattening of

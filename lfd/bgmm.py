@@ -27,8 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from control.options import Option
-from lfd.linalg import check_finite, safe_cholesky, sym
+from anticipatory.control.options import Option
+from anticipatory.lfd.linalg import check_finite, safe_cholesky, sym
 
 __all__ = ["WeightPrior", "BGMMFitInfo", "BayesianGMM", "effective_components"]
 
@@ -372,9 +372,9 @@ class BayesianGMM(nn.Module):
         """Posterior predictive p(x̂ | X) = Σ_k π_k t(x̂ | m_k, L_k⁻¹, ν_k + 1 − D), Eqs. (7.1)–(7.5).
 
         Returns:
-            :class:`lfd.distributions.StudentTMixture` over D dims, batch shape ().
+            :class:`anticipatory.lfd.distributions.StudentTMixture` over D dims, batch shape ().
         """
-        from lfd.distributions import StudentTMixture
+        from anticipatory.lfd.distributions import StudentTMixture
 
         log_w, loc, scale, df = self.predictive_params()
         return StudentTMixture(log_w, loc, scale=scale, df=df)
@@ -395,7 +395,7 @@ class BayesianGMM(nn.Module):
         """The pieces of p(x̂ᵒ | x̂ⁱ, X) (Eqs. 7.6–7.11) at the query points ``x_in`` (*S, D_in).
 
         Returns:
-            :class:`lfd.distributions.TConditional` with batch shape ``*S`` (components last):
+            :class:`anticipatory.lfd.distributions.TConditional` with batch shape ``*S`` (components last):
             log_weights (Eq. 7.7), loc (Eq. 7.9), schur (Eq. 7.10), delta2, df (= ν_k + 1 − D).
         """
         idx, _ = self._check_query(x_in, in_idx)
@@ -409,7 +409,7 @@ class BayesianGMM(nn.Module):
             in_idx: indices of the input dimensions; the output is the remaining ones, ascending.
 
         Returns:
-            :class:`lfd.distributions.StudentTMixture` with batch shape ``*S`` over the D − D_in
+            :class:`anticipatory.lfd.distributions.StudentTMixture` with batch shape ``*S`` over the D − D_in
             output dimensions: weights (7.7), dof ν_k + D_in (7.8), mean (7.9) and scale
             (ν_k + δ_k²)/(ν_k + D_in) · S_k (7.10–7.11) with S_k the Schur complement of the scale
             matrix. (The thesis reuses the letter L for scale and precision in 7.9–7.11; this is the
@@ -434,14 +434,14 @@ class BayesianGMM(nn.Module):
             in_idx: input dimensions.
 
         Returns:
-            (aleatoric, epistemic): two :class:`lfd.distributions.GaussianMixture` with batch shape
+            (aleatoric, epistemic): two :class:`anticipatory.lfd.distributions.GaussianMixture` with batch shape
             ``*S`` over the output dimensions.
 
         Raises:
             ValueError: a component has conditional dof ν + D_in ≤ 2 (no finite covariance; raise
                 ``degrees_of_freedom_prior`` or use ``prune_below`` to drop empty components).
         """
-        from lfd.distributions import Gaussian, GaussianMixture
+        from anticipatory.lfd.distributions import Gaussian, GaussianMixture
 
         parts = self.conditional_parts(x_in, in_idx)
         df_c = parts.df + parts.d_in  # Eq. (7.8), (*S, K)
@@ -463,9 +463,9 @@ class BayesianGMM(nn.Module):
         Its component covariances are the sums of :meth:`decompose`'s two parts.
 
         Returns:
-            :class:`lfd.distributions.GaussianMixture` with batch shape ``*S``.
+            :class:`anticipatory.lfd.distributions.GaussianMixture` with batch shape ``*S``.
         """
-        from lfd.distributions import Gaussian, GaussianMixture
+        from anticipatory.lfd.distributions import Gaussian, GaussianMixture
 
         parts = self.conditional_parts(x_in, in_idx)
         df_c = parts.df + parts.d_in

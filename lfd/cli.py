@@ -1,5 +1,5 @@
 """Command-line tool ``lfd-active`` (active learning over contexts, Section 7.4); ``lfd-train`` is in
-:mod:`lfd.train_cli`.
+:mod:`anticipatory.lfd.train_cli`.
 
 ``lfd-active`` keeps a session in a folder::
 
@@ -14,13 +14,13 @@
     lfd-active run DIR --iterations N   # automatic loop with the task's demonstrator until N requests
     lfd-active status DIR [--png PATH | --no-png]      # history table + entropy/cost curves
 
-Tasks are resolved by :mod:`lfd.tasks`: an installed ``anticipatory.tasks`` entry point (``tasks``
+Tasks are resolved by :mod:`anticipatory.lfd.tasks`: an installed ``anticipatory.tasks`` entry point (``tasks``
 lists them) or an import path ``MODULE:CLASS`` given with ``--trust MODULE:CLASS`` on every
 command. A session folder never makes the CLI import anything else (README "Security"). The
 constructor gets the ``--task-arg`` values (JSON when they parse, else strings).
 
 Demonstration files (``add``, ``query --template``) follow the one schema of ``data/README.md``
-(:func:`lfd.io.load_demonstrations`): ``trajectories`` (T, D) or (N, T, D), ``contexts`` (D_s,) or
+(:func:`anticipatory.lfd.io.load_demonstrations`): ``trajectories`` (T, D) or (N, T, D), ``contexts`` (D_s,) or
 (N, D_s), optional ``dt``, ``dim_names``, ``context_names``, ``lengths``. ``--manual`` skips the
 task's automatic initial demonstrations (add at least two yourself before ``query``).
 
@@ -113,8 +113,8 @@ def _same(a: dict | None, b: dict | None) -> bool:
 
 def _open(directory: Path, trust: Sequence[str]):
     """Read the session in ``directory``: parse files (no code runs), resolve the task, load."""
-    from lfd.context_active import ActiveLearningSession, read_state
-    from lfd.tasks import make_task
+    from anticipatory.lfd.context_active import ActiveLearningSession, read_state
+    from anticipatory.lfd.tasks import make_task
 
     if not directory.is_dir() or not (directory / _STATE).exists():
         hint = " (an older session? re-run `lfd-active init`)" if (directory / _SESSION).exists() else ""
@@ -139,7 +139,7 @@ def _open(directory: Path, trust: Sequence[str]):
 
 def _write_mirror(directory: Path, spec: dict) -> None:
     """``session.json``, the readable copy of the task spec (after the commit; under the lock)."""
-    from lfd.io import atomic_write_json
+    from anticipatory.lfd.io import atomic_write_json
 
     if not _same(_read_session_json_quiet(directory), spec):
         atomic_write_json(directory / _SESSION, {"task": spec["task"], "task_kwargs": spec.get("task_kwargs", {}),
@@ -156,7 +156,7 @@ def _read_session_json_quiet(directory: Path) -> dict | None:
 @contextlib.contextmanager
 def _lock(directory: Path):
     """The folder's advisory lock; once held, what killed writers left (``.state.npz.*.tmp`` ...) goes."""
-    from lfd.io import clean_stale_temps, directory_lock
+    from anticipatory.lfd.io import clean_stale_temps, directory_lock
 
     with directory_lock(directory, timeout=float(os.environ.get("LFD_LOCK_TIMEOUT", "600"))):
         clean_stale_temps(directory, (_STATE, "model.pt", _SESSION))
@@ -183,7 +183,7 @@ def _pyplot():
 
 
 def _entropy_model(sess, model):
-    from lfd.context_active import BGMMContextModel
+    from anticipatory.lfd.context_active import BGMMContextModel
 
     if isinstance(model, BGMMContextModel):
         return model
@@ -242,7 +242,7 @@ def _plot_query(sess, model, s_next: np.ndarray) -> bytes:
 def _plot_curves(sess) -> bytes:
     """The learning curve: mean epistemic entropy and the task cost / held-out error."""
     plt = _pyplot()
-    from lfd.context_active import curves
+    from anticipatory.lfd.context_active import curves
 
     cost_units = getattr(sess.task, "cost_units", "task units")
     panels = [("mean_entropy", "mean epistemic entropy (nats)"), ("cost", f"mean task cost ({cost_units})"),
@@ -265,7 +265,7 @@ def _read_only(exc: OSError) -> bool:
 
 def _emit_png(data: bytes, directory: Path, default_name: str, png: str | None, no_png: bool, label: str) -> None:
     """Write a figure to ``--png`` or into the session folder; a read-only folder only gets a note."""
-    from lfd.io import atomic_write_bytes
+    from anticipatory.lfd.io import atomic_write_bytes
 
     if no_png:
         return
@@ -290,8 +290,8 @@ def _emit_png(data: bytes, directory: Path, default_name: str, png: str | None, 
 # ------------------------------------------------------------------------------ subcommands
 def _build(task_name: str, kwargs: dict, args, trust):
     """A complete new session in memory (initial demonstrations taken, model fitted, evaluated)."""
-    from lfd.context_active import ActiveLearningSession, LoopConfig
-    from lfd.tasks import make_task
+    from anticipatory.lfd.context_active import ActiveLearningSession, LoopConfig
+    from anticipatory.lfd.tasks import make_task
 
     name, task = make_task(task_name, kwargs, trust)
     try:
@@ -356,7 +356,7 @@ def _cmd_query(args) -> int:
         s, score = sess.query(model)
     except ValueError as exc:
         raise CLIError(str(exc)) from exc
-    from lfd.io import dumps_json, save_demonstrations
+    from anticipatory.lfd.io import dumps_json, save_demonstrations
 
     task = sess.task
     T, D = (int(v) for v in task.trajectory_shape)
@@ -381,7 +381,7 @@ def _cmd_query(args) -> int:
 
 
 def _cmd_add(args) -> int:
-    from lfd.io import load_demonstrations, resample
+    from anticipatory.lfd.io import load_demonstrations, resample
 
     directory = Path(args.dir)
     demo_path = Path(args.demo)
@@ -460,7 +460,7 @@ def _check_iterations(sess, n: int) -> None:
 
 
 def _run(directory: Path, n: int, trust, progress: bool):
-    from lfd.context_active import SessionConflict
+    from anticipatory.lfd.context_active import SessionConflict
 
     for _ in range(_MAX_RETRIES):
         sess, spec = _open(directory, trust)
@@ -509,8 +509,8 @@ def _cmd_status(args) -> int:
 
 
 def _print_stopping(history) -> None:
-    """The stopping rule (:func:`lfd.context_active.stopping_point`, beyond the thesis)."""
-    from lfd.context_active import stopping_point
+    """The stopping rule (:func:`anticipatory.lfd.context_active.stopping_point`, beyond the thesis)."""
+    from anticipatory.lfd.context_active import stopping_point
 
     ratios = [h.get("epistemic_ratio_max") for h in history if h.get("epistemic_ratio_max") is not None]
     if not ratios:
@@ -525,7 +525,7 @@ def _print_stopping(history) -> None:
 
 
 def _cmd_tasks(args) -> int:
-    from lfd.tasks import GROUP, installed_tasks
+    from anticipatory.lfd.tasks import GROUP, installed_tasks
 
     tasks = installed_tasks()
     print(f"installed '{GROUP}' entry points ({len(tasks)}):")
@@ -552,7 +552,7 @@ def _cmd_demo(args) -> int:
     sess, _ = _run(directory, args.iterations, args.trust, not args.no_progress)
     model = _fit(sess)
     s, _score = sess.query(model)
-    from lfd.io import atomic_write_bytes
+    from anticipatory.lfd.io import atomic_write_bytes
 
     curve, heat = directory / "learning_curve.png", directory / "uncertainty.png"
     atomic_write_bytes(curve, _plot_curves(sess))
@@ -580,7 +580,7 @@ def _active_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("init", help="create a session", parents=[common])
     q.add_argument("dir")
     q.add_argument("--task", required=True, help="an installed task name (see `lfd-active tasks`) or a "
-                   "--trust'ed MODULE:CLASS implementing lfd.context_active.Task")
+                   "--trust'ed MODULE:CLASS implementing anticipatory.lfd.context_active.Task")
     q.add_argument("--task-arg", action="append", metavar="KEY=VALUE", help="task constructor argument")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--strategy", default="ours", help="ours | random | gp | conkey19")
@@ -632,9 +632,9 @@ def _active_parser() -> argparse.ArgumentParser:
 
 
 def _error_line(exc: BaseException) -> str:
-    from lfd.context_active import SessionCorrupt
-    from lfd.io import LockTimeout
-    from lfd.tasks import TaskError, UntrustedTask
+    from anticipatory.lfd.context_active import SessionCorrupt
+    from anticipatory.lfd.io import LockTimeout
+    from anticipatory.lfd.tasks import TaskError, UntrustedTask
 
     if isinstance(exc, (CLIError, SessionCorrupt, TaskError, UntrustedTask, LockTimeout)):
         msg = str(exc)
@@ -676,14 +676,14 @@ def main_active(argv: Sequence[str] | None = None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m lfd.cli active|train ...``."""
+    """``python -m anticipatory.lfd.cli active|train ...``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in ("active", "train"):
-        print("usage: python -m lfd.cli active|train ...", file=sys.stderr)
+        print("usage: python -m anticipatory.lfd.cli active|train ...", file=sys.stderr)
         return 2
     if argv[0] == "active":
         return main_active(argv[1:])
-    from lfd.train_cli import main_train
+    from anticipatory.lfd.train_cli import main_train
 
     return main_train(argv[1:])
 

@@ -7,10 +7,10 @@ A teacher demonstrates a trajectory ``τ (T, D)`` for a context ``s (D_s,)``; th
 * model (Section 7.4.1): ProMP with ``M = 20`` RBFs of width ``h = ((T−1)/M)²``, a Bayesian GMM over
   ``w̃ = [s, w]`` with scikit-learn's defaults, a diagonal covariance prior of standard deviation 0.1
   for the contexts and 1 for the weights, at most 5 components and strictly fewer than the
-  demonstrations when there are fewer than 6 (:func:`lfd.bgmm.effective_components`);
+  demonstrations when there are fewer than 6 (:func:`anticipatory.lfd.bgmm.effective_components`);
 * score: the epistemic part of ``p(w | s)`` moment-matched to a GMM (Eq. 7.19,
-  :meth:`lfd.bgmm.BayesianGMM.decompose`) and its entropy by the Chernoff-α lower bound with
-  α = 1/2, the Bhattacharyya bound (Eqs. 7.20–7.21, :func:`lfd.entropy.chernoff_entropy_lower_bound`);
+  :meth:`anticipatory.lfd.bgmm.BayesianGMM.decompose`) and its entropy by the Chernoff-α lower bound with
+  α = 1/2, the Bhattacharyya bound (Eqs. 7.20–7.21, :func:`anticipatory.lfd.entropy.chernoff_entropy_lower_bound`);
 * search: argmax over a finite candidate set (the grid or database of the 1D and 2D studies) or by
   hyperopt's tree-structured Parzen estimator in a box (the 3D study).
 
@@ -21,7 +21,7 @@ scale 1 and output variance 0.1², query where the predictive variance is larges
 query the context farthest in Mahalanobis distance from every component, outlier rule β = 3).
 
 A :class:`Task` (context space, ``demonstrate``, ``execute``, ``cost``) plugs in any teacher,
-including a person (see :mod:`lfd.cli`). :class:`ActiveLearningSession` runs the loop and
+including a person (see :mod:`anticipatory.lfd.cli`). :class:`ActiveLearningSession` runs the loop and
 checkpoints its whole state atomically after every demonstration, so a killed run resumes where it
 stopped with the same result as an uninterrupted one.
 """
@@ -42,8 +42,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from control.options import Option
-from lfd.context_models import (
+from anticipatory.control.options import Option
+from anticipatory.lfd.context_models import (
     BGMMContextModel,
     Conkey19Model,
     ContextModel,
@@ -53,8 +53,8 @@ from lfd.context_models import (
     epistemic_entropy,
     make_model,
 )
-from lfd.io import clean_stale_temps, commit_temp, directory_lock, to_jsonable, write_temp
-from lfd.tasks import task_fingerprint
+from anticipatory.lfd.io import clean_stale_temps, commit_temp, directory_lock, to_jsonable, write_temp
+from anticipatory.lfd.tasks import task_fingerprint
 
 __all__ = [
     "Strategy",
@@ -221,7 +221,7 @@ class LoopConfig:
     tpe_evals: int = 60
     eval_at: tuple[int, ...] | None = None  #: requested-demo counts where the task cost is measured (None: all)
     seed: int = 0
-    setup: str = "standardized"  #: BGMM-ProMP set-up (:class:`lfd.context_models.ModelSetup`)
+    setup: str = "standardized"  #: BGMM-ProMP set-up (:class:`anticipatory.lfd.context_models.ModelSetup`)
 
     def __post_init__(self) -> None:
         Strategy.parse(self.strategy, "strategy")
@@ -397,7 +397,7 @@ class ActiveLearningSession:
     def save(self, *, replace: bool = False) -> None:
         """Commit the session to its directory (no-op without one).
 
-        Under the folder's advisory lock (:func:`lfd.io.directory_lock`): stale temporaries of
+        Under the folder's advisory lock (:func:`anticipatory.lfd.io.directory_lock`): stale temporaries of
         killed writers are removed, the state on disk is re-read and must be the one this session
         was loaded from (else :class:`SessionConflict`: another process committed meanwhile; with
         ``replace`` any existing state is overwritten), then ``state.npz`` is replaced atomically
@@ -604,7 +604,7 @@ def stopping_point(history: Sequence[dict], threshold: float = 1.0, patience: in
 
     The rule (beyond the thesis; its Section 7.5 names when to stop asking as future work): the
     largest epistemic-to-aleatoric variance ratio over the context space
-    (:meth:`lfd.context_models.BGMMContextModel.epistemic_ratio`, recorded as
+    (:meth:`anticipatory.lfd.context_models.BGMMContextModel.epistemic_ratio`, recorded as
     ``epistemic_ratio_max``) has stayed below ``threshold`` for ``patience`` consecutive models:
     nowhere would a demonstration remove more than that fraction of the demonstrations' own
     variability. The default 1 is the natural unit: everywhere the model's ignorance is already

@@ -2,7 +2,7 @@
 
 Each model fits ``p(w | s)`` (or a regression context → trajectory) on demonstrations, predicts
 the mean trajectory the robot executes for a context and scores contexts for the next query
-(larger = ask there first). :mod:`lfd.context_active` runs the active-learning loop over them.
+(larger = ask there first). :mod:`anticipatory.lfd.context_active` runs the active-learning loop over them.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from control.options import Option
+from anticipatory.control.options import Option
 
 __all__ = [
     "Strategy",
@@ -78,7 +78,7 @@ def epistemic_entropy(bgmm, s: torch.Tensor, n_context: int, alpha: float = 0.5)
     """Entropy lower bound of the epistemic part of ``p(w | s)``, Eqs. (7.19)–(7.21).
 
     Args:
-        bgmm: a fitted :class:`lfd.bgmm.BayesianGMM` over ``[s, w]`` (contexts first).
+        bgmm: a fitted :class:`anticipatory.lfd.bgmm.BayesianGMM` over ``[s, w]`` (contexts first).
         s: (*S, D_s) contexts; differentiable.
         n_context: ``D_s``.
         alpha: Chernoff α (1/2: Bhattacharyya, as in the thesis).
@@ -86,7 +86,7 @@ def epistemic_entropy(bgmm, s: torch.Tensor, n_context: int, alpha: float = 0.5)
     Returns:
         (*S,) ``H_lower(p^ep(w | s))``.
     """
-    from lfd.entropy import chernoff_entropy_lower_bound
+    from anticipatory.lfd.entropy import chernoff_entropy_lower_bound
 
     _, epistemic = bgmm.decompose(s, list(range(n_context)))  # Eq. (7.19): moment-matched GMM
     return chernoff_entropy_lower_bound(epistemic, alpha=alpha)  # Eqs. (7.20)-(7.21)
@@ -109,7 +109,7 @@ def _affine_bgmm(bgmm, scale: torch.Tensor, shift: torch.Tensor):
     quantity downstream (the predictive (7.1)–(7.5), conditioning (7.6)–(7.11) and the split
     (7.12)–(7.14)) is then the one of the model fitted in the original coordinates.
     """
-    from lfd.bgmm import BayesianGMM
+    from anticipatory.lfd.bgmm import BayesianGMM
 
     out = BayesianGMM(bgmm.n_components, weight_prior=bgmm.weight_prior)
     state = {k: v.clone() for k, v in bgmm.state_dict().items()}
@@ -184,8 +184,8 @@ class BGMMContextModel(ContextModel):
         return scale, shift
 
     def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> BGMMContextModel:
-        from lfd.bgmm import BayesianGMM
-        from lfd.promp import ProMP
+        from anticipatory.lfd.bgmm import BayesianGMM
+        from anticipatory.lfd.promp import ProMP
 
         S, Y = _check_data(S, Y)
         self.T, D = Y.shape[1], Y.shape[2]
@@ -226,7 +226,7 @@ class BGMMContextModel(ContextModel):
         ignorance at ``s`` adds to the demonstrations' own variability there. A demonstration at
         ``s`` can remove at most the epistemic part, so a small ``max_s ρ(s)`` says more
         demonstrations are unlikely to change the policy (the stopping rule of
-        :func:`lfd.context_active.stopping_point`, beyond the thesis, Section 7.5's outlook).
+        :func:`anticipatory.lfd.context_active.stopping_point`, beyond the thesis, Section 7.5's outlook).
         """
         with torch.no_grad():
             parts = self.bgmm.conditional_parts(_as_t(s).reshape(-1, self.n_context), list(range(self.n_context)))
@@ -323,7 +323,7 @@ class Conkey19Model(ContextModel):
         return float(d[keep].max()) if keep.any() else float(d.max())
 
     def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> Conkey19Model:
-        from lfd.promp import ProMP
+        from anticipatory.lfd.promp import ProMP
 
         S, Y = _check_data(S, Y)
         self.T, self.n_context = Y.shape[1], S.shape[1]
@@ -349,7 +349,7 @@ class Conkey19Model(ContextModel):
         return self
 
     def trajectory(self, s: np.ndarray) -> np.ndarray:
-        from lfd.distributions import Gaussian, GaussianMixture
+        from anticipatory.lfd.distributions import Gaussian, GaussianMixture
 
         gmm = GaussianMixture(_as_t(self.log_weights), Gaussian(_as_t(self.means), cov=_as_t(self.covs)))
         cond = gmm.condition(list(range(self.n_context)), _as_t(s).reshape(-1, self.n_context))

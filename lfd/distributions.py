@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from lfd.linalg import (
+from anticipatory.lfd.linalg import (
     check_finite,
     check_square,
     cho_solve,

@@ -13,8 +13,8 @@ import math
 
 import torch
 
-from lfd.distributions import Gaussian, GaussianMixture
-from lfd.linalg import logdet_chol, mahalanobis_sq, safe_cholesky
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture
+from anticipatory.lfd.linalg import logdet_chol, mahalanobis_sq, safe_cholesky
 
 __all__ = ["renyi2_entropy", "chernoff_divergence", "chernoff_entropy_lower_bound"]
 

@@ -26,7 +26,7 @@ Baselines with the same call signature:
 - :class:`StiffController` — Eq. 6.14 with the constant K, D tracking the (context-)conditional
   mean of the most likely mode.
 
-Robot models (``control.robot``) provide ``mass_matrix(q) (*B, n, n)`` and
+Robot models (``anticipatory.control.robots.panda``) provide ``mass_matrix(q) (*B, n, n)`` and
 ``bias(q, dq) = C(q, q̇) q̇ + g(q)`` ``(*B, n)``; a ``coriolis_matrix(q, dq)`` method is used when
 present, otherwise ``C(q, q̇) v`` is recovered exactly from ``bias`` by polarisation (the
 Coriolis/centrifugal vector is a quadratic form in ``q̇`` and ``C`` is built from symmetric
@@ -47,9 +47,9 @@ from typing import Any
 
 import torch
 
-from lfd.distributions import condition_linear_gaussian
-from lfd.linalg import check_finite, cho_solve, safe_cholesky, sym
-from lfd.promp import ProMP
+from anticipatory.lfd.distributions import condition_linear_gaussian
+from anticipatory.lfd.linalg import check_finite, cho_solve, safe_cholesky, sym
+from anticipatory.lfd.promp import ProMP
 
 __all__ = [
     "ControlOutput",
@@ -140,11 +140,11 @@ class _ProMPControllerBase:
         sigma_dq: torch.Tensor | float = 1e-3,
     ) -> None:
         if not isinstance(promp, ProMP):
-            raise TypeError(f"promp must be a lfd.promp.ProMP, got {type(promp).__name__}")
+            raise TypeError(f"promp must be a anticipatory.lfd.promp.ProMP, got {type(promp).__name__}")
         if not promp.is_fitted:
             raise ValueError("promp must be fitted")
         if robot is not None and not (hasattr(robot, "mass_matrix") and hasattr(robot, "bias")):
-            raise TypeError("robot must provide mass_matrix(q) and bias(q, dq) (see control.robot)")
+            raise TypeError("robot must provide mass_matrix(q) and bias(q, dq) (see anticipatory.control.robots.panda)")
         n = promp.n_dims
         self.promp = promp
         self.robot = robot
@@ -266,9 +266,9 @@ class ProbabilisticImpedanceController(_ProMPControllerBase):
     """The proposed controller of Section 6.2 (Eqs. 6.14–6.29).
 
     Args:
-        promp: fitted :class:`lfd.promp.ProMP` (Gaussian, GMM — one component per mode — or a
+        promp: fitted :class:`anticipatory.lfd.promp.ProMP` (Gaussian, GMM — one component per mode — or a
             Student-t BGMM, with or without contexts).
-        robot: model with ``mass_matrix`` and ``bias`` (``control.robot``), or ``None`` when
+        robot: model with ``mass_matrix`` and ``bias`` (``anticipatory.control.robots.panda``), or ``None`` when
             ``dynamics=(M, C, g)`` is passed at every call (e.g. task-space dynamics).
         stiffness, damping: K and D (scalars → multiples of I, or ``(n, n)``).
         sigma_q, sigma_dq: tracking tolerances Σ_q, Σ_q̇ (variances; scalars → multiples of I).
@@ -276,8 +276,8 @@ class ProbabilisticImpedanceController(_ProMPControllerBase):
     Call ``controller(q, dq, t, s=None)`` with ``q, dq (*B, n)``, ``t`` seconds (scalar or
     ``(*B,)``), ``s (*B, D_s)`` → :class:`ControlOutput`. Differentiable in the ProMP buffers,
     the context and — when the robot model's ``mass_matrix``/``bias`` are (e.g.
-    ``control.robot.PointMass``, or ``dynamics=`` given as tensors) — the state. Robot models are
-    any ``control.robot.RobotModel`` (only ``mass_matrix`` and ``bias`` are required).
+    ``anticipatory.control.robots.panda.PointMass``, or ``dynamics=`` given as tensors) — the state. Robot models are
+    any ``anticipatory.control.robots.panda.RobotModel`` (only ``mass_matrix`` and ``bias`` are required).
     """
 
     def __call__(

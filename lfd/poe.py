@@ -17,10 +17,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from control.lqt import stationary_lqt
-from lfd.distributions import Gaussian, GaussianMixture
-from lfd.linalg import check_finite, safe_cholesky, sym
-from lfd.policies import BGMMPolicy, MixturePolicy
+from anticipatory.control.lqt import stationary_lqt
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture
+from anticipatory.lfd.linalg import check_finite, safe_cholesky, sym
+from anticipatory.lfd.policies import BGMMPolicy, MixturePolicy
 
 __all__ = ["LQTExpert", "PoEPolicy", "product_of_experts", "check_lqt_tensors"]
 

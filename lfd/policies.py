@@ -1,6 +1,6 @@
 """State-feedback control policies p(u | x) learned with a Bayesian GMM (thesis Section 7.2.1).
 
-A :class:`~lfd.bgmm.BayesianGMM` is fitted on joint state-action points ``[x, u]``; the policy is
+A :class:`~anticipatory.lfd.bgmm.BayesianGMM` is fitted on joint state-action points ``[x, u]``; the policy is
 its conditional predictive p(u | x, X), a Student-t mixture (Eqs. 7.6–7.11). Three ways to act:
 
 - :meth:`BGMMPolicy.mean`: the conditional mean Σ_k π_k(x) m_k(x) (Eqs. 7.7, 7.9),
@@ -15,10 +15,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from control.options import Option
-from lfd.bgmm import BayesianGMM
-from lfd.distributions import GaussianMixture, StudentTMixture
-from lfd.linalg import check_finite
+from anticipatory.control.options import Option
+from anticipatory.lfd.bgmm import BayesianGMM
+from anticipatory.lfd.distributions import GaussianMixture, StudentTMixture
+from anticipatory.lfd.linalg import check_finite
 
 __all__ = ["ActionMode", "MixturePolicy", "BGMMPolicy", "mixture_mode"]
 
@@ -51,8 +51,8 @@ class MixturePolicy(nn.Module):
     """Common interface of mixture policies p(u | x): subclasses implement :meth:`distribution`.
 
     ``mean``, ``sample``, ``most_likely`` and ``act`` are then defined for any policy whose
-    ``distribution(x)`` is a :class:`~lfd.distributions.StudentTMixture` or
-    :class:`~lfd.distributions.GaussianMixture` with batch ``*S``.
+    ``distribution(x)`` is a :class:`~anticipatory.lfd.distributions.StudentTMixture` or
+    :class:`~anticipatory.lfd.distributions.GaussianMixture` with batch ``*S``.
     """
 
     def distribution(self, x: torch.Tensor) -> StudentTMixture | GaussianMixture:
@@ -92,7 +92,7 @@ class BGMMPolicy(MixturePolicy):
     """p(u | x) from a Bayesian GMM on the joint ``[x, u]`` (state first).
 
     Args:
-        bgmm: a fitted :class:`~lfd.bgmm.BayesianGMM` over ``D = dim_x + dim_u`` dimensions.
+        bgmm: a fitted :class:`~anticipatory.lfd.bgmm.BayesianGMM` over ``D = dim_x + dim_u`` dimensions.
         dim_x: number of state dimensions (the first ``dim_x`` of the joint).
     """
 

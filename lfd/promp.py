@@ -6,7 +6,7 @@ for conditioning). A distribution over the weights — a Gaussian, a GMM (Eq. 6.
 GMM whose posterior predictive is a Student-t mixture (Section 7.4) — or, with contexts, over the
 joint vector ``w̃ = [s, w]`` (Section 7.4's ordering: context first) is the ProMP.
 
-Weight vectors use the row-major ``(M, D)`` flattening of :mod:`lfd.basis`:
+Weight vectors use the row-major ``(M, D)`` flattening of :mod:`anticipatory.lfd.basis`:
 ``w[m*D + d]`` multiplies basis ``m`` in dimension ``d``.
 
 The model's state lives in buffers (``log_weights (*B, K)``, ``means (*B, K, Dz)``,
@@ -25,16 +25,16 @@ from typing import Any
 import torch
 from torch import nn
 
-from control.options import Option
-from lfd.basis import RBFBasis
-from lfd.distributions import (
+from anticipatory.control.options import Option
+from anticipatory.lfd.basis import RBFBasis
+from anticipatory.lfd.distributions import (
     Gaussian,
     GaussianMixture,
     StudentTMixture,
     condition_linear_gaussian,
     condition_linear_student_t,
 )
-from lfd.linalg import check_finite, cho_solve, logdet_chol, safe_cholesky, sym
+from anticipatory.lfd.linalg import check_finite, cho_solve, logdet_chol, safe_cholesky, sym
 
 __all__ = [
     "WeightModel",
@@ -112,7 +112,7 @@ class ProMP(nn.Module):
         self.ridge = float(ridge)
         self.weight_model = WeightModel.GAUSSIAN
         self.n_context = 0
-        self.bgmm_model: Any = None  # the fitted lfd.bgmm.BayesianGMM (not part of the state dict)
+        self.bgmm_model: Any = None  # the fitted anticipatory.lfd.bgmm.BayesianGMM (not part of the state dict)
         for name in ("log_weights", "means", "covs", "df"):
             self.register_buffer(name, torch.empty(0, dtype=torch.float64))
         self.register_buffer("noise_var", torch.zeros((), dtype=torch.float64))
@@ -338,7 +338,7 @@ class ProMP(nn.Module):
                 linear interpolation onto ``n_steps`` phases, default ``max T_i``).
             contexts: optional ``(N, D_s)``; the distribution is then over ``[s, w]``.
             weight_model: ``"gaussian"``, ``"gmm"`` (scikit-learn ``GaussianMixture``, full
-                covariances) or ``"bgmm"`` (:class:`lfd.bgmm.BayesianGMM`; its posterior
+                covariances) or ``"bgmm"`` (:class:`anticipatory.lfd.bgmm.BayesianGMM`; its posterior
                 predictive Student-t mixture is stored; extra keyword arguments go to it).
             n_components: components of the GMM/BGMM (ignored for ``"gaussian"``).
             labels: optional ``(N,)`` mode labels for ``"gmm"``: one Gaussian per label fitted on
@@ -411,9 +411,9 @@ class ProMP(nn.Module):
             df = None
         else:
             try:
-                from lfd.bgmm import BayesianGMM
-            except ImportError as exc:  # pragma: no cover - lfd.bgmm is part of the package
-                raise ImportError("weight_model='bgmm' needs lfd.bgmm.BayesianGMM") from exc
+                from anticipatory.lfd.bgmm import BayesianGMM
+            except ImportError as exc:  # pragma: no cover - anticipatory.lfd.bgmm is part of the package
+                raise ImportError("weight_model='bgmm' needs anticipatory.lfd.bgmm.BayesianGMM") from exc
             bg = BayesianGMM(n_components, random_state=seed, **bgmm_kwargs).fit(X)
             return self.adopt_bgmm(bg, n_ctx)
         self.weight_model = model
@@ -423,11 +423,11 @@ class ProMP(nn.Module):
         return self
 
     def adopt_bgmm(self, bgmm: Any, n_context: int = 0) -> ProMP:
-        """Use a fitted :class:`lfd.bgmm.BayesianGMM` over ``[s, w]`` (``n_context`` contexts first,
+        """Use a fitted :class:`anticipatory.lfd.bgmm.BayesianGMM` over ``[s, w]`` (``n_context`` contexts first,
         then the ``M·D`` weights) as the weight model: its posterior predictive Student-t mixture
         (Eqs. 7.1–7.5) becomes this ProMP's weight distribution. Returns ``self``."""
         if not getattr(bgmm, "is_fitted", False):
-            raise ValueError("bgmm must be a fitted lfd.bgmm.BayesianGMM")
+            raise ValueError("bgmm must be a fitted anticipatory.lfd.bgmm.BayesianGMM")
         if bgmm.dim != int(n_context) + self.n_weights:
             raise ValueError(f"bgmm must be over {int(n_context)} + {self.n_weights} dims, got {bgmm.dim}")
         self.weight_model = WeightModel.BGMM

@@ -17,10 +17,10 @@
 ``[x_t, u_t]`` of every demonstration, with ``x_t`` the trajectory samples and ``u_t`` the
 file's optional ``actions`` (N, T, D_u) or, without it, the velocities ``(x_{t+1} − x_t)/dt``
 (``dt`` from the file, ``--dt``, or ``1/(T−1)``). It saves the state dict of a
-:class:`lfd.trainable.TrainableBGMMPolicy` (load with ``TrainableBGMMPolicy.from_state_dict``).
+:class:`anticipatory.lfd.trainable.TrainableBGMMPolicy` (load with ``TrainableBGMMPolicy.from_state_dict``).
 
 ``finetune`` trains a saved model through a controller on a task loss plus a term that keeps it
-near the demonstrations (:mod:`lfd.training`): ``--kind promp`` (a ``promp`` output without
+near the demonstrations (:mod:`anticipatory.lfd.training`): ``--kind promp`` (a ``promp`` output without
 contexts): the controller (``lqt``, ``esls`` or ``ilqr``) tracks the ProMP's mean on a chain of
 double integrators, the task loss is evaluated on the executed positions, the regulariser is
 ``KL(q ‖ p₀)`` of the weight distribution from the fitted one. ``--kind bgmm`` (a ``bgmm``
@@ -94,7 +94,7 @@ def _load_npz(path: Path, required: Sequence[str], optional: Sequence[str] = ())
 def _save_state(path: Path, state: dict) -> None:
     import torch
 
-    from lfd.io import atomic_write_bytes
+    from anticipatory.lfd.io import atomic_write_bytes
 
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -117,7 +117,7 @@ def _check_model_finite(module) -> None:
 def _cmd_promp(args) -> int:
     import torch
 
-    from lfd.promp import ProMP
+    from anticipatory.lfd.promp import ProMP
 
     _check_positive("--n-basis", args.n_basis)
     _check_positive("--n-components", args.n_components)
@@ -185,8 +185,8 @@ def _demo_dt(d: dict, T: int, dt: float | None) -> float:
 def _cmd_bgmm(args) -> int:
     import torch
 
-    from lfd.policies import BGMMPolicy
-    from lfd.trainable import TrainableBGMMPolicy
+    from anticipatory.lfd.policies import BGMMPolicy
+    from anticipatory.lfd.trainable import TrainableBGMMPolicy
 
     _check_positive("--n-components", args.n_components)
     out = _check_out(args.out)
@@ -215,7 +215,7 @@ def _cmd_bgmm(args) -> int:
 def _task_loss(args, D: int):
     import torch
 
-    from lfd.training import box_loss, viapoint_loss
+    from anticipatory.lfd.training import box_loss, viapoint_loss
 
     terms = []
     if args.viapoint is not None:
@@ -244,7 +244,7 @@ def _task_loss(args, D: int):
 def _plot_history(path: Path, hist) -> None:
     import matplotlib
 
-    from lfd.io import atomic_write_bytes
+    from anticipatory.lfd.io import atomic_write_bytes
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -266,8 +266,8 @@ def _plot_history(path: Path, hist) -> None:
 def _cmd_finetune(args) -> int:
     import torch
 
-    from lfd.io import atomic_write_bytes, to_jsonable
-    from lfd.training import promp_kl, rollout_policy, track_reference, train
+    from anticipatory.lfd.io import atomic_write_bytes, to_jsonable
+    from anticipatory.lfd.training import promp_kl, rollout_policy, track_reference, train
 
     _check_positive("--steps", args.steps)
     if not (args.lr > 0 and args.kl_weight >= 0):
@@ -289,8 +289,8 @@ def _cmd_finetune(args) -> int:
         raise CLIError(f"--kind bgmm runs the policy itself (--controller policy), got {args.controller!r}")
     report: dict[str, Any] = {"kind": args.kind, "controller": args.controller}
     if args.kind == "promp":
-        from lfd.promp import ProMP
-        from lfd.trainable import TrainableProMP
+        from anticipatory.lfd.promp import ProMP
+        from anticipatory.lfd.trainable import TrainableProMP
 
         try:
             cfg = state["_extra_state"]
@@ -316,7 +316,7 @@ def _cmd_finetune(args) -> int:
             kl = promp_kl(mdl, m0, C0)
             return t_loss + args.kl_weight * kl, {"task": t_loss, "kl": kl, **parts}
     elif args.kind == "bgmm":
-        from lfd.trainable import TrainableBGMMPolicy
+        from anticipatory.lfd.trainable import TrainableBGMMPolicy
 
         try:
             model = TrainableBGMMPolicy.from_state_dict(state).to(dev)

@@ -1,6 +1,7 @@
 """Trainable modes of the movement models and policies: ``nn.Parameter`` s for ``torch.optim``.
 
-The fitted models of :mod:`lfd.promp`, :mod:`lfd.policies` and :mod:`lfd.poe` keep their state in
+The fitted models of :mod:`anticipatory.lfd.promp`, :mod:`anticipatory.lfd.policies` and
+:mod:`anticipatory.lfd.poe` keep their state in
 buffers (a fit is a closed form or scikit-learn's VB-EM, not gradient descent). To train them
 through a downstream loss — e.g. a task cost computed on a controller's trajectory (Section 8.3's
 outlook) — wrap them here. The fitted values load into the wrappers (the fit stays the
@@ -34,12 +35,12 @@ import torch
 from torch import nn
 from torch.nn.utils import parametrize
 
-from control.lqt import stationary_lqt
-from lfd.distributions import Gaussian, GaussianMixture, StudentTMixture
-from lfd.linalg import safe_cholesky, sym
-from lfd.poe import check_lqt_tensors, product_of_experts
-from lfd.policies import BGMMPolicy, MixturePolicy
-from lfd.promp import ProMP, WeightModel
+from anticipatory.control.lqt import stationary_lqt
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture, StudentTMixture
+from anticipatory.lfd.linalg import safe_cholesky, sym
+from anticipatory.lfd.poe import check_lqt_tensors, product_of_experts
+from anticipatory.lfd.policies import BGMMPolicy, MixturePolicy
+from anticipatory.lfd.promp import ProMP, WeightModel
 
 __all__ = [
     "LogCholesky",
@@ -105,13 +106,13 @@ def _config_promp(cfg: dict) -> ProMP:
 
 # ----------------------------------------------------------------------------- ProMP
 class TrainableProMP(nn.Module):
-    """A fitted :class:`~lfd.promp.ProMP` whose weight distribution is trainable.
+    """A fitted :class:`~anticipatory.lfd.promp.ProMP` whose weight distribution is trainable.
 
     Args:
         promp: a fitted ProMP without batch dimensions (``means (K, Dz)``); its configuration and
             fitted values are copied.
 
-    :meth:`promp` returns a plain :class:`~lfd.promp.ProMP` whose state tensors are differentiable
+    :meth:`promp` returns a plain :class:`~anticipatory.lfd.promp.ProMP` whose state tensors are differentiable
     functions of the parameters, so its whole API (``mean_trajectory``, ``condition_on_viapoint``,
     ``condition_on_context``, ``log_likelihood`` …) carries gradients.
     """
@@ -202,11 +203,11 @@ class TrainableProMP(nn.Module):
 
 # ----------------------------------------------------------------------------- BGMM policy
 class TrainableBGMMPolicy(MixturePolicy):
-    """A :class:`~lfd.policies.BGMMPolicy` with its posterior predictive (the joint Student-t mixture
+    """A :class:`~anticipatory.lfd.policies.BGMMPolicy` with its posterior predictive (the joint Student-t mixture
     over ``[x, u]``, Eqs. 7.1–7.5) as trainable parameters; p(u | x) is its conditional (7.6–7.11).
 
     Args:
-        policy: a fitted :class:`~lfd.policies.BGMMPolicy` (its BGMM's predictive is copied).
+        policy: a fitted :class:`~anticipatory.lfd.policies.BGMMPolicy` (its BGMM's predictive is copied).
     """
 
     df: torch.Tensor
@@ -277,10 +278,10 @@ class TrainableBGMMPolicy(MixturePolicy):
 
 # ----------------------------------------------------------------------------- LQT expert and PoE
 class TrainableLQTExpert(nn.Module):
-    """:class:`~lfd.poe.LQTExpert` with trainable target, precisions and temperature.
+    """:class:`~anticipatory.lfd.poe.LQTExpert` with trainable target, precisions and temperature.
 
     ``N(u | K x + k, τ (R + BᵀPB)⁻¹)`` of the stationary tracker of ``x_{t+1} = A x + B u``; ``K, k, P``
-    are recomputed (differentiably, :func:`control.lqt.stationary_lqt`) at each call.
+    are recomputed (differentiably, :func:`anticipatory.control.lqt.stationary_lqt`) at each call.
 
     Args:
         A: (nx, nx), B: (nx, nu) (buffers); Q: (nx, nx) PSD; R: (nu, nu) PD; target: (nx,);
@@ -360,7 +361,7 @@ class TrainablePoEPolicy(MixturePolicy):
     """``p(u | x) ∝ p_BGMM(u | x) · p_LQT(u | x)`` (Section 7.2.2) with both experts trainable.
 
     Args:
-        policy: a :class:`TrainableBGMMPolicy` (or a fitted :class:`~lfd.policies.BGMMPolicy`, wrapped).
+        policy: a :class:`TrainableBGMMPolicy` (or a fitted :class:`~anticipatory.lfd.policies.BGMMPolicy`, wrapped).
         expert: a :class:`TrainableLQTExpert` on the same state and action.
     """
 

@@ -11,7 +11,7 @@ task loss, gradients back to the model):
 - :func:`track_reference`: the trajectory that a controller (``"lqt"``, ``"esls"`` or ``"ilqr"``)
   executes when it tracks a reference (e.g. a ProMP's mean) on a chain of double integrators;
   differentiable in the reference (closed form for LQT/eSLS, implicit KKT differentiation for iLQR,
-  :mod:`control.implicit`).
+  :mod:`anticipatory.control.implicit`).
 - :func:`viapoint_loss`, :func:`box_loss`: task losses on a trajectory.
 - :func:`promp_kl`: KL of the fine-tuned ProMP's (moment-matched) weight distribution from the
   fitted one, keeping it near the demonstrations.
@@ -30,10 +30,10 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from control.dynamics import double_integrator
-from control.options import Option
-from lfd.io import atomic_write_bytes
-from lfd.trainable import TrainableProMP, gaussian_kl
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.options import Option
+from anticipatory.lfd.io import atomic_write_bytes
+from anticipatory.lfd.trainable import TrainableProMP, gaussian_kl
 
 __all__ = [
     "Controller",
@@ -93,7 +93,7 @@ def train(
     """Minimise ``loss_fn(model)`` over ``model.parameters()`` with Adam for ``steps`` steps in total.
 
     Args:
-        model: the trainable module (e.g. :class:`~lfd.trainable.TrainableProMP`).
+        model: the trainable module (e.g. :class:`~anticipatory.lfd.trainable.TrainableProMP`).
         loss_fn: ``model -> (total (), {name: part ()})``.
         steps: total number of steps (a resumed run does the remaining ones).
         lr: Adam learning rate.
@@ -113,7 +113,7 @@ def train(
         raise ValueError(f"checkpoint_every must be a positive int, got {checkpoint_every!r}")
     params = [p for p in model.parameters() if p.requires_grad]
     if not params:
-        raise ValueError("model has no trainable parameters (wrap it with lfd.trainable first)")
+        raise ValueError("model has no trainable parameters (wrap it with anticipatory.lfd.trainable first)")
     opt = torch.optim.Adam(params, lr=lr)
     hist = TrainHistory()
     path = Path(checkpoint) if checkpoint is not None else None
@@ -168,7 +168,7 @@ def track_reference(
     - ``"lqt"``: batch LQT (Eqs. 2.6–2.7), closed form;
     - ``"esls"``: eSLS (Algorithm 4), the nominal closed-loop trajectory of its controller;
     - ``"ilqr"``: iLQR on the same problem with implicit differentiation of the KKT conditions
-      (:func:`control.implicit.ilqr_differentiable`).
+      (:func:`anticipatory.control.implicit.ilqr_differentiable`).
 
     All are differentiable in ``ref_pos``/``ref_vel``/``x0``.
     """
@@ -185,14 +185,14 @@ def track_reference(
         x0 = torch.cat([ref_pos[0], torch.zeros_like(ref_pos[0])])
     qd = torch.cat([torch.full((Dm,), q_pos, dtype=dtp, device=dev), torch.full((Dm,), q_vel, dtype=dtp, device=dev)])
     if ctrl is Controller.LQT:
-        from control.lqt import batch_lqt
+        from anticipatory.control.lqt import batch_lqt
 
         Q = torch.diag(qd.repeat(T - 1))
         R = r * torch.eye((T - 1) * Dm, dtype=dtp, device=dev)
         res = batch_lqt(A, B, x0, xd[1:], Q, R, horizon=T - 1)
         return res.x[:, :Dm]  # x_0 … x_{T−1}
     if ctrl is Controller.ESLS:
-        from control.sls import esls
+        from anticipatory.control.sls import esls
 
         Q = torch.diag(qd.repeat(T))
         R = r * torch.eye(T * Dm, dtype=dtp, device=dev)
@@ -200,7 +200,7 @@ def track_reference(
         # The controller u = K x + k (with memory) run in closed loop from x0.
         x_closed = _esls_rollout(res, A, B, x0, T, Dm)
         return x_closed[:, :Dm]
-    from control.implicit import ilqr_differentiable
+    from anticipatory.control.implicit import ilqr_differentiable
 
     Qd = torch.diag(qd)
 

@@ -20,8 +20,8 @@ def test_readme_has_two_setup_commands():
 
 
 def test_package_exports_resolve():
-    import control
-    import lfd
+    import anticipatory.control as control
+    import anticipatory.lfd as lfd
 
     for pkg in (lfd, control):
         assert set(pkg.__all__) == set(pkg._EXPORTS)

@@ -1,9 +1,10 @@
 """Pouring experiments of thesis Section 7.4.2: scripted demonstrator, tasks, demonstration databases.
 
-Modules: :mod:`~experiments.pouring.demonstrator` (the closed-loop scripted teacher),
-:mod:`~experiments.pouring.task` (``PouringTask`` for 1D/2D/3D contexts, ``SyntheticTiltTask``),
-:mod:`~experiments.pouring.make_database` (``python -m experiments.pouring.make_database``). The scene
-itself is :mod:`experiments.scenes.pouring`; the study is :mod:`experiments.pouring_active`.
+Modules: :mod:`~anticipatory.experiments.pouring.demonstrator` (the closed-loop scripted teacher),
+:mod:`~anticipatory.experiments.pouring.task` (``PouringTask`` for 1D/2D/3D contexts, ``SyntheticTiltTask``),
+:mod:`~anticipatory.experiments.pouring.make_database` (``python -m
+anticipatory.experiments.pouring.make_database``). The scene
+itself is :mod:`anticipatory.experiments.pouring.scene`; the study is :mod:`anticipatory.experiments.pouring.active`.
 
 Database files (``data/pouring_1d.npz``: 100 contexts, ``data/pouring_2d.npz``: 20 x 20 grid,
 ``data/pouring_test.npz``: 6 contexts of a 30-sphere scene, committed for the tests), written with
@@ -22,7 +23,7 @@ key                  shape, dtype  meaning
 ``in_mug``           (M,) i8       spheres in the mug at the end of the demonstration
 ``in_pitcher``       (M,) i8       spheres left in the pitcher
 ``spilled``          (M,) i8       spheres elsewhere (in_mug + in_pitcher + spilled = n_spheres)
-``meta``             () str        JSON: ``scene`` (all :class:`~experiments.scenes.pouring.
+``meta``             () str        JSON: ``scene`` (all :class:`~anticipatory.experiments.pouring.scene.
                                    PouringConfig` fields), ``demonstrator`` (DemonstratorParams),
                                    ``seed``, ``dims``, ``n_samples`` (= T), ``version`` (1)
 ===================  ============  =============================================================

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments.scenes.pouring import PouringOutcome, PouringScene, ee_pose_from_tilt
+from anticipatory.experiments.pouring.scene import PouringOutcome, PouringScene, ee_pose_from_tilt
 
 __all__ = ["DemonstratorParams", "Demonstration", "TiltDemonstrator"]
 

@@ -1,10 +1,11 @@
-"""Build the pouring demonstration databases of Section 7.4.2 (``python -m experiments.pouring.make_database``).
+"""Build the pouring demonstration databases of Section 7.4.2 (``python -m
+anticipatory.experiments.pouring.make_database``).
 
 * ``data/pouring_1d.npz``: 100 contexts evenly spread in [0.05, 1] (pitcher fill), goal a full mug;
 * ``data/pouring_2d.npz``: the 20 x 20 grid of (pitcher fill, mug fill) in [0.05, 1]^2 (400 demos);
 * ``data/pouring_test.npz`` (``--test``): 6 contexts of a small scene, committed for the tests.
 
-One demonstration per context by the scripted demonstrator (:mod:`experiments.pouring.demonstrator`),
+One demonstration per context by the scripted demonstrator (:mod:`anticipatory.experiments.pouring.demonstrator`),
 seeded by ``(seed, context)``, so any subset can be rebuilt identically; episodes run on a process
 pool (``--workers``). A file is cached: it is rebuilt only when missing, when its metadata
 (scene, demonstrator, contexts, seed) differs from the requested one, or with ``--force``. Written
@@ -40,12 +41,12 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import atomic_write_bytes
+from anticipatory.experiments.common import atomic_write_bytes
+from anticipatory.experiments.pouring.database import context_seed, load_database
 
-__all__ = ["build_database", "load_database", "database_contexts", "main", "SCHEMA_VERSION"]
+__all__ = ["build_database", "database_contexts", "main", "SCHEMA_VERSION"]
 
 SCHEMA_VERSION = 1
-_KEYS = ("contexts", "context_names", "trajectories", "n_spheres", "target", "in_mug", "in_pitcher", "spilled", "meta")
 
 
 def database_contexts(dims: int, n: int) -> np.ndarray:
@@ -63,9 +64,8 @@ def database_contexts(dims: int, n: int) -> np.ndarray:
 
 
 def _one(args) -> dict:
-    from experiments.pouring.demonstrator import DemonstratorParams, TiltDemonstrator
-    from experiments.pouring.task import context_seed
-    from experiments.scenes.pouring import PouringConfig, PouringScene
+    from anticipatory.experiments.pouring.demonstrator import DemonstratorParams, TiltDemonstrator
+    from anticipatory.experiments.pouring.scene import PouringConfig, PouringScene
 
     s, dims, scene_kw, demo_kw, seed, n_samples = args
     cfg = PouringConfig(**scene_kw)
@@ -97,8 +97,8 @@ def build_database(path: str | Path, contexts: np.ndarray, *, scene: dict | None
                    demonstrator: dict | None = None, seed: int = 0, n_samples: int = 60, workers: int = 1,
                    force: bool = False, progress: bool = True) -> dict:
     """Build (or reuse) the database at ``path`` for ``contexts (M, D_s)``; returns its arrays."""
-    from experiments.pouring.demonstrator import DemonstratorParams
-    from experiments.scenes.pouring import PouringConfig
+    from anticipatory.experiments.pouring.demonstrator import DemonstratorParams
+    from anticipatory.experiments.pouring.scene import PouringConfig
 
     contexts = np.asarray(contexts, dtype=np.float64)
     if contexts.ndim != 2 or contexts.shape[1] not in (1, 2):
@@ -148,34 +148,8 @@ def build_database(path: str | Path, contexts: np.ndarray, *, scene: dict | None
     return db
 
 
-def load_database(path: str | Path) -> dict:
-    """Read and validate a database file; raises ``ValueError`` naming what is wrong."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist; build it with python -m experiments.pouring.make_database")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in _KEYS if k not in z.files]
-            if missing:
-                raise ValueError(f"{path} is not a pouring database: missing keys {missing}")
-            db = {k: z[k] for k in _KEYS}
-    except ValueError as exc:
-        if "missing keys" in str(exc):
-            raise
-        raise ValueError(f"{path} is not a readable .npz file without pickles: {exc}") from exc
-    except (OSError, EOFError) as exc:
-        raise ValueError(f"{path} is not a readable .npz file: {exc}") from exc
-    db["meta"] = json.loads(str(db["meta"]))
-    M = db["contexts"].shape[0]
-    if db["trajectories"].ndim != 3 or db["trajectories"].shape[0] != M or db["trajectories"].shape[2] != 1:
-        raise ValueError(f"{path}: trajectories must be (M, T, 1) with M = {M}")
-    if not (np.all(np.isfinite(db["contexts"])) and np.all(np.isfinite(db["trajectories"]))):
-        raise ValueError(f"{path}: contexts and trajectories must be finite")
-    return db
-
-
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m experiments.pouring.make_database",
+    parser = argparse.ArgumentParser(prog="python -m anticipatory.experiments.pouring.make_database",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("--dims", type=int, nargs="*", default=[1, 2], help="databases to build (1 and/or 2)")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[2] / "data")

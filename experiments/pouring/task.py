@@ -1,8 +1,8 @@
-"""Pouring tasks for :mod:`lfd.context_active` (thesis Section 7.4.2) and a synthetic stand-in.
+"""Pouring tasks for :mod:`anticipatory.lfd.context_active` (thesis Section 7.4.2) and a synthetic stand-in.
 
 * :class:`PouringTask` -- the PyBullet pouring scene. ``dims=1``: context = pitcher fill, the goal is
   a full mug (50 spheres); ``dims=2``: + desired mug fill; both with the tilt angle as trajectory,
-  demonstrations from a database (:mod:`experiments.pouring.make_database`) or generated online.
+  demonstrations from a database (:mod:`anticipatory.experiments.pouring.make_database`) or generated online.
   ``dims=3``: + grasp height on the pitcher, 6-D hand trajectory, demonstrations generated online
   (as in the thesis). Task cost: |spheres in the mug − desired spheres|.
 * :class:`SyntheticTiltTask` -- no physics: the "demonstrations" are a closed-form tilt profile of
@@ -20,19 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from lfd.context_active import ContextSpace
+from anticipatory.experiments.pouring.database import DEFAULT_DATABASES, context_seed, load_database
+from anticipatory.lfd.context_active import ContextSpace
 
 __all__ = ["PouringTask", "PouringDatabaseTask", "SyntheticTiltTask", "context_seed", "DEFAULT_DATABASES"]
 
-_DATA = Path(__file__).resolve().parents[2] / "data"
-DEFAULT_DATABASES = {1: _DATA / "pouring_1d.npz", 2: _DATA / "pouring_2d.npz"}
 _LO = 0.05
-
-
-def context_seed(seed: int, s: np.ndarray) -> int:
-    """A seed determined by ``seed`` and the context ``s`` (rounded to 1e-9)."""
-    key = [int(seed) & 0xFFFFFFFF] + [int(round(float(v) * 1e9)) & 0xFFFFFFFF for v in np.ravel(s)]
-    return int(np.random.SeedSequence(key).generate_state(1)[0])
 
 
 def _grid(dims: int, n: int, lo=_LO, hi=1.0) -> np.ndarray:
@@ -106,7 +99,7 @@ class PouringTask:
 
     Args:
         dims: 1, 2 or 3 context dimensions.
-        database: ``.npz`` file of :mod:`experiments.pouring.make_database` (dims 1 and 2); its
+        database: ``.npz`` file of :mod:`anticipatory.experiments.pouring.make_database` (dims 1 and 2); its
             contexts are the candidate set and ``demonstrate`` looks them up. ``None`` generates
             demonstrations online with the scripted demonstrator (always for ``dims=3``).
         n_test: test contexts per dimension for the task cost (a grid of ``n_test ** dims``).
@@ -119,14 +112,14 @@ class PouringTask:
         execution: ``"kinematic"`` (the thesis: the pitcher follows the trajectory exactly) or
             ``"lqt"`` (issue 15: the torque-controlled Panda, side grasp, executes the hand trajectory
             through a joint-space LQT with computed torque,
-            :mod:`experiments.scenes.pouring_robot`; 1D/2D tilts become hand trajectories at grasp 0.5).
+            :mod:`anticipatory.experiments.pouring.robot`; 1D/2D tilts become hand trajectories at grasp 0.5).
     """
 
     def __init__(self, dims: int = 1, database: str | Path | None = None, n_test: int = 5, n_entropy: int = 10,
                  quick: bool = False, seed: int = 0, with_robot: bool = False, gui: bool = False,
                  test: list | None = None, physics: bool = True, execution: str = "kinematic") -> None:
-        from experiments.pouring.demonstrator import TiltDemonstrator
-        from experiments.scenes.pouring import PouringConfig, PouringScene
+        from anticipatory.experiments.pouring.demonstrator import TiltDemonstrator
+        from anticipatory.experiments.pouring.scene import PouringConfig, PouringScene
 
         if dims not in (1, 2, 3):
             raise ValueError(f"dims must be 1, 2 or 3, got {dims!r}")
@@ -137,7 +130,6 @@ class PouringTask:
         if database is not None:
             if dims == 3:
                 raise ValueError("the 3D study generates its demonstrations online (database must be None)")
-            from experiments.pouring.make_database import load_database
 
             self.db = load_database(database)
             if self.db["contexts"].shape[1] != dims:
@@ -202,8 +194,8 @@ class PouringTask:
             return np.asarray(trajectory, dtype=np.float64)
         seed = context_seed(self.seed + 1, s)
         if self.execution == "lqt":
-            from experiments.scenes.pouring import ee_pose_from_tilt
-            from experiments.scenes.pouring_robot import JointLQTTracker, TrackedPanda, joint_reference
+            from anticipatory.experiments.pouring.robot import JointLQTTracker, TrackedPanda, joint_reference
+            from anticipatory.experiments.pouring.scene import ee_pose_from_tilt
 
             ee = trajectory if self.dims == 3 else ee_pose_from_tilt(np.asarray(trajectory)[:, 0], 0.5, self.config)
             tracker = JointLQTTracker(joint_reference(ee, self.grasp(s), self.config), 1.0 / self.config.control_hz)
@@ -239,7 +231,7 @@ class PouringTask:
 
     def reference(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The database, ``((M, D_s), (M, T, D))``: the held-out demonstrations of the proxy metric
-        (:func:`lfd.context_active.held_out_error`)."""
+        (:func:`anticipatory.lfd.context_active.held_out_error`)."""
         if self.db is None:
             return None  # online demonstrations: no reference, no proxy
         return self.db["contexts"], self.db["trajectories"]

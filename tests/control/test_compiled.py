@@ -7,9 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-import control.compiled as cc
-from control.ilqr import QuadraticRunningCost, QuadraticTerminalCost, _expected, _forward, _sequential_backward, ilqr
-from control.shooting import LinearDynamics
+import anticipatory.control.compiled as cc
+from anticipatory.control.ilqr import (
+    QuadraticRunningCost,
+    QuadraticTerminalCost,
+    _expected,
+    _forward,
+    _sequential_backward,
+    ilqr,
+)
+from anticipatory.control.shooting import LinearDynamics
 
 pytest.importorskip("numba")
 D = torch.float64

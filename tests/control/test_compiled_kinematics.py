@@ -1,4 +1,4 @@
-"""control.compiled_kinematics: compiled FK vs pytorch-kinematics' own, its VJP vs autograd of the
+"""anticipatory.control.robots.compiled_kinematics: compiled FK vs pytorch-kinematics' own, its VJP vs autograd of the
 chain and finite differences, gradcheck, batched vs loop, the input contract."""
 
 import numpy as np
@@ -7,8 +7,8 @@ import torch
 
 pk = pytest.importorskip("pytorch_kinematics")
 
-from control.compiled import HAVE_NUMBA  # noqa: E402
-from control.compiled_kinematics import TreeKinematics, forward_kinematics  # noqa: E402
+from anticipatory.control.compiled import HAVE_NUMBA  # noqa: E402
+from anticipatory.control.robots.compiled_kinematics import TreeKinematics, forward_kinematics  # noqa: E402
 
 D = torch.float64
 
@@ -38,7 +38,7 @@ def _chain():
 
 
 def _humanoid_chain():
-    from experiments.ik_humanoid import Humanoid
+    from anticipatory.experiments.ik.humanoid import Humanoid
 
     return Humanoid().chain
 

@@ -1,4 +1,4 @@
-"""The compiled pusher-slider step and Jacobians (control.compiled_pushing) against the torch path
+"""The compiled pusher-slider step and Jacobians (anticipatory.control.compiled_pushing) against the torch path
 and against central finite differences."""
 
 from dataclasses import replace
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from control.dynamics import PusherSliderParams, PushMode, pusher_slider_mode, pusher_slider_step
-from control.pushing import PUSHING_PARAMS, pusher_slider_jacobians
+from anticipatory.control.dynamics import PusherSliderParams, PushMode, pusher_slider_mode, pusher_slider_step
+from anticipatory.control.pushing import PUSHING_PARAMS, pusher_slider_jacobians
 
 pytest.importorskip("numba")
-from control import compiled_pushing as cp  # noqa: E402
+from anticipatory.control import compiled_pushing as cp  # noqa: E402
 
 D = torch.float64
 DT = 0.05

@@ -8,7 +8,7 @@ import pytest
 import scipy.linalg
 import torch
 
-from control.dynamics import (
+from anticipatory.control.dynamics import (
     PusherSliderParams,
     PushMode,
     contact_face,
@@ -222,7 +222,7 @@ def test_project_contact_puts_a_penetrating_pusher_back_on_its_face():
     """An approaching pusher that would end inside the slider ends on the face instead."""
     import dataclasses
 
-    from control.dynamics import PusherSliderParams, pusher_slider_step
+    from anticipatory.control.dynamics import PusherSliderParams, pusher_slider_step
 
     P = PusherSliderParams(r_s=0.06, r_p=0.005)
     Pp = dataclasses.replace(P, project_contact=True)

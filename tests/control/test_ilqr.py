@@ -6,8 +6,8 @@ import pytest
 import scipy.optimize
 import torch
 
-from control.dynamics import double_integrator, planar_arm_fk
-from control.ilqr import ilqr, rollout
+from anticipatory.control.dynamics import double_integrator, planar_arm_fk
+from anticipatory.control.ilqr import ilqr, rollout
 
 D = torch.float64
 
@@ -228,8 +228,8 @@ def test_bad_input():
 
 
 def _lq_classes(T=40):
-    from control.ilqr import QuadraticRunningCost, QuadraticTerminalCost
-    from control.shooting import LinearDynamics
+    from anticipatory.control.ilqr import QuadraticRunningCost, QuadraticTerminalCost
+    from anticipatory.control.shooting import LinearDynamics
 
     A, B, Q, QT, R, xg, f, lt, lT, _ = _lq_problem(T)
     run = QuadraticRunningCost(Q, R, q=-(Q @ xg))
@@ -270,7 +270,7 @@ def test_scan_equals_sequential_nonlinear_terminal():
 
 
 def test_quadratic_cost_derivatives_match_autodiff():
-    from control.ilqr import _Problem
+    from anticipatory.control.ilqr import _Problem
 
     A, B, Q, QT, R, xg, f, run, term = _lq_classes(8)
     g = torch.Generator().manual_seed(0)

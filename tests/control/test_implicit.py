@@ -9,18 +9,18 @@ import math
 import pytest
 import torch
 
-from control.dynamics import double_integrator, planar_arm_fk, pusher_slider_step
-from control.ilqr import ilqr
-from control.implicit import (
+from anticipatory.control.dynamics import double_integrator, planar_arm_fk, pusher_slider_step
+from anticipatory.control.ilqr import ilqr
+from anticipatory.control.implicit import (
     GradMode,
     ilqr_differentiable,
     ilqr_implicit,
     shooting_differentiable,
 )
-from control.lqt import batch_lqt, riccati_lqt
-from control.projections import Bounds
-from control.shooting import TrajectoryConstraint
-from control.sls import QuadraticCost, esls, isls
+from anticipatory.control.lqt import batch_lqt, riccati_lqt
+from anticipatory.control.projections import Bounds
+from anticipatory.control.shooting import TrajectoryConstraint
+from anticipatory.control.sls import QuadraticCost, esls, isls
 
 D = torch.float64
 TIGHT = dict(tol=1e-13, rtol=1e-15, max_iter=300)
@@ -277,7 +277,7 @@ def test_ilqr_pusher_slider_matches_finite_differences():
     goal = torch.tensor([0.02, 0.002, 0.01], dtype=D)
     with torch.no_grad():
         sol = solve(x0, goal)
-        from control.dynamics import PushMode, pusher_slider_mode
+        from anticipatory.control.dynamics import PushMode, pusher_slider_mode
 
         assert bool((pusher_slider_mode(sol.x[:-1]) == PushMode.STICKING).all())
     _check_directional(solve, loss, (x0, goal), eps=1e-6, rtol=1e-4)

@@ -5,10 +5,10 @@ import math
 import pytest
 import torch
 
-from control.dynamics import double_integrator
-from control.lqt import batch_lqt
-from control.sls import esls
-from control.sls_admm import lqt_admm
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.lqt import batch_lqt
+from anticipatory.control.sls import esls
+from anticipatory.control.sls.admm import lqt_admm
 
 f64 = torch.float64
 T = 5

@@ -5,8 +5,8 @@ import pytest
 import scipy.linalg
 import torch
 
-from control.dynamics import double_integrator
-from control.lqt import (
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.lqt import (
     batch_lqt,
     block_diag_stack,
     check_psd,

@@ -1,4 +1,4 @@
-"""Tests of control/nullspace.py against independent numpy/scipy references."""
+"""Tests of control/nullspace/__init__.py against independent numpy/scipy references."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import scipy.linalg
 import scipy.optimize
 import torch
 
-from control.nullspace import (
+from anticipatory.control.nullspace import (
     bilevel_hierarchical_ilqr,
     hierarchical_ik,
     nullspace,
@@ -371,8 +371,8 @@ def test_nullspace_lqt_vs_numpy_hierarchy_and_primary_cost():
 
 
 def test_nullspace_lqt_level1_is_batch_lqt_and_uses_lqt_transfer_matrices():
-    from control.dynamics import double_integrator
-    from control.lqt import batch_lqt, transfer_matrices
+    from anticipatory.control.dynamics import double_integrator
+    from anticipatory.control.lqt import batch_lqt, transfer_matrices
 
     Sx, Su, x0, Qs, mus, R = _lqt_problem(T=10, seed=13)
     A, B = double_integrator(2, 0.1)

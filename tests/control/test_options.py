@@ -1,6 +1,6 @@
 import pytest
 
-from control.options import Option
+from anticipatory.control.options import Option
 
 
 class Color(Option):

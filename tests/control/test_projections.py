@@ -1,4 +1,4 @@
-"""Projections of control.projections against cvxpy (convex sets) and dense brute force (nonconvex)."""
+"""Projections of anticipatory.control.projections against cvxpy (convex sets) and dense brute force (nonconvex)."""
 
 import math
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from control.projections import (
+from anticipatory.control.projections import (
     AffineSlab,
     Bounds,
     BoxInside,

@@ -1,4 +1,4 @@
-"""control.pushing: Section 6.1 (k-NN retrieval, DS/DC/WS-DDP costs, trust-region tracking) and the
+"""anticipatory.control.pushing: Section 6.1 (k-NN retrieval, DS/DC/WS-DDP costs, trust-region tracking) and the
 hybrid pusher-slider dynamics it plans with (Appendix A.1), checked per mode and face."""
 
 import math
@@ -9,8 +9,8 @@ import torch
 from sklearn.neighbors import NearestNeighbors
 from torch.func import jacrev
 
-from control.dynamics import PushMode, contact_face, motion_cone, pusher_slider_mode, pusher_slider_step
-from control.pushing import (
+from anticipatory.control.dynamics import PushMode, contact_face, motion_cone, pusher_slider_mode, pusher_slider_step
+from anticipatory.control.pushing import (
     PUSHING_PARAMS,
     CornerMargin,
     DemoGuidedPushing,
@@ -131,7 +131,7 @@ def test_jacobians_vs_finite_differences_along_the_demonstrations():
     """Along the three committed demonstrations (separation, contact onset, sticking, sliding and
     face switches: every state a DS-DDP plan starts from), the Jacobians equal central differences
     of the step wherever the stencil stays in one mode and face."""
-    from experiments.push_demonstrator import load_demos
+    from anticipatory.experiments.pushing.demonstrator import load_demos
 
     demos = load_demos()
     x = torch.cat([d.x[:-1] for d in demos])  # (3T, 7)
@@ -175,7 +175,7 @@ def test_cost_derivatives_match_autodiff():
     u = demos[1].u[None] + 0.4 * torch.randn(1, prob.T, 2, generator=g, dtype=D)  # some |u| > u_l
     from torch.func import hessian
 
-    from control.ilqr import rollout
+    from anticipatory.control.ilqr import rollout
 
     z = rollout(prob.dynamics, z0, u)[0]  # (T+1, n)
     for cost in (prob.running_ds, prob.running_dc):
@@ -331,7 +331,7 @@ def test_costs_match_a_numpy_evaluation():
     z0 = prob.augment(initial_state(), target, torch.tensor([1]))
     g = torch.Generator().manual_seed(0)
     u = demos[1].u[None] + 0.05 * torch.randn(1, prob.T, 2, generator=g, dtype=D)
-    from control.ilqr import rollout, trajectory_cost
+    from anticipatory.control.ilqr import rollout, trajectory_cost
 
     z = rollout(prob.dynamics, z0, u)
     J_ds = float(trajectory_cost(prob.cost_ds, prob.terminal, z, u))
@@ -351,7 +351,7 @@ def test_costs_match_a_numpy_evaluation():
     assert c_sw > 0 and c_ve > 0
 
 
-#: Crocoddyl's DDP settings as used by experiments.push_ddp (10 step lengths, acceptance 0.1).
+#: Crocoddyl's DDP settings as used by anticipatory.experiments.pushing.ddp (10 step lengths, acceptance 0.1).
 CROCODDYL = {"max_line_search": 10, "armijo": 0.1, "mu_init": 1e-9, "mu_max": 1e9}
 
 

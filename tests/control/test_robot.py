@@ -11,7 +11,7 @@ import pybullet as p
 import pytest
 import torch
 
-from control.robot import PANDA_ARM_JOINTS, PANDA_URDF, EEFrame, Panda, PointMass, RobotModel
+from anticipatory.control.robots.panda import PANDA_ARM_JOINTS, PANDA_URDF, EEFrame, Panda, PointMass, RobotModel
 
 HAND_LINK, GRASP_LINK = 8, 11  # PyBullet link indices
 
@@ -385,7 +385,7 @@ def test_bad_input(panda):
 def test_panda_hand_position_matches_pytorch_kinematics_and_vmaps():
     from torch.func import hessian, vmap
 
-    from control.robot import Panda, panda_hand_position
+    from anticipatory.control.robots.panda import Panda, panda_hand_position
 
     pa = Panda()
     g = torch.Generator().manual_seed(3)

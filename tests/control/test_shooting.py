@@ -1,13 +1,13 @@
-"""Direct shooting (control.shooting): adjoint recursion vs autograd, optimum vs closed forms/cvxpy."""
+"""Direct shooting (anticipatory.control.shooting): adjoint recursion vs autograd, optimum vs closed forms/cvxpy."""
 
 import cvxpy as cp
 import numpy as np
 import pytest
 import torch
 
-from control.dynamics import double_integrator
-from control.projections import Bounds, QuadricShell
-from control.shooting import (
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.projections import Bounds, QuadricShell
+from anticipatory.control.shooting import (
     TrajectoryConstraint,
     adjoint_vjp,
     linear_dynamics,
@@ -135,7 +135,7 @@ def test_bad_inputs():
 
 
 def test_scan_paths_equal_sequential():
-    from control.shooting import LinearDynamics
+    from anticipatory.control.shooting import LinearDynamics
 
     g = torch.Generator().manual_seed(4)
     T, dx, du = 37, 4, 2

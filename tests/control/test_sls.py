@@ -1,4 +1,4 @@
-"""Tests of control/sls.py (Chapter 4, Section 8.2) against independent numpy/scipy/cvxpy references."""
+"""Tests of control/sls/__init__.py (Chapter 4, Section 8.2) against independent numpy/scipy/cvxpy references."""
 
 import math
 
@@ -8,9 +8,9 @@ import pytest
 import scipy.optimize
 import torch
 
-from control.dynamics import double_integrator
-from control.lqt import batch_lqt, block_diag_stack
-from control.sls import (
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.lqt import batch_lqt, block_diag_stack
+from anticipatory.control.sls import (
     Correlation,
     QuadraticCost,
     Viapoint,

@@ -4,8 +4,8 @@ against central finite differences of full re-solves (independent of autograd)."
 import pytest
 import torch
 
-from control.dynamics import double_integrator
-from control.sls import QuadraticCost, isls, psd_clip
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.sls import QuadraticCost, isls, psd_clip
 
 D = torch.float64
 

@@ -1,11 +1,11 @@
-"""Structured eSLS/iSLS (control/sls_structured.py) against the dense solver and dense references."""
+"""Structured eSLS/iSLS (control/sls/structured.py) against the dense solver and dense references."""
 
 import numpy as np
 import pytest
 import torch
 
-from control.dynamics import double_integrator
-from control.sls import (
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.sls import (
     BlockPrecision,
     Correlation,
     QuadraticCost,
@@ -15,7 +15,7 @@ from control.sls import (
     isls,
     stacked_transfer_matrices,
 )
-from control.sls_structured import su_matmul, su_transpose_matvec, transfer_su
+from anticipatory.control.sls.structured import su_matmul, su_transpose_matvec, transfer_su
 
 D = torch.float64
 

@@ -1,12 +1,12 @@
-"""SPG / ALSPG (control.spg) against cvxpy optima, closed forms, and the per-problem loop."""
+"""SPG / ALSPG (anticipatory.control.spg) against cvxpy optima, closed forms, and the per-problem loop."""
 
 import cvxpy as cp
 import numpy as np
 import pytest
 import torch
 
-from control.projections import AffineSlab, Bounds, QuadricShell, SecondOrderCone
-from control.spg import (
+from anticipatory.control.projections import AffineSlab, Bounds, QuadricShell, SecondOrderCone
+from anticipatory.control.spg import (
     Constraint,
     InequalityMode,
     alspg,
@@ -284,8 +284,8 @@ def test_scale_needs_a_separable_projection():
 
 
 def test_gauss_newton_diagonal_equals_the_exact_hessian_diagonal_of_an_lq_problem():
-    from control.projections import BoxInside
-    from control.shooting import LinearDynamics, gauss_newton_diagonal, solve_shooting
+    from anticipatory.control.projections import BoxInside
+    from anticipatory.control.shooting import LinearDynamics, gauss_newton_diagonal, solve_shooting
 
     g = torch.Generator().manual_seed(4)
     T, n, m = 12, 4, 2
@@ -300,7 +300,7 @@ def test_gauss_newton_diagonal_equals_the_exact_hessian_diagonal_of_an_lq_proble
         return 0.5 * (W * (x - goal) ** 2).sum((-1, -2)) + 0.05 * (u**2).sum((-1, -2)) + (x[..., -1, 0] ** 2)
 
     def obj(v):
-        from control.shooting import rollout
+        from anticipatory.control.shooting import rollout
 
         u = v.reshape(T, m)
         return cost(rollout(f, x0, u), u)

@@ -1,4 +1,4 @@
-"""control.spg: the opt-in per-iteration ``iterate_callback`` of spg/alspg (issue 12).
+"""anticipatory.control.spg: the opt-in per-iteration ``iterate_callback`` of spg/alspg (issue 12).
 
 Checked: results are identical with and without the callback; the callback sees every iteration
 with nondecreasing counters, its last iterate is the returned solution, and that solution matches
@@ -7,8 +7,8 @@ the closed-form optimum of an equality-constrained QP (numpy)."""
 import numpy as np
 import torch
 
-from control.projections import BoxInside, ZeroSet
-from control.spg import Constraint, alspg, spg
+from anticipatory.control.projections import BoxInside, ZeroSet
+from anticipatory.control.spg import Constraint, alspg, spg
 
 D = torch.float64
 

@@ -6,8 +6,8 @@ import pybullet_data
 import pytest
 import torch
 
-from control.robot import PANDA_URDF, RobotModel
-from control.urdf_robot import URDFRobot
+from anticipatory.control.robots.panda import PANDA_URDF, RobotModel
+from anticipatory.control.robots.urdf import URDFRobot
 
 KUKA = f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf"
 

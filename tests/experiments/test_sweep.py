@@ -2,9 +2,9 @@
 
 import pytest
 
-from experiments.sweep import Job, load_task, make_jobs, run_sweep
+from anticipatory.experiments.sweep import Job, load_task, make_jobs, run_sweep
 
-TASK = "experiments.pouring.task:SyntheticTiltTask"
+TASK = "anticipatory.experiments.pouring.task:SyntheticTiltTask"
 
 
 def _strip(results):
@@ -32,11 +32,11 @@ def test_process_pool_equals_serial(tmp_path):
 
 def test_bad_specs():
     with pytest.raises(ValueError, match="MODULE:CLASS"):
-        load_task("experiments.pouring.task.SyntheticTiltTask")
+        load_task("anticipatory.experiments.pouring.task.SyntheticTiltTask")
     with pytest.raises(ValueError, match="cannot import"):
         load_task("no_such_module_xyz:Task")
     with pytest.raises(ValueError, match="has no attribute"):
-        load_task("experiments.pouring.task:Nope")
+        load_task("anticipatory.experiments.pouring.task:Nope")
     with pytest.raises(ValueError, match="backend must be one of"):
         run_sweep([], "threads")
 
@@ -45,7 +45,7 @@ def test_bad_specs():
 def test_ray_local_equals_process_pool(tmp_path):
     """``--ray local`` gives exactly the process pool's results (needs the ``cluster`` extra)."""
     pytest.importorskip("ray")
-    from experiments.sweep_backends import main
+    from anticipatory.experiments.sweep_backends import main
 
     m = main(["--quick", "--out", str(tmp_path)])
     assert m["identical"] and m["jobs"] == 4

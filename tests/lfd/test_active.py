@@ -11,7 +11,7 @@ from scipy.special import logsumexp
 from scipy.stats import lognorm, multivariate_normal, multivariate_t
 from sklearn.mixture import BayesianGaussianMixture
 
-from lfd.active import (
+from anticipatory.lfd.active import (
     InformationDensity,
     VariationalGMM,
     box_gaussian,
@@ -26,8 +26,8 @@ from lfd.active import (
     uncertainty_maps,
     upright_log_density,
 )
-from lfd.bgmm import BayesianGMM
-from lfd.distributions import Gaussian, GaussianMixture
+from anticipatory.lfd.bgmm import BayesianGMM
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture
 
 f64 = torch.float64
 # scikit-learn's defaults, pinned so that a change of the library's BayesianGMM defaults cannot

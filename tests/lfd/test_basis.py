@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.basis import RBFBasis, block_basis, width_from_steps
+from anticipatory.lfd.basis import RBFBasis, block_basis, width_from_steps
 
 
 def np_basis(z, n, h, normalized=True):

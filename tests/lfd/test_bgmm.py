@@ -12,7 +12,7 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_t
 from sklearn.mixture import BayesianGaussianMixture
 
-from lfd.bgmm import BayesianGMM, WeightPrior, effective_components
+from anticipatory.lfd.bgmm import BayesianGMM, WeightPrior, effective_components
 
 
 def _data(n: int = 120, seed: int = 0) -> np.ndarray:

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.bgmm import BayesianGMM
-from lfd.promp import ProMP
+from anticipatory.lfd.bgmm import BayesianGMM
+from anticipatory.lfd.promp import ProMP
 
 DATA = Path(__file__).resolve().parents[2] / "data" / "pouring_1d.npz"
 

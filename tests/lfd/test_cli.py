@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.cli import main_active
+from anticipatory.lfd.cli import main_active
 
 ROOT = Path(__file__).resolve().parents[2]
-TASK = "experiments.pouring.task:SyntheticTiltTask"  # the value of the installed entry point synthetic-tilt
+# the value of the installed entry point synthetic-tilt
+TASK = "anticipatory.experiments.pouring.task:SyntheticTiltTask"
 
 
 def _init(d, *extra):
@@ -45,7 +46,7 @@ def test_cli_end_to_end_with_interrupted_run(tmp_path, capsys, monkeypatch):
 
     # A teacher interrupted during the second requested demonstration (Ctrl-C; SIGKILLs from
     # another process are in test_cli_faults.py): the first one is kept, the run resumes.
-    from lfd.context_active import ActiveLearningSession
+    from anticipatory.lfd.context_active import ActiveLearningSession
 
     _init(b)
     real, calls = ActiveLearningSession.add_demonstration, []
@@ -127,6 +128,6 @@ def test_add_demo_and_malformed_files(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [["frobnicate"], []])
 def test_module_entry_usage(argv):
-    from lfd.cli import main
+    from anticipatory.lfd.cli import main
 
     assert main(argv) == 2

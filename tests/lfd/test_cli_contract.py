@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.cli import main_active
-from lfd.io import DEMO_KEYS, load_demonstrations, save_demonstrations
+from anticipatory.lfd.cli import main_active
+from anticipatory.lfd.io import DEMO_KEYS, load_demonstrations, save_demonstrations
 
 ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--task", "synthetic-tilt", "--task-arg", "T=10", "--task-arg", "n_candidates=8", "--seed", "1",
@@ -85,7 +85,7 @@ def test_session_files_never_run_code(sess, tmp_path, capsys, monkeypatch):
 def test_trusted_import_path_from_the_current_folder(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "my_task_trust.py").write_text(
-        "from experiments.pouring.task import SyntheticTiltTask\n"
+        "from anticipatory.experiments.pouring.task import SyntheticTiltTask\n"
         "class Mine(SyntheticTiltTask):\n    pass\n")
     d = tmp_path / "m"
     base = ["--task", "my_task_trust:Mine", "--task-arg", "T=10", "--no-cost"]
@@ -103,7 +103,8 @@ def test_entry_point_of_another_installed_distribution(tmp_path, capsys, monkeyp
     pkg = tmp_path / "site"
     pkg.mkdir()
     (pkg / "teacher_tasks_ep.py").write_text(
-        "from experiments.pouring.task import SyntheticTiltTask\nclass Teach(SyntheticTiltTask):\n    pass\n")
+        "from anticipatory.experiments.pouring.task import SyntheticTiltTask\nclass Teach(SyntheticTiltTask):\n "
+            "   pass\n")
     info = pkg / "teacher_tasks_ep-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: teacher-tasks-ep\nVersion: 0.1\n")
@@ -144,7 +145,7 @@ def test_state_of_another_task_is_refused(sess, tmp_path, capsys):
 def test_init_force_is_atomic(sess, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "failing_task_init.py").write_text(
-        "from experiments.pouring.task import SyntheticTiltTask\n"
+        "from anticipatory.experiments.pouring.task import SyntheticTiltTask\n"
         "class Broken(SyntheticTiltTask):\n"
         "    def demonstrate(self, s):\n        raise RuntimeError('teacher unavailable')\n")
     before = _files(sess)
@@ -154,7 +155,7 @@ def test_init_force_is_atomic(sess, tmp_path, capsys, monkeypatch):
     assert _files(sess) == before
     assert main_active(["query", str(sess), "--no-png"]) == 0
     # Killed between the commit (state.npz) and the session.json copy: the folder stays usable.
-    import lfd.cli as cli
+    import anticipatory.lfd.cli as cli
 
     def killed(*_a, **_k):
         raise KeyboardInterrupt
@@ -172,15 +173,15 @@ def test_init_force_is_atomic(sess, tmp_path, capsys, monkeypatch):
 
 
 def test_model_pt_belongs_to_the_committed_state(sess, tmp_path, monkeypatch):
-    from lfd.context_active import ActiveLearningSession
-    from lfd.tasks import make_task
+    from anticipatory.lfd.context_active import ActiveLearningSession
+    from anticipatory.lfd.tasks import make_task
 
     assert main_active(["add", str(sess), "--demo", _demo(tmp_path / "a.npz", 0.33)]) == 0
     digest = hashlib.sha256((sess / "state.npz").read_bytes()).hexdigest()
     sd = torch.load(sess / "model.pt", weights_only=True)
     assert sd["state_sha256"] == digest and sd["n_demos"] == 3
     # A crash right after the commit: model.pt is still the old one (and says so), its temporary stays.
-    import lfd.context_active as ca
+    import anticipatory.lfd.context_active as ca
 
     real = ca.commit_temp
 
@@ -311,14 +312,14 @@ def test_duplicates_refused_unless_asked(sess, tmp_path, capsys):
 def test_enospc_while_writing(sess, tmp_path, capsys, monkeypatch):
     import errno
 
-    import lfd.io
+    import anticipatory.lfd.io
 
     before = _files(sess)
 
     def full(fd, data):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(lfd.io, "_write_all", full)
+    monkeypatch.setattr(anticipatory.lfd.io, "_write_all", full)
     assert main_active(["add", str(sess), "--demo", _demo(tmp_path / "a.npz", 0.5)]) == 2
     assert "no space left" in _err(capsys)
     assert main_active(["run", str(sess), "--iterations", "1", "--no-progress"]) == 2
@@ -330,18 +331,18 @@ def test_enospc_while_writing(sess, tmp_path, capsys, monkeypatch):
 def test_read_only_session(sess, tmp_path, capsys, monkeypatch):
     import errno
 
-    import lfd.io
+    import anticipatory.lfd.io
 
     os.chmod(sess, 0o555)
     if os.geteuid() == 0:  # root ignores permissions: make every write into the folder fail as EROFS would
-        real = lfd.io.write_temp
+        real = anticipatory.lfd.io.write_temp
 
         def ro(path, data):
             if Path(path).parent.resolve() == sess.resolve():
                 raise OSError(errno.EROFS, "Read-only file system", str(path))
             return real(path, data)
 
-        monkeypatch.setattr(lfd.io, "write_temp", ro)
+        monkeypatch.setattr(anticipatory.lfd.io, "write_temp", ro)
         import filelock
 
         real_acquire = filelock.FileLock.acquire
@@ -369,7 +370,7 @@ def test_read_only_session(sess, tmp_path, capsys, monkeypatch):
 
 
 def test_atomic_writes_respect_umask(tmp_path):
-    from lfd.io import atomic_write_bytes
+    from anticipatory.lfd.io import atomic_write_bytes
 
     for mask, mode in ((0o022, 0o644), (0o077, 0o600), (0o002, 0o664)):
         old = os.umask(mask)

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lfd.cli import main_active
-from lfd.context_active import read_state
+from anticipatory.lfd.cli import main_active
+from anticipatory.lfd.context_active import read_state
 
 ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--task", "synthetic-tilt", "--task-arg", "T=10", "--task-arg", "n_candidates=12", "--seed", "4",
@@ -48,12 +48,12 @@ def _demo(path, s):
 
 def _die_at_write(k, argv):
     """Fork; the child runs ``argv`` and dies abruptly at its k-th low-level write or rename."""
-    import lfd.io
+    import anticipatory.lfd.io
 
     pid = os.fork()
     if pid == 0:  # child
         count = [0]
-        real_write, real_replace = lfd.io._write_all, os.replace
+        real_write, real_replace = anticipatory.lfd.io._write_all, os.replace
 
         def tick():
             count[0] += 1
@@ -70,7 +70,7 @@ def _die_at_write(k, argv):
             tick()
             real_replace(a, b)
 
-        lfd.io._write_all = write
+        anticipatory.lfd.io._write_all = write
         os.replace = replace
         code = 1
         try:
@@ -138,7 +138,7 @@ def test_run_killed_at_every_write_resumes_to_the_same_state(base, tmp_path):
 # ------------------------------------------------------------------------------ slow: real processes
 def _cli(*argv):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return [sys.executable, "-m", "lfd.cli", "active", *argv], env
+    return [sys.executable, "-m", "anticipatory.lfd.cli", "active", *argv], env
 
 
 @pytest.mark.slow

@@ -5,8 +5,8 @@ import pytest
 import torch
 from scipy.stats import multivariate_t
 
-from experiments.pouring.task import SyntheticTiltTask
-from lfd.context_active import (
+from anticipatory.experiments.pouring.task import SyntheticTiltTask
+from anticipatory.lfd.context_active import (
     ActiveLearningSession,
     BGMMContextModel,
     Conkey19Model,

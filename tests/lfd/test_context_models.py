@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.bgmm import BayesianGMM
-from lfd.context_models import BGMMContextModel, ModelSetup, _affine_bgmm, epistemic_entropy
+from anticipatory.lfd.bgmm import BayesianGMM
+from anticipatory.lfd.context_models import BGMMContextModel, ModelSetup, _affine_bgmm, epistemic_entropy
 
 warnings.filterwarnings("ignore", message=".*did not converge.*")
 
@@ -74,7 +74,7 @@ def test_thesis_setup_is_the_literal_sklearn_fit():
     """``setup='thesis'``: scikit-learn's BayesianGaussianMixture with its defaults on the raw [s, w]."""
     from sklearn.mixture import BayesianGaussianMixture
 
-    from lfd.promp import ProMP
+    from anticipatory.lfd.promp import ProMP
 
     Y = _demos(DEMO)
     model = BGMMContextModel(n_basis=8, setup="thesis").fit(DEMO, Y, seed=3)
@@ -98,7 +98,7 @@ def test_setup_validation():
 def test_epistemic_ratio_and_stopping_point():
     """ρ(s) (the aleatoric/epistemic split of Eqs. 7.12–7.14 as a ratio) is lower at demonstrations
     than in the gaps; the stopping rule fires at the first of ``patience`` models below the threshold."""
-    from lfd.context_active import stopping_point
+    from anticipatory.lfd.context_active import stopping_point
 
     model = BGMMContextModel(n_basis=8, context_bounds=np.array([[0.05, 1.0]])).fit(DEMO, _demos(DEMO), seed=0)
     assert model.epistemic_ratio(DEMO).max() < model.epistemic_ratio(BETWEEN).min()
@@ -113,7 +113,7 @@ def test_epistemic_ratio_and_stopping_point():
 
 
 def test_status_prints_the_stopping_rule(capsys):
-    from lfd.cli import _print_stopping
+    from anticipatory.lfd.cli import _print_stopping
 
     hist = [{"n_requested": i, "epistemic_ratio_max": r} for i, r in enumerate([3.0, 0.8, 0.6])]
     _print_stopping(hist)

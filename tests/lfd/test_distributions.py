@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy import stats
 
-from lfd.distributions import Gaussian, GaussianMixture, StudentTMixture
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture, StudentTMixture
 
 DT = torch.float64
 
@@ -365,7 +365,7 @@ def test_bad_input_errors():
 
 # ---------------------------------------------------------------- linear observations
 def test_condition_linear_gaussian_vs_numpy_kalman():
-    from lfd.distributions import condition_linear_gaussian
+    from anticipatory.lfd.distributions import condition_linear_gaussian
 
     w, ms, Ss = _gmm(K=2, D=4, seed=12)
     H, y, R = _randn(2, 4, seed=13), _randn(2, seed=14), _spd(2, seed=15, jitter=0.1)
@@ -387,7 +387,7 @@ def test_condition_linear_gaussian_vs_numpy_kalman():
 
 def test_condition_linear_student_t_exact_observation_is_t_conditional():
     """With R = 0 and H a selection, the update is the multivariate-t conditional (scipy reference)."""
-    from lfd.distributions import condition_linear_student_t
+    from anticipatory.lfd.distributions import condition_linear_student_t
 
     _, loc, scale, df = _tmm(K=1, D=3, seed=16)
     H = torch.tensor([[0.0, 1.0, 0.0]], dtype=DT)

@@ -6,8 +6,8 @@ import torch
 from scipy import stats
 from scipy.special import logsumexp
 
-from lfd.distributions import Gaussian, GaussianMixture
-from lfd.entropy import chernoff_divergence, chernoff_entropy_lower_bound, renyi2_entropy
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture
+from anticipatory.lfd.entropy import chernoff_divergence, chernoff_entropy_lower_bound, renyi2_entropy
 
 DT = torch.float64
 
@@ -94,7 +94,7 @@ def test_chernoff_divergence_bhattacharyya_closed_form():
 
 
 def test_entropies_batched_equal_loop_and_chunking(monkeypatch):
-    import lfd.entropy as ent
+    import anticipatory.lfd.entropy as ent
 
     w, ms, Ss = _gmm(K=3, D=2, batch=(5,), seed=6)
     gmm = GaussianMixture.from_params(ms, Ss, weights=w)

@@ -5,14 +5,14 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from control.robot import PointMass
-from lfd.impedance import (
+from anticipatory.control.robots.panda import PointMass
+from anticipatory.lfd.impedance import (
     OriginalProMPController,
     ProbabilisticImpedanceController,
     StiffController,
     robot_dynamics,
 )
-from lfd.promp import ProMP
+from anticipatory.lfd.promp import ProMP
 
 F64 = torch.float64
 
@@ -283,7 +283,7 @@ def test_batch_equals_loop_and_gradcheck():
 
 
 def test_polarised_coriolis_matrix_panda():
-    from control.robot import Panda
+    from anticipatory.control.robots.panda import Panda
 
     robot = Panda()
     rng = np.random.default_rng(0)
@@ -331,7 +331,7 @@ def test_bad_input():
 def test_student_t_weight_model_is_moment_matched():
     """BGMM ProMP: the controller uses the context-conditioned Student-t mixture moment-matched to
     a Gaussian mixture (covariance ν/(ν−2)·scale, Section 7.3.2), checked against numpy."""
-    from lfd.bgmm import BayesianGMM
+    from anticipatory.lfd.bgmm import BayesianGMM
 
     rng = np.random.default_rng(3)
     N, T, M = 14, 60, 5

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from control.lqt import batch_lqt
-from lfd.distributions import Gaussian
-from lfd.promp import ProMP
+from anticipatory.control.lqt import batch_lqt
+from anticipatory.lfd.distributions import Gaussian
+from anticipatory.lfd.promp import ProMP
 
 f64 = torch.float64
 
@@ -45,7 +45,7 @@ def test_batch_lqt_dtype_mix_is_a_type_error():
 
 
 def test_gaussian_batch_mismatch_names_both_arguments():
-    from lfd.distributions import Gaussian
+    from anticipatory.lfd.distributions import Gaussian
 
     with pytest.raises(ValueError, match=r"mean batch shape \(2,\) and cov batch shape \(4,\)"):
         Gaussian(torch.zeros(2, 3, dtype=torch.float64), torch.eye(3, dtype=torch.float64).expand(4, 3, 3))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.io import atomic_write_bytes, to_jsonable
+from anticipatory.lfd.io import atomic_write_bytes, to_jsonable
 
 
 def test_to_jsonable_converts_arrays_tensors_and_non_finite():

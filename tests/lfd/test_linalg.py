@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.linalg import (
+from anticipatory.lfd.linalg import (
     block_diag,
     cho_solve,
     kron_eye,

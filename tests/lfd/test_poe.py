@@ -8,9 +8,9 @@ import scipy.linalg
 import torch
 from scipy.stats import multivariate_normal
 
-from lfd.distributions import Gaussian, GaussianMixture
-from lfd.poe import LQTExpert, PoEPolicy, product_of_experts
-from lfd.policies import BGMMPolicy
+from anticipatory.lfd.distributions import Gaussian, GaussianMixture
+from anticipatory.lfd.poe import LQTExpert, PoEPolicy, product_of_experts
+from anticipatory.lfd.policies import BGMMPolicy
 
 f64 = torch.float64
 

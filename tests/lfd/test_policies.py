@@ -8,9 +8,9 @@ import torch
 from scipy import stats
 from sklearn.mixture import BayesianGaussianMixture
 
-from lfd.bgmm import BayesianGMM
-from lfd.distributions import StudentTMixture
-from lfd.policies import ActionMode, BGMMPolicy, mixture_mode
+from anticipatory.lfd.bgmm import BayesianGMM
+from anticipatory.lfd.distributions import StudentTMixture
+from anticipatory.lfd.policies import ActionMode, BGMMPolicy, mixture_mode
 
 
 def _demos(seed: int = 0):

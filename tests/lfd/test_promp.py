@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from lfd.promp import ProMP, WeightModel
+from anticipatory.lfd.promp import ProMP, WeightModel
 
 F64 = torch.float64
 
@@ -168,7 +168,7 @@ def test_gmm_fit_matches_sklearn():
 
 
 def test_bgmm_context_conditioning_matches_bayesian_gmm():
-    from lfd.bgmm import BayesianGMM
+    from anticipatory.lfd.bgmm import BayesianGMM
 
     _, Y = make_demos(N=12, D=1, M=5, seed=10)
     s = np.linspace(0, 1, 12)[:, None]

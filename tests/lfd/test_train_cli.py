@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from lfd.train_cli import main_train
+from anticipatory.lfd.train_cli import main_train
 
 
 def test_lfd_train_promp(tmp_path, capsys):
-    from lfd.promp import ProMP
+    from anticipatory.lfd.promp import ProMP
 
     rng = np.random.default_rng(0)
     z = np.linspace(0, 1, 40)
@@ -65,7 +65,7 @@ def _line_demos(tmp_path, n=6, T=25):
 
 
 def test_lfd_train_bgmm_fits_a_velocity_policy(tmp_path, capsys):
-    from lfd.trainable import TrainableBGMMPolicy
+    from anticipatory.lfd.trainable import TrainableBGMMPolicy
 
     data, Y = _line_demos(tmp_path)
     out = tmp_path / "pol.pt"

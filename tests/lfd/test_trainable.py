@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from control.dynamics import double_integrator
-from lfd.poe import LQTExpert, PoEPolicy
-from lfd.policies import BGMMPolicy
-from lfd.promp import ProMP
-from lfd.trainable import (
+from anticipatory.control.dynamics import double_integrator
+from anticipatory.lfd.poe import LQTExpert, PoEPolicy
+from anticipatory.lfd.policies import BGMMPolicy
+from anticipatory.lfd.promp import ProMP
+from anticipatory.lfd.trainable import (
     LogCholesky,
     PSDSquareRoot,
     TrainableBGMMPolicy,

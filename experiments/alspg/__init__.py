@@ -1,0 +1,1 @@
+"""alspg experiments."""

@@ -1,0 +1,1 @@
+"""nullspace experiments."""

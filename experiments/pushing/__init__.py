@@ -1,0 +1,1 @@
+"""pushing experiments."""

@@ -1,0 +1,101 @@
+"""reaching_2d: the scripted demonstrator and geometry against brute force; --quick run sanity."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from anticipatory.experiments.policies import reaching_2d as exp
+
+
+def test_segment_rect_intersection_vs_dense_sampling():
+    rng = np.random.default_rng(0)
+    p0 = rng.uniform(0, 10, (400, 2))
+    p1 = rng.uniform(0, 10, (400, 2))
+    rects = exp.SCENE.rects
+    hit = exp.segments_hit_rects(p0, p1, rects)
+    t = np.linspace(0, 1, 2001)[None, :, None]
+    pts = p0[:, None] + t * (p1 - p0)[:, None]  # (M, 2001, 2)
+    inside = np.zeros(pts.shape[:2], dtype=bool)
+    for xmin, xmax, ymin, ymax in rects:
+        inside |= (pts[..., 0] > xmin) & (pts[..., 0] < xmax) & (pts[..., 1] > ymin) & (pts[..., 1] < ymax)
+    brute = inside.any(1)
+    assert (hit == brute).mean() > 0.995 and hit.sum() > 50
+
+
+def test_demonstrator_is_collision_free_and_reaches_goal():
+    rng = np.random.default_rng(1)
+    for start in exp._random_feasible(6, rng):
+        x, u = exp.demonstrate(start, rng)
+        assert np.linalg.norm(x[-1] + exp.SCENE.dt * u[-1] - np.asarray(exp.SCENE.goal)) < 0.06
+        assert not exp.segments_hit_rects(x[:-1], x[1:], exp.SCENE.rects).any()
+        np.testing.assert_allclose(x[1:], x[:-1] + exp.SCENE.dt * u[:-1])  # the demonstrated dynamics
+
+
+def test_rollout_flags_goal_and_collision():
+    class Straight:
+        """Moves right at speed 1: from (8.5, 7.9) it hits nothing and ends in the goal disc."""
+
+        def sample(self, x, generator=None):
+            return torch.tensor([0.0, 1.0], dtype=x.dtype).expand_as(x)
+
+    starts = torch.tensor([[8.5, 7.0], [6.8, 2.0]], dtype=torch.float64)
+    r = exp.rollout(Straight(), starts, 80, torch.Generator().manual_seed(0))
+    assert r["success"].tolist() == [True, False]
+    assert r["collided"].tolist() == [False, True]
+
+
+def test_feasibility_density_matches_the_feasible_set():
+    """≈ 0 on states with clearance, far lower in obstacles and outside the region (Scene.feasible)."""
+    rng = np.random.default_rng(2)
+    x = torch.from_numpy(rng.uniform(-1, 11, (3000, 2)))
+    f = exp.feasibility_log_density(x).numpy()
+    feas = exp.SCENE.feasible(x.numpy())
+    deep = exp.SCENE.feasible(x.numpy(), inflate=exp.SCENE.margin + 0.6)  # ≥ 0.6 of clearance
+    deep &= np.all((x.numpy() > 0.6) & (x.numpy() < 9.4), axis=1)
+    assert f[deep].min() > -0.1
+    assert f[~feas].max() < -6.0
+    # the signed distance against brute-force sampling of the inflated rectangles' boundaries
+    sd = exp.rect_signed_distance(x[:200], exp.SCENE.rects, 0.4).numpy()
+    for r, (xmin, xmax, ymin, ymax) in enumerate(exp.SCENE.rects):
+        t = np.linspace(0, 1, 400)
+        lo, hi = np.array([xmin - 0.4, ymin - 0.4]), np.array([xmax + 0.4, ymax + 0.4])
+        horiz = [np.stack([lo[0] + t * (hi[0] - lo[0]), np.full_like(t, y)], 1) for y in (lo[1], hi[1])]
+        vert = [np.stack([np.full_like(t, xx), lo[1] + t * (hi[1] - lo[1])], 1) for xx in (lo[0], hi[0])]
+        edge = np.concatenate(horiz + vert)
+        d = np.linalg.norm(x[:200].numpy()[:, None] - edge[None], axis=-1).min(1)
+        inside = np.all((x[:200].numpy() > lo) & (x[:200].numpy() < hi), axis=1)
+        np.testing.assert_allclose(sd[:, r], np.where(inside, -d, d), atol=0.03)
+
+
+def test_quick_run(tmp_path):
+    m = exp.main(["--quick", "--out", str(tmp_path)])
+    data = json.loads((tmp_path / "reaching_2d.json").read_text())
+    assert (tmp_path / "reaching_2d.png").stat().st_size > 10_000
+    act = data["active"]
+    n = data["iterations"] + 1
+    for key in ("entropy_q", "entropy_px", "success_bgmm", "success_poe", "unstable_poe"):
+        assert len(act[key]) == n and all(v is not None and np.isfinite(v) for v in act[key])
+    assert all(0.0 <= v <= 1.0 for v in act["success_bgmm"] + act["success_poe"])
+    assert len(act["query"]) == data["iterations"]
+    # queries are feasible states (closest feasible state when the component mean is not)
+    assert exp.SCENE.feasible(np.asarray(act["query"])).all()
+    assert len(data["random"]["entropy_q_mean"]) >= 2
+    assert set(m["claims"]) >= {"final_success_bgmm", "final_success_poe", "entropy_q_drop_first_iters"}
+    assert data["target"] == "feasible" and len(act["entropy_target"]) == n
+    # the random baseline adds as many demonstrations and is evaluated at the same checkpoints
+    cps = data["checkpoints"]
+    assert cps[0] == 0 and cps[-1] == data["iterations"]
+    for key in ("success_bgmm", "success_poe"):
+        runs = data["random"][key]
+        assert len(runs) == data["random_reps"] and all(len(r) == len(cps) for r in runs)
+        assert runs[0][0] == act[key][0]  # same initial model, same evaluation
+    assert all(len(q) == data["iterations"] for q in data["random"]["query"])
+    assert set(data["summary"]) >= {"bgmm_active_final", "bgmm_random_final", "poe_active_final", "poe_random_final"}
+    # the epistemic entropy is lowest at the demonstrated states (Section 7.3.1)
+    prof = act["epistemic_profile"][0]
+    assert prof["at_demonstrated_states"] < prof["dist_0.5_1.5"] < prof["dist_1.5_inf"]
+    lo, hi = data["uncertainty_map_ranges"]["epistemic"]
+    assert np.isfinite(lo) and hi > lo
