@@ -23,7 +23,7 @@ import torch
 
 
 def _data(seed: int = 0) -> np.ndarray:
-    from anticipatory.experiments.policies.reaching_2d import demonstrate
+    from anticipatory.experiments.policies.reaching_scene import demonstrate
 
     rng = np.random.default_rng(seed)
     starts = [[1.0, 2.0], [1.0, 8.5], [5.2, 1.0], [9.0, 1.5], [5.0, 9.0], [2.0, 5.0]]

@@ -156,8 +156,8 @@ def run(n_targets: int = 100, methods: tuple[str, ...] = ("ds", "ddp"), solver: 
     from tqdm import tqdm
 
     from anticipatory.control.pushing import DemoGuidedPushing, initial_state, knn_retrieve, pose_errors
-    from anticipatory.experiments.pushing.ddp import sample_targets, success_mask
-    from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+    from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
+    from anticipatory.experiments.pushing.evaluation import sample_targets, success_mask
 
     if "ws" in methods and "dc" not in methods:
         raise ValueError("ws needs dc in the same run (DC's solution starts WS)")
@@ -196,7 +196,7 @@ def run(n_targets: int = 100, methods: tuple[str, ...] = ("ds", "ddp"), solver: 
 
 def compare(out: dict, path: str | Path) -> dict:
     """Per-target agreement with a ``push_ddp.json`` of the library's iLQR on the same targets."""
-    from anticipatory.experiments.pushing.ddp import paired_success_test
+    from anticipatory.experiments.pushing.evaluation import paired_success_test
 
     ref = json.loads(Path(path).read_text())
     n = len(out["targets"])

@@ -22,23 +22,10 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from anticipatory.control.dynamics import planar_arm_fk
 from anticipatory.control.projections import AffineSlab, Bounds, BoxInside, Projection, QuadricShell, ZeroSet
 from anticipatory.control.spg import Constraint, alspg
 from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
-
-ARM_LENGTHS = (2.0, 2.0, 1.0)  # the 3-link arm of Figs. 3.1 and 3.3
-
-
-def end_effector(q: torch.Tensor) -> torch.Tensor:
-    """End-effector position (*B, 2) of the 3-link arm for joint angles q (*B, 3)."""
-    return planar_arm_fk(q, ARM_LENGTHS)
-
-
-def forward_kinematics(q: torch.Tensor) -> torch.Tensor:
-    """Base, joint and end-effector positions (*B, 4, 2) of the 3-link arm."""
-    return planar_arm_fk(q, ARM_LENGTHS, all_links=True)
-
+from anticipatory.experiments.ik.planar_arm import end_effector, forward_kinematics
 
 __all__ = ["TASKS", "target_set", "reactive_ik", "main"]
 

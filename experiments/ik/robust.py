@@ -29,7 +29,7 @@ import torch
 from anticipatory.control.projections import Bounds, SecondOrderCone
 from anticipatory.control.spg import Constraint, alspg
 from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
-from anticipatory.experiments.ik.planar import end_effector, forward_kinematics
+from anticipatory.experiments.ik.planar_arm import end_effector, forward_kinematics
 
 __all__ = ["MU", "SIGMA", "solve_robust_ik", "satisfaction", "main"]
 

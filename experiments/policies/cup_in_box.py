@@ -47,7 +47,7 @@ from anticipatory.control.options import Option
 from anticipatory.control.robots.panda import EEFrame, Panda
 from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
 from anticipatory.experiments.panda_scene import PandaScene
-from anticipatory.experiments.policies.reaching_2d import BGMM_KWARGS as _REACHING_BGMM_KWARGS
+from anticipatory.experiments.policies.reaching_scene import BGMM_KWARGS as _REACHING_BGMM_KWARGS
 from anticipatory.lfd.active import (
     InformationDensity,
     VariationalGMM,

@@ -58,15 +58,15 @@ def joint_reference(ee: np.ndarray, grasp: float, config, sweeps: int = 3) -> np
 
     from anticipatory.experiments.pouring.scene import (
         REST_POSTURES,
-        _check_traj,
-        _grasp_local,
-        _mat_to_quat,
+        check_traj,
+        grasp_local,
         interpolator,
+        mat_to_quat,
         pitcher_pose_from_ee,
     )
 
-    at = interpolator(_check_traj(ee, "ee", 6), config.duration)
-    g = _grasp_local(grasp, config)
+    at = interpolator(check_traj(ee, "ee", 6), config.duration)
+    g = grasp_local(grasp, config)
     model = Panda()
     lo, hi = model.q_min.tolist(), model.q_max.tolist()
     rest = list(REST_POSTURES[config.robot_grasp])
@@ -81,7 +81,7 @@ def joint_reference(ee: np.ndarray, grasp: float, config, sweeps: int = 3) -> np
         out = []
         for k, t_s in enumerate(_control_times(config)):
             pos, R = pitcher_pose_from_ee(at(t_s), grasp, config)
-            hand_pos, hand_q = pos + R @ g, _mat_to_quat(R @ config.grasp_rotation)
+            hand_pos, hand_q = pos + R @ g, mat_to_quat(R @ config.grasp_rotation)
             # null-space IK inside the limits, then plain damped least squares from there: the
             # null-space variant stops ~5 mm short (measured), the plain one converges from nearby
             n_null = sweeps * (10 if k == 0 else 1)
@@ -105,10 +105,10 @@ def pitcher_from_grasp_frame(pos: Tensor, R: Tensor, grasp: float, config) -> tu
     :func:`anticipatory.experiments.pouring.scene.ee_pose_from_tilt`), so ``R_pitcher = R_hand R_graspᵀ`` and
     ``p_pitcher = p_hand − R_pitcher g``.
     """
-    from anticipatory.experiments.pouring.scene import _grasp_local
+    from anticipatory.experiments.pouring.scene import grasp_local
 
     Rg = torch.as_tensor(config.grasp_rotation, dtype=pos.dtype)
-    g = torch.as_tensor(_grasp_local(grasp, config), dtype=pos.dtype)
+    g = torch.as_tensor(grasp_local(grasp, config), dtype=pos.dtype)
     Rp = R @ Rg.T
     return pos - (Rp @ g.unsqueeze(-1)).squeeze(-1), Rp
 

@@ -42,6 +42,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 __all__ = [
+    "check_traj",
+    "mat_to_quat",
+    "grasp_local",
     "PouringConfig",
     "PouringOutcome",
     "PouringScene",
@@ -198,7 +201,7 @@ def _ry(theta: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def _mat_to_quat(R: np.ndarray) -> np.ndarray:
+def mat_to_quat(R: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     return Rotation.from_matrix(R).as_quat()  # (x, y, z, w), PyBullet's convention
@@ -232,7 +235,7 @@ _R_GRASP = _ry(math.pi / 2)
 _R_SIDE = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
 
 
-def _grasp_local(grasp: float, config: PouringConfig) -> np.ndarray:
+def grasp_local(grasp: float, config: PouringConfig) -> np.ndarray:
     """Handle point held by the hand, pitcher frame; ``grasp`` in [0, 1] from base to top."""
     if not 0.0 <= grasp <= 1.0:
         raise ValueError(f"grasp must lie in [0, 1] (base to top of the pitcher), got {grasp}")
@@ -251,7 +254,7 @@ def ee_pose_from_tilt(theta: np.ndarray, grasp: float, config: PouringConfig) ->
     from scipy.spatial.transform import Rotation
 
     theta = np.asarray(theta, dtype=float).reshape(-1)
-    g = _grasp_local(grasp, config)
+    g = grasp_local(grasp, config)
     out = np.empty((theta.shape[0], 6))
     for t, th in enumerate(theta):
         p, R = pitcher_pose_from_tilt(float(th), config)
@@ -267,7 +270,7 @@ def pitcher_pose_from_ee(pose6: np.ndarray, grasp: float, config: PouringConfig)
 
     pose6 = np.asarray(pose6, dtype=float)
     R = Rotation.from_euler("YXZ", pose6[3:]).as_matrix()  # R_pitcher = R_rel
-    g = _grasp_local(grasp, config)
+    g = grasp_local(grasp, config)
     return pose6[:3] - R @ g, R
 
 
@@ -386,7 +389,7 @@ class PouringScene:
         ground = p.createMultiBody(0, plane, useMaximalCoordinates=maximal, physicsClientId=c)
         p.changeDynamics(ground, -1, lateralFriction=0.6, restitution=0.0, physicsClientId=c)
         self._box_container(cfg.mug_half, cfg.mug_height, 0.0, [0.0, 0.0, cfg.wall], handle=False, maximal=maximal)
-        q = _mat_to_quat(pitcher_R)
+        q = mat_to_quat(pitcher_R)
         self._pitcher = self._box_container(cfg.pitcher_half, cfg.pitcher_height, 0.5, pitcher_pos, handle=True)
         p.resetBasePositionAndOrientation(self._pitcher, list(pitcher_pos), list(q), physicsClientId=c)
         self._constraint = p.createConstraint(
@@ -478,14 +481,14 @@ class PouringScene:
     def _command(self, pos: np.ndarray, R: np.ndarray, hand: np.ndarray | None) -> np.ndarray | None:
         p, c = self._p, self._cid
         p.changeConstraint(
-            self._constraint, list(pos), jointChildFrameOrientation=list(_mat_to_quat(R)),
+            self._constraint, list(pos), jointChildFrameOrientation=list(mat_to_quat(R)),
             maxForce=self.config.max_force, physicsClientId=c,
         )
         if self._robot < 0 or hand is None:
             return None
         hand_pos, hand_R = hand[:3], hand[3:].reshape(3, 3)
         q = p.calculateInverseKinematics(
-            self._robot, 11, list(hand_pos), list(_mat_to_quat(hand_R)), restPoses=self._rest + [0.04, 0.04],
+            self._robot, 11, list(hand_pos), list(mat_to_quat(hand_R)), restPoses=self._rest + [0.04, 0.04],
             maxNumIterations=30, physicsClientId=c,
         )
         for j in range(7):
@@ -517,7 +520,7 @@ class PouringScene:
         pos0, R0 = pose_at(0.0)
         self._build(int(n_spheres), pos0, R0, seed)
         p, c = self._p, self._cid
-        g_local = _grasp_local(grasp, cfg)
+        g_local = grasp_local(grasp, cfg)
         early = cfg.fast and cfg.early_stop
         freeze = cfg.fast and cfg.freeze_settled and cfg.maximal_coordinates
         self._frozen = np.zeros(len(self._spheres), dtype=bool)
@@ -661,7 +664,7 @@ class PouringScene:
 
     def rollout_tilt(self, theta: np.ndarray, n_spheres: int, *, seed: int = 0) -> PouringOutcome:
         """Pour with the tilt trajectory ``theta`` (T,) in radians, spread evenly over ``duration``."""
-        theta = _check_traj(theta, "theta", 1)
+        theta = check_traj(theta, "theta", 1)
         at = self._interp(theta)
         return self._episode(
             n_spheres, seed, lambda t: pitcher_pose_from_tilt(float(at(t)[0]), self.config), 0.5,
@@ -670,7 +673,7 @@ class PouringScene:
 
     def rollout_pose(self, ee: np.ndarray, n_spheres: int, grasp: float, *, seed: int = 0) -> PouringOutcome:
         """Pour with the 6-D hand trajectory ``ee`` (T, 6) (see :func:`ee_pose_from_tilt`)."""
-        ee = _check_traj(ee, "ee", 6)
+        ee = check_traj(ee, "ee", 6)
         at = self._interp(ee)
         return self._episode(
             n_spheres, seed, lambda t: pitcher_pose_from_ee(at(t), grasp, self.config), grasp,
@@ -749,7 +752,7 @@ def _random_packing(n: int, cfg: PouringConfig, rng: np.random.Generator) -> np.
     return pts[np.argsort(pts[:, 2])]
 
 
-def _check_traj(x, name: str, dim: int) -> np.ndarray:
+def check_traj(x, name: str, dim: int) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     if dim == 1 and x.ndim == 1:
         x = x[:, None]

@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,10 +38,10 @@ import torch
 
 from anticipatory.control.pushing import DemoGuidedPushing, PushCostConfig, PushMethod, PushPlan, plan_push, pose_errors
 from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
-from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
+from anticipatory.experiments.pushing.evaluation import paired_success_test, sample_targets, success_mask
 
-__all__ = ["THESIS", "SOLVER", "sample_targets", "summarize", "success_mask", "paired_success_test", "ordering",
-           "merge", "main"]
+__all__ = ["THESIS", "SOLVER", "summarize", "ordering", "merge", "main"]
 
 NAME = "push_ddp"
 #: Table 6.1 (x_err, y_err in cm, θ_err in rad: mean ± std; success rate).
@@ -60,22 +59,10 @@ THESIS = {
 SOLVER = {"max_iter": 100, "max_line_search": 10, "armijo": 0.1, "mu_init": 1e-9, "mu_min": 1e-9,
           "mu_max": 1e9, "mu_factor": 10.0, "recursion": "auto"}  # fmt: skip
 LABELS = {"ddp": "DDP (zero init)", "ds": "DS-DDP", "dc": "DC-DDP", "ws": "WS-DDP"}
-TASK_SPACE = (0.25, 0.25, math.pi)
 
 
-def sample_targets(n: int, seed: int = 0) -> torch.Tensor:
-    """``n`` targets uniform in the task space ``T`` of Section 6.1.6, ``(n, 3)`` float64."""
-    if not isinstance(n, int) or n < 1:
-        raise ValueError(f"n must be a positive int, got {n!r}")
-    g = torch.Generator().manual_seed(seed)
-    return (2 * torch.rand(n, 3, generator=g, dtype=torch.float64) - 1) * torch.tensor(TASK_SPACE, dtype=torch.float64)
 
 
-def success_mask(e: np.ndarray) -> np.ndarray:
-    """Section 6.1.6's success rule on final pose errors ``e (..., 3)`` (x, y in m, θ in rad):
-    ``|x|, |y| < 1 cm`` and ``|θ| < 5°``; returns a boolean ``(...)`` array."""
-    e = np.asarray(e)
-    return (np.abs(e[..., 0]) < 0.01) & (np.abs(e[..., 1]) < 0.01) & (np.abs(e[..., 2]) < math.radians(5))
 
 
 def summarize(plan: PushPlan) -> dict:
@@ -139,17 +126,6 @@ def _figure(results: dict, methods: list[str], n_curves: int):
     return fig
 
 
-def paired_success_test(a: Sequence[bool], b: Sequence[bool]) -> dict:
-    """Exact one-sided McNemar test that method ``a`` succeeds more often than ``b`` on the same
-    targets: under H₀ the discordant targets split Binomial(n₁₀ + n₀₁, ½); returns ``n10`` (a only),
-    ``n01`` (b only) and ``p = P(X ≥ n10)``."""
-    if len(a) != len(b):
-        raise ValueError(f"a and b must be per-target lists of one length, got {len(a)} and {len(b)}")
-    n10 = sum(bool(x) and not bool(y) for x, y in zip(a, b))
-    n01 = sum(bool(y) and not bool(x) for x, y in zip(a, b))
-    n = n10 + n01
-    p = sum(math.comb(n, k) for k in range(n10, n + 1)) / 2**n if n else 1.0
-    return {"n10": n10, "n01": n01, "p": float(p)}
 
 
 def ordering(results: dict, alpha: float = 0.05) -> dict | None:

@@ -49,21 +49,19 @@ from anticipatory.control.dynamics import (
     pusher_slider_mode,
     pusher_slider_step,
 )
-from anticipatory.control.pushing import PUSHING_DT, PUSHING_PARAMS, PushDemo, initial_state
+from anticipatory.control.pushing import PUSHING_DT, PUSHING_PARAMS, initial_state
+from anticipatory.experiments.pushing.demos import DEMO_PATH
 
 __all__ = [
     "DEMO_TARGETS",
-    "DEMO_PATH",
     "Push",
     "script_rollout",
     "fit_demo",
     "make_demos",
-    "load_demos",
     "main",
 ]
 
 VERSION = 1
-DEMO_PATH = Path(__file__).resolve().parents[2] / "data" / "pushing_demos.npz"
 #: Section 6.1.6: the 3 demonstrated final poses and their numbers of face switches.
 DEMO_TARGETS = ((0.15, -0.10, -math.pi / 2, 0), (0.0, -0.20, math.pi / 2, 1), (0.15, -0.15, math.pi / 2, 2))
 V_PUSH = 0.04  # pushing speed along the face normal [m/s]
@@ -310,18 +308,6 @@ def make_demos(
     }
 
 
-def load_demos(path: str | Path = DEMO_PATH) -> list[PushDemo]:
-    """Read the demonstrations of ``path`` (schema above); ``ValueError`` naming a bad key."""
-    with np.load(path, allow_pickle=False) as f:
-        for key in ("x", "u", "dt"):
-            if key not in f:
-                raise ValueError(f"{path}: missing key {key!r}")
-        x, u, dt = f["x"], f["u"], float(f["dt"])
-    if x.ndim != 3 or x.shape[-1] != 7:
-        raise ValueError(f"{path}: key 'x' must have shape (n_d, T+1, 7), got {x.shape}")
-    if u.ndim != 3 or u.shape[-1] != 2 or u.shape[:2] != (x.shape[0], x.shape[1] - 1):
-        raise ValueError(f"{path}: key 'u' must have shape (n_d, T, 2), got {u.shape}")
-    return [PushDemo(torch.from_numpy(x[i]), torch.from_numpy(u[i]), dt) for i in range(x.shape[0])]
 
 
 def main(argv: list[str] | None = None) -> dict:

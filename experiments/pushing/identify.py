@@ -33,9 +33,9 @@ import torch
 from anticipatory.control.dynamics import pusher_slider_step
 from anticipatory.control.pushing import PUSHING_PARAMS, DemoGuidedPushing, plan_push
 from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
-from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
+from anticipatory.experiments.pushing.evaluation import TARGET
 from anticipatory.experiments.pushing.scene import PushingScene, PushingSceneConfig
-from anticipatory.experiments.pushing.tracking import TARGET
 
 __all__ = ["transitions", "fit_c", "sensitivity", "main"]
 

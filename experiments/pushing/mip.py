@@ -223,8 +223,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from tqdm.auto import tqdm
 
     from anticipatory.control.pushing import DemoGuidedPushing, initial_state, knn_retrieve, plan_push
-    from anticipatory.experiments.pushing.ddp import sample_targets
-    from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+    from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
+    from anticipatory.experiments.pushing.evaluation import sample_targets
 
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--targets", type=int, default=10, help="random targets (Fig. 6.1/6.2: 10)")

@@ -62,13 +62,13 @@ from anticipatory.control.pushing import (
     trust_region_control,
 )
 from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
-from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
+from anticipatory.experiments.pushing.evaluation import TARGET
 from anticipatory.experiments.pushing.scene import PushingScene, PushingSceneConfig
 
-__all__ = ["TARGET", "RADII", "VARIANTS", "planning_problem", "track", "track_model", "main"]
+__all__ = ["RADII", "VARIANTS", "planning_problem", "track", "track_model", "main"]
 
 NAME = "push_tracking"
-TARGET = (0.20, -0.20, math.pi / 2)  # Fig. 6.5
 TOL = (0.03, 0.03, math.radians(5))  # Section 6.1.6 online-tracking tolerance
 THESIS = {"resists_xy_m": 0.04, "resists_theta_rad": 0.117}
 RADIUS = 0.005

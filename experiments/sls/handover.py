@@ -29,7 +29,7 @@ from anticipatory.control.robots.panda import EEFrame, Panda
 from anticipatory.control.sls import Correlation, QuadraticCost, Viapoint, build_precision, isls
 from anticipatory.experiments.common import experiment_parser, save_results, use_agg
 from anticipatory.experiments.panda_scene import PandaScene, computed_torque
-from anticipatory.experiments.sls.pick_place import NU, NX, quat_log, quat_mul
+from anticipatory.experiments.sls.pose import NU, NX, quat_log, quat_mul
 
 __all__ = ["main", "HandoverTask"]
 

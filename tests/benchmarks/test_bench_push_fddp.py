@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from anticipatory.control.pushing import DemoGuidedPushing, initial_state
-from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
 
 # benchmarks/ is a folder of scripts, not an installed package: load the file itself
 _spec = importlib.util.spec_from_file_location(

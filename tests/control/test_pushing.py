@@ -131,7 +131,7 @@ def test_jacobians_vs_finite_differences_along_the_demonstrations():
     """Along the three committed demonstrations (separation, contact onset, sticking, sliding and
     face switches: every state a DS-DDP plan starts from), the Jacobians equal central differences
     of the step wherever the stencil stays in one mode and face."""
-    from anticipatory.experiments.pushing.demonstrator import load_demos
+    from anticipatory.experiments.pushing.demos import load_demos
 
     demos = load_demos()
     x = torch.cat([d.x[:-1] for d in demos])  # (3T, 7)

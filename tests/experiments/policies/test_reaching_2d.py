@@ -8,14 +8,15 @@ import numpy as np
 import torch
 
 from anticipatory.experiments.policies import reaching_2d as exp
+from anticipatory.experiments.policies import reaching_scene as scene
 
 
 def test_segment_rect_intersection_vs_dense_sampling():
     rng = np.random.default_rng(0)
     p0 = rng.uniform(0, 10, (400, 2))
     p1 = rng.uniform(0, 10, (400, 2))
-    rects = exp.SCENE.rects
-    hit = exp.segments_hit_rects(p0, p1, rects)
+    rects = scene.SCENE.rects
+    hit = scene.segments_hit_rects(p0, p1, rects)
     t = np.linspace(0, 1, 2001)[None, :, None]
     pts = p0[:, None] + t * (p1 - p0)[:, None]  # (M, 2001, 2)
     inside = np.zeros(pts.shape[:2], dtype=bool)
@@ -28,10 +29,10 @@ def test_segment_rect_intersection_vs_dense_sampling():
 def test_demonstrator_is_collision_free_and_reaches_goal():
     rng = np.random.default_rng(1)
     for start in exp._random_feasible(6, rng):
-        x, u = exp.demonstrate(start, rng)
-        assert np.linalg.norm(x[-1] + exp.SCENE.dt * u[-1] - np.asarray(exp.SCENE.goal)) < 0.06
-        assert not exp.segments_hit_rects(x[:-1], x[1:], exp.SCENE.rects).any()
-        np.testing.assert_allclose(x[1:], x[:-1] + exp.SCENE.dt * u[:-1])  # the demonstrated dynamics
+        x, u = scene.demonstrate(start, rng)
+        assert np.linalg.norm(x[-1] + scene.SCENE.dt * u[-1] - np.asarray(scene.SCENE.goal)) < 0.06
+        assert not scene.segments_hit_rects(x[:-1], x[1:], scene.SCENE.rects).any()
+        np.testing.assert_allclose(x[1:], x[:-1] + scene.SCENE.dt * u[:-1])  # the demonstrated dynamics
 
 
 def test_rollout_flags_goal_and_collision():
@@ -51,15 +52,15 @@ def test_feasibility_density_matches_the_feasible_set():
     """≈ 0 on states with clearance, far lower in obstacles and outside the region (Scene.feasible)."""
     rng = np.random.default_rng(2)
     x = torch.from_numpy(rng.uniform(-1, 11, (3000, 2)))
-    f = exp.feasibility_log_density(x).numpy()
-    feas = exp.SCENE.feasible(x.numpy())
-    deep = exp.SCENE.feasible(x.numpy(), inflate=exp.SCENE.margin + 0.6)  # ≥ 0.6 of clearance
+    f = scene.feasibility_log_density(x).numpy()
+    feas = scene.SCENE.feasible(x.numpy())
+    deep = scene.SCENE.feasible(x.numpy(), inflate=scene.SCENE.margin + 0.6)  # ≥ 0.6 of clearance
     deep &= np.all((x.numpy() > 0.6) & (x.numpy() < 9.4), axis=1)
     assert f[deep].min() > -0.1
     assert f[~feas].max() < -6.0
     # the signed distance against brute-force sampling of the inflated rectangles' boundaries
-    sd = exp.rect_signed_distance(x[:200], exp.SCENE.rects, 0.4).numpy()
-    for r, (xmin, xmax, ymin, ymax) in enumerate(exp.SCENE.rects):
+    sd = scene.rect_signed_distance(x[:200], scene.SCENE.rects, 0.4).numpy()
+    for r, (xmin, xmax, ymin, ymax) in enumerate(scene.SCENE.rects):
         t = np.linspace(0, 1, 400)
         lo, hi = np.array([xmin - 0.4, ymin - 0.4]), np.array([xmax + 0.4, ymax + 0.4])
         horiz = [np.stack([lo[0] + t * (hi[0] - lo[0]), np.full_like(t, y)], 1) for y in (lo[1], hi[1])]
@@ -81,7 +82,7 @@ def test_quick_run(tmp_path):
     assert all(0.0 <= v <= 1.0 for v in act["success_bgmm"] + act["success_poe"])
     assert len(act["query"]) == data["iterations"]
     # queries are feasible states (closest feasible state when the component mean is not)
-    assert exp.SCENE.feasible(np.asarray(act["query"])).all()
+    assert scene.SCENE.feasible(np.asarray(act["query"])).all()
     assert len(data["random"]["entropy_q_mean"]) >= 2
     assert set(m["claims"]) >= {"final_success_bgmm", "final_success_poe", "entropy_q_drop_first_iters"}
     assert data["target"] == "feasible" and len(act["entropy_target"]) == n

@@ -111,7 +111,7 @@ def test_joint_reference_reaches_the_hand_poses_inside_the_limits():
     import pybullet_data
 
     from anticipatory.control.robots.panda import Panda
-    from anticipatory.experiments.pouring.scene import _grasp_local, pitcher_pose_from_ee
+    from anticipatory.experiments.pouring.scene import grasp_local, pitcher_pose_from_ee
 
     cfg = PouringConfig(robot_grasp="side", duration=1.0, with_robot=False)
     ee = ee_pose_from_tilt(_tilt(), 0.5, cfg)
@@ -131,7 +131,7 @@ def test_joint_reference_reaches_the_hand_poses_inside_the_limits():
             pose6 = np.array([np.interp(k / 60, times, ee[:, d]) for d in range(6)])
             pos, R = pitcher_pose_from_ee(pose6, 0.5, cfg)
             ls = p.getLinkState(robot, 11, computeForwardKinematics=True, physicsClientId=cid)
-            errs.append(np.linalg.norm(np.asarray(ls[4]) - (pos + R @ _grasp_local(0.5, cfg))))
+            errs.append(np.linalg.norm(np.asarray(ls[4]) - (pos + R @ grasp_local(0.5, cfg))))
     finally:
         p.disconnect(physicsClientId=cid)
     assert max(errs) < 2e-3

@@ -10,14 +10,14 @@ import torch
 from anticipatory.control.dynamics import pusher_slider_step
 from anticipatory.control.pushing import PUSHING_PARAMS, PushPlan, contact_events
 from anticipatory.experiments.pushing import ddp as push_ddp
+from anticipatory.experiments.pushing import evaluation as evaluation
 from anticipatory.experiments.pushing.demonstrator import (
-    DEMO_PATH,
     DEMO_TARGETS,
     Push,
     _np_step,
-    load_demos,
     script_rollout,
 )
+from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
 
 
 def test_numpy_step_matches_the_torch_model():
@@ -90,11 +90,11 @@ def test_quick_table_6_1_on_5_targets(tmp_path):
 
 
 def test_targets_in_task_space():
-    t = push_ddp.sample_targets(200, seed=1)
+    t = evaluation.sample_targets(200, seed=1)
     assert t.shape == (200, 3)
     assert float(t[:, :2].abs().max()) <= 0.25 and float(t[:, 2].abs().max()) <= math.pi
     with pytest.raises(ValueError, match="n must"):
-        push_ddp.sample_targets(0)
+        evaluation.sample_targets(0)
 
 
 def _fake_run(path, methods, solver=None, n=8):
@@ -137,13 +137,13 @@ def test_paired_success_test_matches_scipy_binomtest():
     g = np.random.default_rng(0)
     for _ in range(20):
         a, b = g.random(60) < g.random(), g.random(60) < g.random()
-        r = push_ddp.paired_success_test(a.tolist(), b.tolist())
+        r = evaluation.paired_success_test(a.tolist(), b.tolist())
         n10, n01 = int((a & ~b).sum()), int((b & ~a).sum())
         assert (r["n10"], r["n01"]) == (n10, n01)
         want = binomtest(n10, n10 + n01, 0.5, alternative="greater").pvalue if n10 + n01 else 1.0
         assert r["p"] == pytest.approx(want, rel=1e-12)
     with pytest.raises(ValueError, match="one length"):
-        push_ddp.paired_success_test([True], [True, False])
+        evaluation.paired_success_test([True], [True, False])
 
 
 def test_every_method_gets_the_same_solver_settings(monkeypatch, tmp_path):

@@ -13,7 +13,7 @@ ca = pytest.importorskip("casadi")
 
 from anticipatory.control.dynamics import contact_face, pusher_slider_mode, pusher_slider_xdot  # noqa: E402
 from anticipatory.control.pushing import PUSHING_PARAMS, DemoGuidedPushing, PushDemo, initial_state  # noqa: E402
-from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos  # noqa: E402
+from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos  # noqa: E402
 from anticipatory.experiments.pushing.mip import MODES, _mode_field, build_ds_mip  # noqa: E402
 
 

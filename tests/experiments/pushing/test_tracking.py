@@ -52,7 +52,7 @@ def test_model_plant_open_loop_reproduces_the_plan_and_radius_switches_feedback(
     import torch
 
     from anticipatory.control.pushing import PUSHING_PARAMS, DemoGuidedPushing, plan_push
-    from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+    from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
 
     params = replace(PUSHING_PARAMS, project_contact=True)
     prob = DemoGuidedPushing(load_demos(DEMO_PATH), params=params)
@@ -71,7 +71,7 @@ def test_identified_c_matches_its_fit_and_the_margin_variant_wraps_the_costs():
     from pathlib import Path
 
     from anticipatory.control.pushing import PUSHING_PARAMS, CornerMargin
-    from anticipatory.experiments.pushing.demonstrator import DEMO_PATH, load_demos
+    from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
 
     fits = json.loads((Path(__file__).parents[2] / "docs/results/push_identify.json").read_text())["fits"]
     assert push_tracking.IDENTIFIED_C == fits["grid"]["best_c"]
