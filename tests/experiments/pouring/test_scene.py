@@ -246,7 +246,7 @@ def test_committed_databases_stay_cached_under_the_speed_settings():
     from anticipatory.experiments.pouring.make_database import _same_build
 
     for name in ("pouring_1d.npz", "pouring_2d.npz", "pouring_test.npz"):
-        meta = load_database(Path(__file__).resolve().parents[2] / "data" / name)["meta"]
+        meta = load_database(Path(__file__).resolve().parents[3] / "data" / name)["meta"]
         requested = {**meta, "scene": {**meta["scene"], "fast": True, "rest_speed": 0.005, "fast_dt": None}}
         assert _same_build(meta, requested)
         assert not _same_build(meta, {**meta, "scene": {**meta["scene"], "radius": 0.009}})

@@ -73,7 +73,7 @@ def test_identified_c_matches_its_fit_and_the_margin_variant_wraps_the_costs():
     from anticipatory.control.pushing import PUSHING_PARAMS, CornerMargin
     from anticipatory.experiments.pushing.demos import DEMO_PATH, load_demos
 
-    fits = json.loads((Path(__file__).parents[2] / "docs/results/push_identify.json").read_text())["fits"]
+    fits = json.loads((Path(__file__).parents[3] / "docs/results/push_identify.json").read_text())["fits"]
     assert push_tracking.IDENTIFIED_C == fits["grid"]["best_c"]
     prob = push_tracking.planning_problem(load_demos(DEMO_PATH), PUSHING_PARAMS, 0.015)
     assert isinstance(prob.running_ds, CornerMargin) and isinstance(prob.running_dc, CornerMargin)
