@@ -1,4 +1,4 @@
-"""Bilevel hierarchical iLQR (thesis Section 5.5, Eqs. 5.19–5.26), re-exported by :mod:`anticipatory.control.nullspace`.
+"""Bilevel hierarchical iLQR (thesis Section 5.5, Eqs. 5.19–5.26).
 
 ``bilevel_hierarchical_ilqr(g1, g2, u0, R, ...)`` solves ``min ‖g_2‖² + ‖u‖²_R`` subject to
 ``‖g_1‖²`` minimal by Gauss–Newton nullspace steps (5.21)–(5.26) and a line search on the merit of
@@ -13,17 +13,17 @@ from dataclasses import dataclass, field
 
 import torch
 
-from anticipatory.control.nullspace import (
-    _MAX_PENALTY,
-    _check_nonneg,
-    _check_pd,
-    _check_tensor,
-    _nullspace_from_pinv,
-    _quad,
-    _value_and_jacobian,
+from anticipatory.control.nullspace.ik import MAX_PENALTY, value_and_jacobian
+from anticipatory.control.nullspace.linalg import (
+    matrix_scale,
+    nullspace_from_pinv,
     pinv,
+    pinv_and_condition,
+    quad,
+    roundoff_atol,
 )
 from anticipatory.control.options import Option
+from anticipatory.control.validation import check_nonneg, check_psd, check_tensor
 
 __all__ = ["Merit", "BilevelILQRResult", "bilevel_hierarchical_ilqr"]
 
@@ -133,27 +133,27 @@ def bilevel_hierarchical_ilqr(
     Returns:
         :class:`BilevelILQRResult`.
     """
-    u0 = _check_tensor(u0, "u0", 1)
+    u0 = check_tensor("u0", u0, 1)
     M_ = u0.shape[-1]
-    R = _check_tensor(R, "R", 2)
+    R = check_tensor("R", R, 2)
     if R.shape[-2:] != (M_, M_):
         raise ValueError(f"R must have shape (*B, {M_}, {M_}), got {tuple(R.shape)}")
-    _check_pd(R, "R")
+    check_psd("R", R, strict=True)
     if not callable(g1) or not callable(g2):
         raise TypeError("g1 and g2 must be callables (*B, M) -> (*B, m)")
     if not (isinstance(mu0, (int, float)) and mu0 > 0 and math.isfinite(mu0)):
         raise ValueError(f"mu0 must be a positive finite float, got {mu0!r}")
     if not (isinstance(max_iter, int) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive int, got {max_iter!r}")
-    damping = _check_nonneg(damping, "damping")
-    ftol = _check_nonneg(ftol, "ftol")
+    damping = check_nonneg("damping", damping)
+    ftol = check_nonneg("ftol", ftol)
     merit = Merit.parse(merit)
     batch = u0.shape[:-1]
     n_f = n_j = 0
 
     def evaluate(u: torch.Tensor):
-        r1, J1 = _value_and_jacobian(g1, u, "g1")
-        r2, J2 = _value_and_jacobian(g2, u, "g2")
+        r1, J1 = value_and_jacobian(g1, u, "g1")
+        r2, J2 = value_and_jacobian(g2, u, "g2")
         for name, r in (("g1", r1), ("g2", r2)):
             if r.shape[:-1] != batch:
                 raise ValueError(f"{name} must return shape (*B, m) with B={tuple(batch)}, got {tuple(r.shape)}")
@@ -165,7 +165,7 @@ def bilevel_hierarchical_ilqr(
         return (r1 * r1).sum(-1)  # ‖g_1‖² (Section 5.1)
 
     def merit_parts(u, r1, J1, r2):
-        sec = (r2 * r2).sum(-1) + _quad(u, R.expand(*batch, M_, M_))
+        sec = (r2 * r2).sum(-1) + quad(u, R.expand(*batch, M_, M_))
         return sec, violation(r1, J1)
 
     u = u0.clone()
@@ -180,9 +180,9 @@ def bilevel_hierarchical_ilqr(
     Rb = R.expand(*batch, M_, M_)
     while it < max_iter:
         it += 1
-        J1p = pinv(J1, damping=damping, rtol=rtol)  # (*B, M, m1)
+        J1p, cond1 = pinv_and_condition(J1, damping=damping, rtol=rtol)  # (*B, M, m1), (*B,)
         du1 = -(J1p @ r1.unsqueeze(-1)).squeeze(-1)  # Eq. (5.22)
-        N1 = _nullspace_from_pinv(J1, J1p)  # (*B, M, M)
+        N1 = nullspace_from_pinv(J1, J1p)  # (*B, M, M)
         H = N1 @ (J2.mT @ J2 + Rb) @ N1
         sec0, stat0 = merit_parts(u, r1, J1, r2)
         grad_sec = 2.0 * ((J2.mT @ r2.unsqueeze(-1)).squeeze(-1) + (Rb @ u.unsqueeze(-1)).squeeze(-1))  # ∇sec
@@ -192,7 +192,7 @@ def bilevel_hierarchical_ilqr(
             def lag_grad(v, lam=lam):  # per-sample ∇_u (λᵀ g_1) (g_1 acts sample-wise)
                 return torch.func.grad(lambda w: (lam * g1(w)).sum())(v)
 
-            _, Hc = _value_and_jacobian(lag_grad, u, "g1")  # (*B, M, M)
+            _, Hc = value_and_jacobian(lag_grad, u, "g1")  # (*B, M, M)
             n_j += 1
             Hl = H + N1 @ (0.5 * (Hc + Hc.mT)) @ N1  # the model is in units of sec: ½ ∇²L
             psd = torch.linalg.eigvalsh(Hl).amin(-1) >= -1e-10 * torch.linalg.matrix_norm(Hl, 2).clamp(min=1.0)
@@ -204,14 +204,19 @@ def bilevel_hierarchical_ilqr(
         g = (J2.mT @ ((J2 @ du1.unsqueeze(-1)).squeeze(-1) + r2).unsqueeze(-1)).squeeze(-1) + (
             Rb @ (du1 + u).unsqueeze(-1)
         ).squeeze(-1)
-        y = -(pinv(H, rtol=rtol) @ g.unsqueeze(-1)).squeeze(-1)  # Eq. (5.25)
+        # N_1 H N_1 carries the round-off of H and that of N_1 (≲ M ε κ(∇g_1)): threshold at that bound
+        atol_H = roundoff_atol(matrix_scale(H) + matrix_scale(J2.mT @ J2 + Rb), M_, u.dtype, cond=cond1)
+        Hp = pinv(H, rtol=rtol, atol=atol_H)
+        if damping == 0.0:
+            Hp = Hp @ N1  # = Hp for the projector N_1; projects g first (see nullspace_lqt)
+        y = -(Hp @ g.unsqueeze(-1)).squeeze(-1)  # Eq. (5.25)
         du = du1 + (N1 @ y.unsqueeze(-1)).squeeze(-1)  # Eq. (5.26)
         du = torch.where(converged.unsqueeze(-1), torch.zeros_like(du), du)
         # "ρ chosen large enough" (Section 5.1, [104]): the merit weight must dominate the model
         # change of the upper objective along Δu, μ ≥ (∇secᵀΔu + ΔuᵀHΔu) / (½ pred) with ``pred``
         # the decrease of the violation predicted by the linearisation (Nocedal & Wright, (18.36)).
         J2du = (J2 @ du.unsqueeze(-1)).squeeze(-1)
-        model = (grad_sec * du).sum(-1) + (J2du * J2du).sum(-1) + _quad(du, Rb)
+        model = (grad_sec * du).sum(-1) + (J2du * J2du).sum(-1) + quad(du, Rb)
         pred = stat0 - violation(r1 + (J1 @ du.unsqueeze(-1)).squeeze(-1), J1)
         tiny = torch.finfo(u.dtype).tiny
         need = torch.where(pred > 0, model / (0.5 * pred.clamp(min=tiny)), torch.zeros_like(mu))
@@ -223,7 +228,7 @@ def bilevel_hierarchical_ilqr(
             # off the constraint: the iterates crawled with α ≈ 1/32 (arm example, 150 iterations).
             nu = (J1p @ (J1p.mT @ grad_sec.unsqueeze(-1))).squeeze(-1)  # (∇g_1ᵀ∇g_1)^† = ∇g_1^† ∇g_1^†ᵀ
             need = torch.maximum(need, 1.1 * nu.abs().amax(-1))
-        mu = torch.minimum(torch.maximum(mu, need), mu.new_full((), _MAX_PENALTY))
+        mu = torch.minimum(torch.maximum(mu, need), mu.new_full((), MAX_PENALTY))
         m0 = sec0 + mu * stat0
         alpha = u.new_ones(batch)
         accepted = converged.clone()
@@ -265,7 +270,7 @@ def bilevel_hierarchical_ilqr(
         r1, J1, r2, J2 = nr1, nJ1, nr2, nJ2
         sec, stat = merit_parts(u, r1, J1, r2)
         # μ ← 10 μ when no step size was accepted (the violation term then needs more weight)
-        mu = torch.where(~accepted & ~converged, (10.0 * mu).clamp(max=_MAX_PENALTY), mu)
+        mu = torch.where(~accepted & ~converged, (10.0 * mu).clamp(max=MAX_PENALTY), mu)
         step = (u - u_old).abs().amax(-1)
         m1 = sec + mu * stat
         small_change = (m0 - m1).abs() <= ftol * (1.0 + m0.abs())  # stop on the change in merit

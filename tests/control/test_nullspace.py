@@ -1,4 +1,4 @@
-"""Tests of control/nullspace/__init__.py against independent numpy/scipy references."""
+"""Tests of the control/nullspace/ package against independent numpy/scipy references."""
 
 from __future__ import annotations
 
@@ -27,6 +27,16 @@ def _rng(seed: int = 0) -> np.random.Generator:
 
 def _t(a) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=DT)
+
+
+# The references decide ranks with an explicit threshold far above round-off (1e-16..1e-14 on any
+# BLAS) and far below the test problems' genuine singular values: numpy's default rcond
+# (max(m, n) eps, relative) inverts round-off singular values of products (issue 24).
+RC = 1e-10
+
+
+def _np_pinv(A):
+    return np.linalg.pinv(A, rcond=RC)
 
 
 def _low_rank(rng, m, n, r):
@@ -69,7 +79,7 @@ def np_kkt_level(H, g, C, d):
     """argmin ½uᵀHu - gᵀu s.t. C u = d by the KKT system (lstsq handles a rank-deficient C)."""
     M = H.shape[0]
     K = np.block([[H, C.T], [C, np.zeros((C.shape[0], C.shape[0]))]])
-    sol = np.linalg.lstsq(K, np.concatenate([g, d]), rcond=None)[0]
+    sol = np.linalg.lstsq(K, np.concatenate([g, d]), rcond=RC)[0]
     return sol[:M]
 
 
@@ -82,9 +92,9 @@ def np_task_priority(Js, dxs):
         A = J @ Z
         if A.shape[1] == 0:
             break
-        y = np.linalg.lstsq(A, dx - J @ q, rcond=None)[0]
+        y = np.linalg.lstsq(A, dx - J @ q, rcond=RC)[0]
         q = q + Z @ y
-        Z = Z @ scipy.linalg.null_space(A) if np.linalg.matrix_rank(A) < A.shape[1] else Z[:, :0]
+        Z = Z @ scipy.linalg.null_space(A, rcond=RC)
     return q
 
 
@@ -114,7 +124,7 @@ def test_pinv_matches_numpy_and_moore_penrose(shape_rank):
     rng = _rng(1)
     J = _low_rank(rng, m, n, r)
     X = pinv(_t(J)).numpy()
-    np.testing.assert_allclose(X, np.linalg.pinv(J), atol=1e-10)
+    np.testing.assert_allclose(X, _np_pinv(J), atol=1e-10)
     # the four Moore–Penrose conditions
     np.testing.assert_allclose(J @ X @ J, J, atol=1e-10)
     np.testing.assert_allclose(X @ J @ X, X, atol=1e-10)
@@ -134,7 +144,7 @@ def test_damped_pinv_matches_eq_5_8_and_limit():
     np.testing.assert_allclose(X, ref1, atol=1e-12)
     np.testing.assert_allclose(X, ref2, atol=1e-12)
     # damping limit: λ → 0 recovers the Moore–Penrose inverse
-    errs = [np.abs(pinv(_t(J), damping=lam_).numpy() - np.linalg.pinv(J)).max() for lam_ in (1e-2, 1e-4, 1e-6)]
+    errs = [np.abs(pinv(_t(J), damping=lam_).numpy() - _np_pinv(J)).max() for lam_ in (1e-2, 1e-4, 1e-6)]
     assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-5
     # damped nullspace (A.8) from a numpy SVD
     U, S, Vt = np.linalg.svd(J)
@@ -152,19 +162,21 @@ def test_nullspace_properties_A22():
     rng = _rng(3)
     J = _low_rank(rng, 4, 7, 3)
     N = nullspace(_t(J)).numpy()
-    Z = scipy.linalg.null_space(J)
+    Z = scipy.linalg.null_space(J, rcond=RC)
     np.testing.assert_allclose(N, Z @ Z.T, atol=1e-10)  # (A.6) N = V2 V2ᵀ
     np.testing.assert_allclose(J @ N, 0, atol=1e-10)
     np.testing.assert_allclose(N @ N, N, atol=1e-10)  # 1. idempotent
     np.testing.assert_allclose(N, N.T, atol=1e-12)  # symmetric
-    np.testing.assert_allclose(np.linalg.pinv(N), N, atol=1e-8)  # N = N^†
+    # numpy's pinv with an explicit threshold: N's zero eigenvalues are round-off (1e-16..1e-15 on
+    # different BLAS builds), numpy's default rcond (max(m, n) eps) would invert them
+    np.testing.assert_allclose(np.linalg.pinv(N, rcond=RC), N, atol=1e-8)  # N = N^†
     ev = np.linalg.eigvalsh(N)  # 2. eigenvalues in {0, 1}
     assert np.all(np.minimum(np.abs(ev), np.abs(ev - 1)) < 1e-10)
     assert np.sum(ev > 0.5) == 7 - 3
     B = rng.standard_normal((5, 7))
-    np.testing.assert_allclose(N @ np.linalg.pinv(B @ N), np.linalg.pinv(B @ N), atol=1e-8)  # 3.
+    np.testing.assert_allclose(N @ np.linalg.pinv(B @ N, rcond=RC), np.linalg.pinv(B @ N, rcond=RC), atol=1e-8)  # 3.
     B2 = rng.standard_normal((7, 5))
-    np.testing.assert_allclose(np.linalg.pinv(N @ B2) @ N, np.linalg.pinv(N @ B2), atol=1e-8)
+    np.testing.assert_allclose(np.linalg.pinv(N @ B2, rcond=RC) @ N, np.linalg.pinv(N @ B2, rcond=RC), atol=1e-8)
     np.testing.assert_allclose(nullspace(_t(J.T @ J)).numpy(), N, atol=1e-8)  # 4. N(A) = N(AᵀA)
 
 
@@ -175,7 +187,7 @@ def test_pinv_batched_equals_loop():
     N = nullspace(_t(J), damping=0.1)
     for a in range(2):
         for b in range(3):
-            np.testing.assert_allclose(X[a, b].numpy(), np.linalg.pinv(J[a, b]), atol=1e-10)
+            np.testing.assert_allclose(X[a, b].numpy(), _np_pinv(J[a, b]), atol=1e-10)
             np.testing.assert_allclose(N[a, b], nullspace(_t(J[a, b]), damping=0.1), atol=1e-12)
 
 
@@ -221,13 +233,13 @@ def test_task_priority_step_matches_numpy_hierarchy():
     np.testing.assert_allclose(step.dq.numpy(), ref, atol=1e-9)
     # K = 2 is Eq. (5.5), written out in numpy
     J1, J2, d1, d2 = Js[0], Js[1], dxs[0], dxs[1]
-    N1 = np.eye(n) - np.linalg.pinv(J1) @ J1
-    dq55 = np.linalg.pinv(J1) @ d1 + np.linalg.pinv(J2 @ N1) @ (d2 - J2 @ np.linalg.pinv(J1) @ d1)
+    N1 = np.eye(n) - _np_pinv(J1) @ J1
+    dq55 = _np_pinv(J1) @ d1 + _np_pinv(J2 @ N1) @ (d2 - J2 @ _np_pinv(J1) @ d1)
     np.testing.assert_allclose(step.dq_levels[1].numpy(), dq55, atol=1e-9)
     # primary task exactly achieved, augmented nullspace = nullspace of the stacked Jacobian
     np.testing.assert_allclose(J1 @ step.dq.numpy(), d1, atol=1e-9)
     JA = np.vstack(Js[:2])
-    NA = np.eye(n) - np.linalg.pinv(JA) @ JA
+    NA = np.eye(n) - _np_pinv(JA) @ JA
     step2 = task_priority_step([_t(J) for J in Js[:2]], [_t(d) for d in dxs[:2]])
     np.testing.assert_allclose(step2.N.numpy(), NA, atol=1e-9)
 
@@ -367,7 +379,7 @@ def test_nullspace_lqt_vs_numpy_hierarchy_and_primary_cost():
     N = res.nullspaces[0].numpy()
     H2 = Su.T @ Qs[1] @ Su + R
     g2 = Su.T @ Qs[1] @ (mus[1] - res.x_levels[0].numpy()) - R @ res.u_levels[0].numpy()
-    np.testing.assert_allclose(N @ np.linalg.pinv(N @ H2 @ N) @ N @ g2, np.linalg.pinv(N @ H2 @ N) @ g2, atol=1e-8)
+    np.testing.assert_allclose(N @ _np_pinv(N @ H2 @ N) @ N @ g2, _np_pinv(N @ H2 @ N) @ g2, atol=1e-8)
 
 
 def test_nullspace_lqt_level1_is_batch_lqt_and_uses_lqt_transfer_matrices():
@@ -409,7 +421,7 @@ def test_nullspace_lqt_batched_and_gradcheck():
 def test_nullspace_lqt_bad_input():
     Sx, Su, x0, Qs, mus, R = _lqt_problem(T=4)
     args = (_t(Sx), _t(Su), _t(x0))
-    with pytest.raises(ValueError, match="positive semi-definite"):
+    with pytest.raises(ValueError, match="Qs\\[0\\] must be symmetric positive semidefinite"):
         nullspace_lqt(*args, [_t(-Qs[0] - np.eye(16))], [_t(mus[0])], _t(R))
     with pytest.raises(ValueError, match="positive definite"):
         nullspace_lqt(*args, [_t(Qs[0])], [_t(mus[0])], _t(np.zeros_like(R)))
@@ -540,7 +552,7 @@ def test_nullspace_sls_bad_input():
         nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(mu1), _t(Q2), _t(mu2), _t(R), state_dim=5)
     with pytest.raises(ValueError, match="Sx must be square"):
         nullspace_sls(_t(Sx[:, :4]), _t(Su), _t(Q1), _t(mu1), _t(Q2), _t(mu2), _t(R), state_dim=4)
-    with pytest.raises(ValueError, match="Q2 must be positive semi-definite"):
+    with pytest.raises(ValueError, match="Q2 must be symmetric positive semidefinite"):
         nullspace_sls(_t(Sx), _t(Su), _t(Q1), _t(mu1), _t(-Q2 - np.eye(24)), _t(mu2), _t(R), state_dim=4)
 
 
@@ -571,13 +583,13 @@ def test_bilevel_ilqr_quadratic_closed_form():
     assert res.iterations <= 2 and bool(res.converged)
     # the first primary step is (5.29)
     xk = Sx @ x0 + Su @ u0.numpy()
-    du1_529 = -np.linalg.pinv(Su.T @ Q1 @ Su) @ Su.T @ Q1 @ (xk - mu1)
-    du1_528 = -np.linalg.pinv(L1 @ Su) @ L1 @ (xk - mu1)
+    du1_529 = -_np_pinv(Su.T @ Q1 @ Su) @ Su.T @ Q1 @ (xk - mu1)
+    du1_528 = -_np_pinv(L1 @ Su) @ L1 @ (xk - mu1)
     np.testing.assert_allclose(du1_529, du1_528, atol=1e-8)
     u1 = u0.numpy() + du1_529
     np.testing.assert_allclose(Su.T @ Q1 @ (Sx @ x0 + Su @ u1 - mu1), 0, atol=1e-8)
     # the primary cost of the hierarchical solution is the minimum of ‖g1‖²
-    best = np.linalg.lstsq(L1 @ Su, L1 @ (mu1 - Sx @ x0), rcond=None)[0]
+    best = np.linalg.lstsq(L1 @ Su, L1 @ (mu1 - Sx @ x0), rcond=RC)[0]
     c_best = np.sum((L1 @ (Sx @ x0 + Su @ best - mu1)) ** 2)
     assert abs(float(res.primary_cost) - c_best) < 1e-8
 
