@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from anticipatory.experiments.common import experiment_parser, save_results, seeds
 
 __all__ = ["Job", "load_task", "run_job", "run_sweep", "main"]
@@ -73,12 +75,13 @@ def run_job(job: Job) -> dict[str, Any]:
         sess = ActiveLearningSession.create(task, cfg, directory)
     sess.run(job.n_requested)
     wall = time.perf_counter() - t0
+    test = np.asarray(task.test_contexts(), dtype=np.float64).tolist()
     close = getattr(task, "close", None)
     if callable(close):
         close()
     hist = [{k: v for k, v in h.items() if k != "eval_seconds"} for h in sess.history]
     return {"strategy": job.strategy, "seed": job.seed, "history": hist, "wall_s": wall,
-            "contexts": sess.contexts.tolist()}
+            "contexts": sess.contexts.tolist(), "test_contexts": test}
 
 
 def _worker_init() -> None:

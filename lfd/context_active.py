@@ -49,6 +49,7 @@ from anticipatory.lfd.context_models import (
     ContextModel,
     GPContextModel,
     ModelSetup,
+    Readout,
     Strategy,
     epistemic_entropy,
     make_model,
@@ -67,6 +68,8 @@ __all__ = [
     "Conkey19Model",
     "make_model",
     "epistemic_entropy",
+    "Readout",
+    "lock_timeout",
     "argmax_candidates",
     "argmax_tpe",
     "LoopConfig",
@@ -222,15 +225,37 @@ class LoopConfig:
     eval_at: tuple[int, ...] | None = None  #: requested-demo counts where the task cost is measured (None: all)
     seed: int = 0
     setup: str = "standardized"  #: BGMM-ProMP set-up (:class:`anticipatory.lfd.context_models.ModelSetup`)
+    #: executed trajectory of the BGMM-ProMP (:class:`anticipatory.lfd.context_models.Readout`); sessions
+    #: saved before this setting existed were run with ``"mean"`` and are loaded so
+    readout: str = "mode"
 
     def __post_init__(self) -> None:
         Strategy.parse(self.strategy, "strategy")
         Search.parse(self.search, "search")
         ModelSetup.parse(self.setup, "setup")
+        Readout.parse(self.readout, "readout")
         if self.n_init < 2:
             raise ValueError(f"n_init must be >= 2 (the BGMM needs two demonstrations), got {self.n_init}")
         if self.eval_at is not None:
             object.__setattr__(self, "eval_at", tuple(int(i) for i in self.eval_at))
+
+
+def lock_timeout() -> float:
+    """Seconds a commit waits for the session folder's lock: ``LFD_LOCK_TIMEOUT`` (default 600).
+
+    Raises:
+        ValueError: ``LFD_LOCK_TIMEOUT`` is set but not a non-negative finite number.
+    """
+    raw = os.environ.get("LFD_LOCK_TIMEOUT")
+    if raw is None or raw.strip() == "":
+        return 600.0
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"LFD_LOCK_TIMEOUT must be a non-negative number of seconds, got {raw!r}")
+    return value
 
 
 class SessionCorrupt(ValueError):
@@ -360,7 +385,8 @@ class ActiveLearningSession:
         path = directory / _STATE
         meta = st.meta
         try:
-            cfg = LoopConfig(**meta["config"])
+            # a state saved before the readout setting existed executed the GMR mean
+            cfg = LoopConfig(**{"readout": Readout.MEAN.value, **meta["config"]})
         except (TypeError, ValueError) as exc:
             raise SessionCorrupt(f"{path}: invalid loop settings: {exc}") from exc
         fp = meta.get("task_fingerprint")
@@ -418,7 +444,7 @@ class ActiveLearningSession:
             mbytes = mbuf.getvalue()
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self.directory / _STATE
-        with directory_lock(self.directory):
+        with directory_lock(self.directory, timeout=lock_timeout()):
             clean_stale_temps(self.directory, _SESSION_FILES)
             on_disk = hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
             if not replace and on_disk != self._base_digest:
@@ -461,7 +487,7 @@ class ActiveLearningSession:
 
     def _make(self, strategy: str) -> ContextModel:
         return make_model(strategy, self.config.n_basis, self.config.n_components, setup=self.config.setup,
-                          context_bounds=self.task.context_space.bounds)
+                          context_bounds=self.task.context_space.bounds, readout=self.config.readout)
 
     def fit(self) -> ContextModel:
         """Fit the strategy's model on the current demonstrations (deterministic given the data)."""

@@ -19,6 +19,7 @@ __all__ = [
     "Strategy",
     "ContextModel",
     "ModelSetup",
+    "Readout",
     "BGMMContextModel",
     "GPContextModel",
     "Conkey19Model",
@@ -101,6 +102,15 @@ class ModelSetup(Option):
     STANDARDIZED = "standardized"  #: affine-invariant coordinates and a vague mean prior (default)
 
 
+class Readout(Option):
+    """Which trajectory of the conditional ``p(w | s)`` the robot executes (see :class:`BGMMContextModel`)."""
+
+    __option__ = "readout"
+
+    MEAN = "mean"  #: the mixture mean Σ_k π_k(s) μ_k(s) (GMR; the earlier default)
+    MODE = "mode"  #: the mean of the most likely component, argmax_k π_k(s) (Sections 6.2.4–6.2.5)
+
+
 def _affine_bgmm(bgmm, scale: torch.Tensor, shift: torch.Tensor):
     """The posterior of ``x = scale · z + shift`` given a BayesianGMM over ``z`` (scale (D,) > 0).
 
@@ -144,14 +154,25 @@ class BGMMContextModel(ContextModel):
     is vague (``mean_precision_prior`` β₀ = 1e-3, the non-informative limit of the same conjugate
     prior), so components sit on their demonstrations. The posterior is mapped back exactly
     (:func:`_affine_bgmm`), so predictions and entropies are in the task's units.
+
+    ``readout`` is the trajectory executed for a context (Section 7.4 does not say which). With
+    ``"mean"`` it is the mean of the conditional mixture (GMR, Eq. 7.9 mixed with the weights 7.7):
+    where two components with different pours overlap in context (a tilt returned at different
+    times) their average is a trajectory no demonstration resembles, and the closer a trajectory is
+    in RMS the better it need not pour (issue 23). ``"mode"`` (the default) is the thesis's own
+    readout of a context-conditioned mixture, Section 6.2.5 (refining 6.2.4): "we propose to
+    approximate the Gaussian mixture distribution by the most likely component and to use the
+    corresponding mean", i.e. μ_{w|s}^{k*} with k* = argmax_k π_k(s) of Eq. (7.7). The entropies,
+    the query scores and the epistemic/aleatoric split do not depend on the readout.
     """
 
     def __init__(self, strategy: Strategy = Strategy.OURS, n_basis: int = 20, n_components: int = 5,
                  context_std: float = 0.1, weight_std: float = 1.0,
                  setup: ModelSetup | str = ModelSetup.STANDARDIZED, mean_precision_prior: float | None = None,
-                 context_bounds: np.ndarray | None = None) -> None:
+                 context_bounds: np.ndarray | None = None, readout: Readout | str = Readout.MODE) -> None:
         self.strategy = Strategy.parse(strategy, "strategy")
         self.setup = ModelSetup.parse(setup, "setup")
+        self.readout = Readout.parse(readout, "readout")
         self.n_basis, self.n_components = int(n_basis), int(n_components)
         self.context_std, self.weight_std = float(context_std), float(weight_std)
         if mean_precision_prior is None:
@@ -208,10 +229,17 @@ class BGMMContextModel(ContextModel):
         self.bgmm = bg
         return self
 
-    def trajectory(self, s: np.ndarray) -> np.ndarray:
+    def mean_weights(self, s: np.ndarray) -> torch.Tensor:
+        """ProMP weights ``(M, M_w)`` executed at contexts ``s (M, D_s)`` under :attr:`readout`."""
         parts = self.bgmm.conditional_parts(_as_t(s).reshape(-1, self.n_context), list(range(self.n_context)))
-        w = (torch.softmax(parts.log_weights, -1).unsqueeze(-1) * parts.loc).sum(-2)  # GMR mean, Eq. (7.9)
-        return self.promp.trajectories_from_weights(w, self.T).detach().numpy()
+        if self.readout is Readout.MEAN:
+            return (torch.softmax(parts.log_weights, -1).unsqueeze(-1) * parts.loc).sum(-2)  # GMR mean, Eq. (7.9)
+        # Section 6.2.5: the mean of the most likely component k* = argmax_k π_k(s), Eq. (7.7)
+        k = parts.log_weights.argmax(-1)  # (M,)
+        return parts.loc.gather(-2, k[:, None, None].expand(-1, 1, parts.loc.shape[-1]))[:, 0]  # (M, M_w)
+
+    def trajectory(self, s: np.ndarray) -> np.ndarray:
+        return self.promp.trajectories_from_weights(self.mean_weights(s), self.T).detach().numpy()
 
     def score(self, s: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -365,15 +393,16 @@ class Conkey19Model(ContextModel):
 
 def make_model(strategy: Strategy | str, n_basis: int = 20, n_components: int = 5,
                setup: ModelSetup | str = ModelSetup.STANDARDIZED,
-               context_bounds: np.ndarray | None = None) -> ContextModel:
-    """The model of a strategy (``ours`` and ``random`` share the BGMM-ProMP, set up as ``setup``).
+               context_bounds: np.ndarray | None = None, readout: Readout | str = Readout.MODE) -> ContextModel:
+    """The model of a strategy (``ours`` and ``random`` share the BGMM-ProMP, set up as ``setup``
+    and read out as ``readout``).
 
     The GP and Conkey19 baselines keep the thesis's settings in the task's units (Section 7.4.1).
     """
     st = Strategy.parse(strategy, "strategy")
     if st in (Strategy.OURS, Strategy.RANDOM):
         return BGMMContextModel(st, n_basis=n_basis, n_components=n_components, setup=setup,
-                                context_bounds=context_bounds)
+                                context_bounds=context_bounds, readout=readout)
     if st is Strategy.GP:
         return GPContextModel()
     return Conkey19Model(n_basis=n_basis)

@@ -26,7 +26,7 @@ import numpy as np
 
 from anticipatory.experiments.common import experiment_parser, save_results, use_agg
 
-__all__ = ["study_settings", "aggregate", "claims", "main"]
+__all__ = ["study_settings", "aggregate", "claims", "raw_data", "study_name", "main"]
 
 STRATEGIES = ("ours", "random", "gp", "conkey19")
 _DATA = Path(__file__).resolve().parents[2] / "data"
@@ -92,6 +92,49 @@ def aggregate(results: list[dict], key: str) -> dict[str, dict[str, list[float]]
         out[st] = {"n": ns, "mean": [float(np.mean(per_n[n])) for n in ns],
                    "std": [float(np.std(per_n[n])) for n in ns], "count": [len(per_n[n]) for n in ns]}
     return out
+
+
+def raw_data(results: list[dict], *, dims: int, proxy: bool, setup: str, readout: str, iterations: int,
+             task: str, task_kwargs: dict, loop: dict, label: str) -> dict[str, Any]:
+    """The raw per-repetition data of a study (committed as ``pouring_active_<name>_raw.json``).
+
+    Schema: ``dims``, ``proxy``, ``setup``, ``readout``, ``iterations``, ``label``, ``cost_unit``
+    (spheres, or degrees for the proxy), ``task``/``task_kwargs``/``loop`` (how it was run),
+    ``test_contexts (M, D_s)``, ``n_reps_complete`` (repetitions whose every strategy finished) and
+    ``runs[strategy][seed]`` with, per model of the run (one per requested-demonstration count):
+    ``n`` (requests), ``mean_entropy`` (nats), ``traj_error`` (rad, held-out RMS; null without a
+    database), ``epistemic_ratio_max`` and ``costs`` (the task cost on each test context, null where
+    not measured); ``contexts (n_init + n_max, D_s)``: the demonstrated contexts in order (the first
+    ``n_init`` initial), ``queries``: the requested ones with their ``scores``; ``complete``.
+    """
+    runs: dict[str, dict[str, Any]] = {}
+    test = None
+    for r in results:
+        h = r["history"]
+        test = r.get("test_contexts", test)
+        runs.setdefault(r["strategy"], {})[str(r["seed"])] = {
+            "n": [int(x["n_requested"]) for x in h],
+            "mean_entropy": [x.get("mean_entropy") for x in h],
+            "traj_error": [x.get("traj_error") for x in h],
+            "epistemic_ratio_max": [x.get("epistemic_ratio_max") for x in h],
+            "costs": [x.get("costs") for x in h],
+            "queries": [x.get("query") for x in h[1:]],
+            "scores": [x.get("score") for x in h[1:]],
+            "contexts": r["contexts"],
+            "complete": bool(h and h[-1]["n_requested"] >= iterations),
+        }
+    seeds_ = set.intersection(*[{sd for sd, run in v.items() if run["complete"]} for v in runs.values()]) if runs \
+        else set()
+    return {"dims": dims, "proxy": proxy, "setup": setup, "readout": readout, "iterations": iterations,
+            "label": label, "cost_unit": "deg" if proxy else "spheres", "task": task, "task_kwargs": task_kwargs,
+            "loop": loop, "test_contexts": test, "n_reps_complete": len(seeds_), "runs": runs}
+
+
+def study_name(dims: int, proxy: bool, setup: str, readout: str) -> str:
+    """``pouring_active_{dims}d[_proxy][_thesis|_mean]``: ``_thesis`` the thesis-literal set-up
+    (raw coordinates, GMR-mean readout), ``_mean`` the standardized set-up read out by its mean."""
+    tail = "_thesis" if setup == "thesis" else ("_mean" if readout == "mean" else "")
+    return f"pouring_active_{dims}d" + ("_proxy" if proxy else "") + tail
 
 
 def _at(curve: dict[str, list[float]] | None, n: int, what: str = "mean") -> float | None:
@@ -192,7 +235,8 @@ def teacher_cost(database: str | Path, test_contexts: np.ndarray) -> float:
     return float(cost[idx].mean())
 
 
-def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool, teacher: float | None = None):
+def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool, teacher: float | None = None,
+          n_reps: int | None = None, setup_label: str = ""):
     use_agg()
     import matplotlib.pyplot as plt
 
@@ -206,7 +250,7 @@ def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool, teacher: float
             if st not in data or not data[st]["n"]:
                 continue
             n, m, sd = (np.asarray(data[st][k]) for k in ("n", "mean", "std"))
-            ax.plot(n, m, "o-", color=f"C{j}", label=f"{names[st]} (mean ± std)", ms=3)
+            ax.plot(n, m, "o-", color=f"C{j}", label=names[st], ms=3)
             ax.fill_between(n, m - sd, m + sd, color=f"C{j}", alpha=0.15)
         if key == "cost" and teacher is not None:
             ax.axhline(teacher, color="k", ls="--", lw=1, label="teacher (database demonstrations)")
@@ -219,8 +263,9 @@ def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool, teacher: float
         ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
         ax.legend(fontsize=8)
     panel = "a/b" if len(keys) > 1 else "a"
+    reps = "" if n_reps is None else f"; {n_reps} finished repetitions, line = mean, band = ± 1 std"
     fig.suptitle(f"Simulated pouring, {dims}D context (cf. Fig. {fig_no}{panel})"
-                 + (" — physics-free proxy" if proxy else ""))
+                 + (" — physics-free proxy" if proxy else "") + setup_label + reps, fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -261,7 +306,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--proxy", action="store_true",
                         help="physics-free study on the committed database (task cost = RMS tilt error, deg)")
     parser.add_argument("--setup", default="standardized", choices=["standardized", "thesis"],
-                        help="BGMM-ProMP set-up (anticipatory.lfd.context_models.ModelSetup)")
+                        help="BGMM-ProMP set-up (anticipatory.lfd.context_models.ModelSetup); 'thesis' also "
+                             "reads out the GMR mean (the thesis read literally)")
+    parser.add_argument("--readout", default=None, choices=["mode", "mean"],
+                        help="executed trajectory (anticipatory.lfd.context_models.Readout); default mode "
+                             "(standardized) or mean (thesis)")
     parser.add_argument("--stop-threshold", type=float, default=1.0,
                         help="epistemic/aleatoric ratio of the stopping rule "
                             "(anticipatory.lfd.context_active.stopping_point)")
@@ -271,6 +320,8 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     cfg = study_settings(args.dims, args.quick, args.proxy)
     cfg["loop"]["setup"] = args.setup
+    readout = args.readout or ("mean" if args.setup == "thesis" else "mode")
+    cfg["loop"]["readout"] = readout
     if args.n_test is not None:
         cfg["task_kwargs"]["n_test"] = args.n_test
         cfg["task_kwargs"].pop("test", None)
@@ -300,11 +351,28 @@ def main(argv=None) -> dict:
     curves_by_key = {k: aggregate(results, k) for k in ("mean_entropy", "cost", "traj_error", "epistemic_ratio_max")}
     entropy, cost = curves_by_key["mean_entropy"], curves_by_key["cost"]
     job_wall = np.array([r["wall_s"] for r in results], dtype=float)
-    name = f"pouring_active_{args.dims}d" + ("_proxy" if args.proxy else "") + (
-        "_thesis" if args.setup == "thesis" else "")
+    test = next((r["test_contexts"] for r in results if r.get("test_contexts") is not None), None)
+    if test is None:
+        test = cfg["task_kwargs"].get("test")
+    if test is None:
+        from anticipatory.experiments.sweep import load_task
+
+        kw = {**cfg["task_kwargs"], "physics": False} if db is not None else dict(cfg["task_kwargs"])
+        t_ = load_task(cfg["task"], kw)
+        test = np.asarray(t_.test_contexts()).tolist()
+        if callable(getattr(t_, "close", None)):
+            t_.close()
+    for r in results:
+        r.setdefault("test_contexts", test)
+    name = study_name(args.dims, args.proxy, args.setup, readout)
+    label = f"{args.dims}D " + ("proxy" if args.proxy else "physics") + {
+        "thesis": ", thesis set-up", "mean": ", GMR-mean readout"}.get(name.rsplit("_", 1)[-1], "")
+    raw = raw_data(results, dims=args.dims, proxy=bool(args.proxy), setup=args.setup, readout=readout,
+                   iterations=iters, task=cfg["task"], task_kwargs=cfg["task_kwargs"], loop=cfg["loop"], label=label)
     metrics = {
         "dims": args.dims, "quick": bool(args.quick), "reps": reps, "iterations": iters, "backend": backend,
-        "setup": args.setup, "proxy": bool(args.proxy), "task": cfg["task"], "task_kwargs": cfg["task_kwargs"],
+        "setup": args.setup, "readout": readout, "proxy": bool(args.proxy),
+        "n_reps_complete": raw["n_reps_complete"], "task": cfg["task"], "task_kwargs": cfg["task_kwargs"],
         "loop": cfg["loop"], "strategies": list(args.strategies), "n_runs": len(results),
         "runs_complete": sum(1 for r in results if r["history"] and r["history"][-1]["n_requested"] >= iters),
         "entropy": entropy, "cost": cost, "traj_error": curves_by_key["traj_error"],
@@ -319,15 +387,17 @@ def main(argv=None) -> dict:
     }
     teacher = None
     if db is not None and not args.proxy and Path(db).exists():
-        from anticipatory.experiments.sweep import load_task
-
-        test = cfg["task_kwargs"].get("test")
-        if test is None:
-            task = load_task(cfg["task"], {**cfg["task_kwargs"], "physics": False})
-            test = task.test_contexts()
         teacher = teacher_cost(db, np.asarray(test, dtype=float))
     metrics["teacher_cost"] = teacher
-    save_results(args.out, name, metrics, _plot(args.dims, curves_by_key, args.proxy, teacher))
+    from anticipatory.experiments.common import atomic_write_json
+
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    atomic_write_json(Path(args.out) / f"{name}_raw.json", raw)
+    setup_label = {"thesis": " — thesis set-up", "mean": " — GMR-mean readout"}.get(name.rsplit("_", 1)[-1], "")
+    paths = save_results(args.out, name, metrics, _plot(args.dims, curves_by_key, args.proxy, teacher,
+                                                        raw["n_reps_complete"], setup_label))
+    print(f"{name}: {raw['n_reps_complete']} complete repetitions, {len(results)} runs -> {paths['json']}, "
+          f"{Path(args.out) / (name + '_raw.json')}")
     return metrics
 
 

@@ -1,82 +1,279 @@
-"""Claims table of the pouring studies (Section 7.4.2) from their JSON results.
+"""Claims of the pouring studies (Section 7.4.2) computed from their raw per-repetition data.
 
-``python -m anticipatory.experiments.pouring.report [--results DIR] [--out FILE.md]`` reads
-``pouring_active_{1,2,3}d[_proxy][_thesis].json`` written by :mod:`anticipatory.experiments.pouring.active` and
-writes a markdown table, one row per thesis statement: the thesis's words, the measured numbers
-(mean ± std over repetitions) and ✓ / ✗ (— where the study is missing).
+``python -m anticipatory.experiments.pouring.report [--results DIR] [--out FILE.md]`` reads every
+``pouring_active_*_raw.json`` in ``DIR`` (written by :mod:`anticipatory.experiments.pouring.active`,
+schema in :func:`anticipatory.experiments.pouring.active.raw_data`) and nothing else, and writes
+
+* ``FILE.md`` (default ``DIR/pouring_claims.md``): one Markdown table of the thesis's statements
+  (and of the targets of issue 23), one row per comparison;
+* ``FILE.json`` next to it: the same rows with every number.
+
+Every comparison "a < b" is paired across repetitions (all strategies of one repetition share its
+seed and initial demonstrations): ``d_r = a_r − b_r`` per repetition seed present in both, the
+one-sided Wilcoxon signed-rank test of "the median of d is below 0" (exact, zeros dropped, ties by
+average ranks, :func:`wilcoxon_less`), Holm-corrected over every test of the table
+(:func:`holm`); effect sizes are the median paired difference with a 95 % percentile-bootstrap
+interval (:func:`bootstrap_median_ci`, seeded) and the matched-pairs rank-biserial correlation
+(−1: every repetition favours a). ✓ only when the Holm-adjusted p is below α = 0.05.
+
+Two kinds of rows: ``claim`` rows (the thesis's "a beats b": ✓ when significant) and ``guard`` rows
+("no significant rise / not significantly worse": the one-sided test of the opposite direction; the
+row holds (✓) when that test is *not* significant after the same correction — absence of evidence,
+stated as such).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
+from typing import Any
 
-__all__ = ["claim_rows", "render", "main"]
+import numpy as np
 
-_FILES = {
-    "1D physics": "pouring_active_1d.json",
-    "2D physics": "pouring_active_2d.json",
-    "3D physics": "pouring_active_3d.json",
-    "1D proxy": "pouring_active_1d_proxy.json",
-    "1D proxy, thesis set-up": "pouring_active_1d_proxy_thesis.json",
-    "2D proxy": "pouring_active_2d_proxy.json",
-}
+__all__ = ["signed_rank_ranks", "wilcoxon_less", "holm", "rank_biserial", "bootstrap_median_ci", "paired",
+           "study_comparisons", "claim_rows", "render", "main", "ALPHA"]
 
-
-def _fmt(c: dict) -> str:
-    if c.get("holds") is None:
-        return "not measured", "—"
-    if "a_mean" in c and "b_mean" in c and "a_std" in c:
-        nums = f"{c['a']}: {c['a_mean']:.2f} ± {c['a_std']:.2f} vs {c['b']}: {c['b_mean']:.2f} ± {c['b_std']:.2f}"
-    elif "a_std" in c:
-        nums = f"std {c['a_std']:.2f} (ours) vs {c['b_std']:.2f} (random)"
-    else:
-        ns = c.get("over_n") or [0]
-        nums = f"{c['a_mean']:.2f} vs {c['b_mean']:.2f} (mean over n = {min(ns)}…{max(ns)})"
-        if "holds_at_every_n" in c:
-            nums += f"; at every n: {'yes' if c['holds_at_every_n'] else 'no'}"
-    return nums, "✓" if c["holds"] else "✗"
+ALPHA = 0.05
+_COUNTS = (0, 5, 10, 15, 20)
+_ORDER = ("1d", "2d", "3d", "1d_proxy", "2d_proxy", "1d_thesis", "2d_thesis", "1d_proxy_thesis", "2d_proxy_thesis")
 
 
-def claim_rows(results_dir: str | Path) -> list[dict]:
-    """One dict per (study, claim): ``study``, ``claim``, ``thesis``, ``measured``, ``mark``, ``reps``."""
-    rows = []
-    for study, name in _FILES.items():
-        path = Path(results_dir) / name
-        if not path.exists():
+# ----------------------------------------------------------------------------------- statistics
+def signed_rank_ranks(d: np.ndarray) -> np.ndarray:
+    """Average ranks (1-based) of ``|d|`` for the nonzero entries of ``d (n,)``; returns ``(n',)``."""
+    a = np.abs(np.asarray(d, dtype=np.float64))
+    order = np.argsort(a, kind="mergesort")
+    ranks = np.empty(a.size)
+    sa = a[order]
+    i = 0
+    while i < a.size:  # ties: every member of a run of equal |d| gets the run's mean rank
+        j = i
+        while j + 1 < a.size and sa[j + 1] == sa[i]:
+            j += 1
+        ranks[order[i:j + 1]] = 0.5 * (i + j) + 1.0
+        i = j + 1
+    return ranks
+
+
+def wilcoxon_less(d: np.ndarray) -> tuple[float, float]:
+    """Exact one-sided Wilcoxon signed-rank test of "d tends to be negative" (``d (n,)``).
+
+    Zero differences are dropped (Wilcoxon's convention, scipy's ``zero_method="wilcox"``); ties get
+    average ranks and the null distribution of ``T+`` (sum of the ranks of the positive
+    differences) is the exact one of the 2^n' equally likely sign patterns of those ranks
+    (conditional on the ties), computed by dynamic programming over doubled (integer) ranks.
+
+    Returns:
+        ``(T+, p)`` with ``p = P(T+ ≤ observed)``; ``(nan, 1.0)`` when every difference is zero.
+    """
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(d)):
+        raise ValueError("d must be finite")
+    d = d[d != 0]
+    if d.size == 0:
+        return float("nan"), 1.0
+    r2 = np.rint(2.0 * signed_rank_ranks(d)).astype(np.int64)  # doubled ranks are integers
+    t_obs = int(r2[d > 0].sum())
+    total = int(r2.sum())
+    counts = np.zeros(total + 1)  # counts[t] = number of sign patterns with doubled T+ = t
+    counts[0] = 1.0
+    for r in r2:
+        counts[r:] = counts[r:] + counts[: total + 1 - r].copy()
+    p = float(counts[: t_obs + 1].sum() / counts.sum())
+    return t_obs / 2.0, min(p, 1.0)
+
+
+def holm(p: list[float] | np.ndarray) -> np.ndarray:
+    """Holm's step-down adjusted p-values of ``p (m,)`` (family-wise error control), same order."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1)
+    m = p.size
+    order = np.argsort(p, kind="mergesort")
+    adj = np.empty(m)
+    running = 0.0
+    for i, j in enumerate(order):
+        running = max(running, min(1.0, (m - i) * p[j]))
+        adj[j] = running
+    return adj
+
+
+def rank_biserial(d: np.ndarray) -> float:
+    """Matched-pairs rank-biserial correlation ``(T+ − T−)/(T+ + T−)`` of ``d (n,)`` (zeros dropped);
+    −1 when every nonzero difference is negative, 0 when none is nonzero."""
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    d = d[d != 0]
+    if d.size == 0:
+        return 0.0
+    r = signed_rank_ranks(d)
+    tp, tm = r[d > 0].sum(), r[d < 0].sum()
+    return float((tp - tm) / (tp + tm))
+
+
+def bootstrap_median_ci(d: np.ndarray, n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the median of ``d (n,)`` (repetitions resampled with
+    replacement, ``numpy`` PCG64 seeded with ``seed``)."""
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    if d.size == 0:
+        raise ValueError("d must not be empty")
+    rng = np.random.default_rng(seed)
+    med = np.median(d[rng.integers(0, d.size, size=(n_boot, d.size))], axis=1)
+    lo, hi = np.quantile(med, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def paired(a: dict[int, float], b: dict[int, float]) -> dict[str, Any]:
+    """The paired statistics of "a < b" over the seeds present in both (``{seed: value}``)."""
+    common = sorted(set(a) & set(b))
+    av = np.array([a[s] for s in common], dtype=np.float64)
+    bv = np.array([b[s] for s in common], dtype=np.float64)
+    out: dict[str, Any] = {"n_pairs": len(common)}
+    if len(common) < 2:
+        return {**out, "p": None}
+    d = av - bv
+    t, p = wilcoxon_less(d)
+    lo, hi = bootstrap_median_ci(d)
+    return {**out, "a_mean": float(av.mean()), "a_std": float(av.std()), "b_mean": float(bv.mean()),
+            "b_std": float(bv.std()), "median_diff": float(np.median(d)), "ci95": [lo, hi],
+            "rank_biserial": rank_biserial(d), "T_plus": t, "p": p}
+
+
+# ----------------------------------------------------------------------------------- the claims
+def _values(raw: dict, strategy: str, n: int, metric: str) -> dict[int, float]:
+    """``{seed: value}`` of ``metric`` after ``n`` requests (cost: mean over the test contexts)."""
+    out = {}
+    for seed, run in raw["runs"].get(strategy, {}).items():
+        ns = run["n"]
+        if n not in ns:
             continue
-        d = json.loads(path.read_text())
-        for key, c in d.get("claims", {}).items():
-            measured, mark = _fmt(c)
-            rows.append({"study": study, "claim": key, "thesis": c.get("thesis", key), "measured": measured,
-                         "mark": mark, "reps": d.get("reps"), "runs_complete": d.get("runs_complete"),
-                         "n_runs": d.get("n_runs")})
+        i = ns.index(n)
+        if metric == "cost":
+            c = run["costs"][i]
+            v = None if c is None else float(np.mean(c))
+        else:
+            v = run[metric][i]
+        if v is not None and math.isfinite(v):
+            out[int(seed)] = float(v)
+    return out
+
+
+def _cost_ns(raw: dict) -> list[int]:
+    ns = set()
+    for runs in raw["runs"].values():
+        for run in runs.values():
+            ns |= {n for n, c in zip(run["n"], run["costs"]) if c is not None}
+    return sorted(ns)
+
+
+def study_comparisons(raw: dict) -> list[dict[str, Any]]:
+    """The comparisons of one study: ``kind`` (claim/guard), ``statement``, ``a``/``b`` as
+    (strategy, n), ``metric``. The physics studies compare the task cost, the proxy studies their
+    task cost (RMS tilt error on the test grid); both compare the mean epistemic entropy too."""
+    dims = int(raw["dims"])
+    ns = [n for n in _cost_ns(raw) if n in _COUNTS]  # the counts the thesis's claims name
+    last = max(ns) if ns else None
+    rows: list[dict[str, Any]] = []
+
+    def add(kind, statement, a, b, metric="cost"):
+        rows.append({"kind": kind, "statement": statement, "a": a, "b": b, "metric": metric})
+
+    add("claim", "ours reduces the epistemic entropy more than random (at 5)", ("ours", 5), ("random", 5),
+        "mean_entropy")
+    for b in ("random", "gp", "conkey19"):
+        add("claim", f"ours beats {b} at 5 requests", ("ours", 5), (b, 5))
+    if dims == 2:
+        add("claim", "5 active < 10 random", ("ours", 5), ("random", 10))
+        add("claim", "10 active < 20 random", ("ours", 10), ("random", 20))
+    for n in ns:
+        if n > 0:
+            add("claim", f"BGMM (ours) beats GP at {n} requests", ("ours", n), ("gp", n))
+    if dims == 3 and last:
+        for b in ("random", "gp", "conkey19"):
+            add("claim", f"ours beats {b} at {last} requests (3D: 'by a very large margin')", ("ours", last), (b, last))
+    # guards (issue 23's "done when"): no significant rise of ours' cost, not significantly worse
+    pos = [n for n in ns]
+    for n0, n1 in zip(pos[:-1], pos[1:]):
+        add("guard", f"ours' cost does not rise from {n0} to {n1} requests", ("ours", n0), ("ours", n1))
+    if ns and 0 in ns:
+        add("claim", f"ours improves on its start (0 vs {last} requests)", ("ours", last), ("ours", 0))
+    for b in ("gp", "conkey19"):
+        for n in ns:
+            if n > 0:
+                add("guard", f"ours not worse than {b} at {n} requests", (b, n), ("ours", n))
     return rows
 
 
-def render(rows: list[dict]) -> str:
+def claim_rows(results_dir: str | Path) -> list[dict[str, Any]]:
+    """Every comparison of every raw study in ``results_dir`` with its statistics, Holm-corrected
+    over the whole table (claims and guards together)."""
+    results_dir = Path(results_dir)
+    files = sorted(results_dir.glob("pouring_active_*_raw.json"))
+    key = {f: f.name[len("pouring_active_"):-len("_raw.json")] for f in files}
+    files.sort(key=lambda f: (_ORDER.index(key[f]) if key[f] in _ORDER else len(_ORDER), key[f]))
+    rows = []
+    for f in files:
+        raw = json.loads(f.read_text())
+        for c in study_comparisons(raw):
+            va = _values(raw, c["a"][0], c["a"][1], c["metric"])
+            vb = _values(raw, c["b"][0], c["b"][1], c["metric"])
+            st = paired(va, vb)
+            if st["p"] is None:
+                continue
+            rows.append({"study": key[f], "label": raw.get("label", key[f]), "n_reps": raw.get("n_reps_complete"),
+                         "setup": raw.get("setup"), "metric_unit": raw.get("cost_unit") if c["metric"] == "cost"
+                         else "nats", **c, "a": f"{c['a'][0]}@{c['a'][1]}", "b": f"{c['b'][0]}@{c['b'][1]}", **st})
+    adj = holm([r["p"] for r in rows]) if rows else []
+    for r, pa in zip(rows, adj):
+        r["p_holm"] = float(pa)
+        sig = bool(pa < ALPHA)
+        r["holds"] = sig if r["kind"] == "claim" else not sig
+    return rows
+
+
+def _g(x: float) -> str:
+    return f"{x:.3g}" if abs(x) < 1e-3 and x != 0 else f"{x:.3f}" if x < 1 else f"{x:.2f}"
+
+
+def render(rows: list[dict[str, Any]]) -> str:
     """Markdown table of :func:`claim_rows`."""
-    out = ["| study | thesis statement | measured (mean ± std over reps) | holds |", "|---|---|---|---|"]
+    m = len(rows)
+    out = [f"Claims of the pouring studies from their raw per-repetition data "
+           f"(`python -m anticipatory.experiments.pouring.report`). Paired one-sided Wilcoxon signed-rank "
+           f"tests over the repetitions (shared seeds and initial demonstrations), Holm-corrected over all "
+           f"{m} rows; ✓ claim: significant at α = {ALPHA}; ✓ guard: the opposite direction is not "
+           f"significant. Δ = median over repetitions of (a − b), 95 % bootstrap CI; r = rank-biserial.", "",
+           "| study | reps | kind | statement | a | b | metric | a mean ± std | b mean ± std | Δ [95 % CI] | r | p "
+           "| p Holm | holds |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        runs = f" ({r['runs_complete']}/{r['n_runs']} runs complete)" if r.get("n_runs") else ""
-        out.append(f"| {r['study']}{runs} | {r['thesis']} (`{r['claim']}`) | {r['measured']} | {r['mark']} |")
+        metric = "entropy (nats)" if r["metric"] == "mean_entropy" else f"cost ({r['metric_unit']})"
+        out.append(
+            f"| {r['label']} | {r['n_pairs']} | {r['kind']} | {r['statement']} | {r['a']} | {r['b']} | {metric} | "
+            f"{r['a_mean']:.2f} ± {r['a_std']:.2f} | {r['b_mean']:.2f} ± {r['b_std']:.2f} | "
+            f"{r['median_diff']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] | {r['rank_biserial']:.2f} | "
+            f"{_g(r['p'])} | {_g(r['p_holm'])} | {'✓' if r['holds'] else '✗'} |")
     return "\n".join(out) + "\n"
 
 
 def main(argv=None) -> str:
     parser = argparse.ArgumentParser(prog="python -m anticipatory.experiments.pouring.report",
-        description=__doc__.splitlines()[0])
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--results", type=Path, default=Path("docs/results"))
-    parser.add_argument("--out", type=Path, default=None, help="markdown file (default: print)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="markdown file (default RESULTS/pouring_claims.md; '-' prints it)")
     args = parser.parse_args(argv)
-    text = render(claim_rows(args.results))
-    if args.out is not None:
-        from anticipatory.lfd.io import atomic_write_bytes
-
-        atomic_write_bytes(args.out, text.encode())
-    else:
+    rows = claim_rows(args.results)
+    text = render(rows)
+    if str(args.out) == "-":
         print(text, end="")
+        return text
+    out = args.out if args.out is not None else args.results / "pouring_claims.md"
+    from anticipatory.lfd.io import atomic_write_bytes, to_jsonable
+
+    atomic_write_bytes(out, text.encode())
+    atomic_write_bytes(out.with_suffix(".json"),
+                       json.dumps(to_jsonable({"alpha": ALPHA, "rows": rows}), indent=1, sort_keys=True).encode())
+    print(f"{len(rows)} rows, {sum(r['holds'] for r in rows)} hold -> {out} (+ .json)")
     return text
 
 

@@ -198,10 +198,18 @@ def test_entropy_falls_with_ours_on_synthetic_task():
     here; the task cost and the held-out trajectory error end lower than they started. (On the 1D
     pouring database the mean rises until the cap reaches 5 components, see docs/results.)"""
     task = SyntheticTiltTask(dims=1, n_candidates=30)
-    sess = ActiveLearningSession.create(task, LoopConfig(strategy="ours", seed=2, n_basis=8))
+    # The GMR-mean readout: this task's ground truth is smooth and unimodal, where blending the
+    # components is what a regressor should do (the default mode readout is for pours that differ
+    # between components, issue 23; with it this run's cost after 6 requests is 1.44 vs 1.09 deg).
+    sess = ActiveLearningSession.create(task, LoopConfig(strategy="ours", seed=2, n_basis=8, readout="mean"))
     sess.run(6)
     ent = [h["mean_entropy"] for h in sess.history]
     assert all(b < a for a, b in zip(ent[2:], ent[3:])), ent
     assert ent[-1] < ent[1]
     assert sess.history[-1]["cost"] < sess.history[0]["cost"]
     assert sess.history[-1]["traj_error"] < sess.history[0]["traj_error"]
+    # The readout changes neither the queries nor the entropies.
+    mode = ActiveLearningSession.create(task, LoopConfig(strategy="ours", seed=2, n_basis=8, readout="mode"))
+    mode.run(6)
+    np.testing.assert_array_equal(mode.contexts, sess.contexts)
+    np.testing.assert_allclose([h["mean_entropy"] for h in mode.history], ent, rtol=1e-12)
