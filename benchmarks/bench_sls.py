@@ -94,7 +94,7 @@ def mug_problem():
 def panda_problem(N: int):
     """The 31-D linearised Panda problem of experiments/sls/pick_place.py at the initial nominal."""
     from anticipatory.control.robots.panda import EEFrame, Panda
-    from anticipatory.control.sls import _linearize  # the iSLS linearisation step (torch.func)
+    from anticipatory.control.sls import linearize  # the iSLS linearisation step (torch.func)
     from anticipatory.experiments.sls.pick_place import NU, PickPlaceTask
 
     model = Panda(ee_frame=EEFrame.GRASP, finger_width=0.04)
@@ -106,7 +106,7 @@ def panda_problem(N: int):
         xs.append(task.f(xs[-1], u[t]).detach())
     x = torch.stack(xs)
     t0 = time.perf_counter()
-    A, B = _linearize(task.f, x, u)
+    A, B = linearize(task.f, x, u)
     t_lin = time.perf_counter() - t0
     q = task.q - precision_matmul(task.Q, x.reshape(-1))
     return A, B, task.Q, task.R, q, t_lin

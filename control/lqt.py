@@ -25,7 +25,13 @@ from dataclasses import dataclass
 
 import torch
 
-from anticipatory.control.validation import check_same_dtype, check_tensor
+from anticipatory.control.validation import (
+    check_batch_shapes,
+    check_dynamics,
+    check_psd,
+    check_same_dtype,
+    check_tensor,
+)
 
 __all__ = [
     "transfer_matrices",
@@ -38,7 +44,6 @@ __all__ = [
     "stationary_lqt",
     "StationaryLQTResult",
     "rollout_affine",
-    "check_psd",
 ]
 
 
@@ -58,63 +63,13 @@ def _control_reference(u_d: torch.Tensor | None, x_d: torch.Tensor, T: int, nu: 
     return u_d
 
 
-def check_psd(name: str, M: torch.Tensor, strict: bool = False, rtol: float = 1e-9) -> None:
-    """Raise ``ValueError`` unless ``M`` ``(*B, n, n)`` is symmetric PSD (PD if ``strict``).
-
-    Symmetry is checked to a relative tolerance; positive (semi)definiteness by a Cholesky
-    factorisation of ``M + jitter I`` (``jitter = rtol * max|diag M|`` for PSD, ``0`` for PD), which
-    costs ``O(n^3 / 3)`` and no eigen-decomposition.
-    """
-    if M.shape[-1] != M.shape[-2]:
-        raise ValueError(f"{name} must be square in its last two dimensions, got shape {tuple(M.shape)}")
-    with torch.no_grad():
-        scale = M.abs().amax(dim=(-2, -1), keepdim=True).clamp_min(torch.finfo(M.dtype).tiny)
-        if ((M - M.transpose(-1, -2)).abs() > 1e-8 * scale).any():
-            raise ValueError(f"{name} must be symmetric")
-        n = M.shape[-1]
-        eye = torch.eye(n, dtype=M.dtype, device=M.device)
-        diag = M.diagonal(dim1=-2, dim2=-1).abs().amax(dim=-1)[..., None, None]
-        jitter = 0.0 if strict else rtol * diag.clamp_min(torch.finfo(M.dtype).tiny)
-        _, info = torch.linalg.cholesky_ex(M + jitter * eye)
-        if (info != 0).any():
-            kind = "positive definite" if strict else "positive semidefinite"
-            raise ValueError(f"{name} must be symmetric {kind} (indefinite precision given)")
-
-
 def _dynamics(
     A: torch.Tensor, B: torch.Tensor, horizon: int | None
 ) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Validate ``A, B`` and return time-varying views ``(*B, T, nx, nx)``, ``(*B, T, nx, nu)`` and ``T``."""
-    _check_tensor("A", A, 2)
-    _check_tensor("B", B, 2)
-    if A.shape[-1] != A.shape[-2]:
-        raise ValueError(f"A must be square (nx, nx) in its last two dimensions, got {tuple(A.shape)}")
-    if B.shape[-2] != A.shape[-1]:
-        raise ValueError(
-            f"B must have shape (..., nx, nu) with nx = {A.shape[-1]} rows matching A, got {tuple(B.shape)}"
-        )
-    if horizon is None:
-        if A.ndim < 3 or B.ndim < 3:
-            raise ValueError(
-                "time-varying A (..., T, nx, nx) and B (..., T, nx, nu) expected when horizon is None; "
-                "pass horizon=T for time-invariant dynamics"
-            )
-        T = A.shape[-3]
-        if B.shape[-3] != T:
-            raise ValueError(
-                f"A and B must have the same number of time steps, got {A.shape[-3]} and {B.shape[-3]}"
-            )
-        At, Bt = A, B
-    else:
-        if not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be a positive int, got {horizon!r}")
-        T = horizon
-        At = A.unsqueeze(-3).expand(*A.shape[:-2], T, *A.shape[-2:])
-        Bt = B.unsqueeze(-3).expand(*B.shape[:-2], T, *B.shape[-2:])
-    batch = torch.broadcast_shapes(At.shape[:-3], Bt.shape[:-3])
-    At = At.expand(*batch, *At.shape[-3:])
-    Bt = Bt.expand(*batch, *Bt.shape[-3:])
-    return At, Bt, T
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
+        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+    return check_dynamics(A, B, horizon, horizon_hint="horizon=T")
 
 
 # --------------------------------------------------------------------------------------------
@@ -246,6 +201,8 @@ def batch_lqt(
         )
     check_same_dtype(A=At, B=Bt, x0=x0, x_d=x_d, Q=Q, R=R, u_d=u_d)
     u_d = _control_reference(u_d, x_d, T, nu)
+    check_batch_shapes(A=At.shape[:-3], x0=x0.shape[:-1], x_d=x_d.shape[:-2], Q=Q.shape[:-2], R=R.shape[:-2],
+                       u_d=u_d.shape[:-2])  # fmt: skip
     if validate:
         check_psd("Q", Q)
         check_psd("R", R, strict=True)
@@ -376,7 +333,7 @@ def riccati_lqt(
     if validate:
         check_psd("Q", Q)
         check_psd("R", R, strict=True)
-    batch = torch.broadcast_shapes(At.shape[:-3], Q.shape[:-3], R.shape[:-3], x_d.shape[:-2], u_d.shape[:-2])
+    batch = check_batch_shapes(A=At.shape[:-3], Q=Q.shape[:-3], R=R.shape[:-3], x_d=x_d.shape[:-2], u_d=u_d.shape[:-2])
     P = Q[..., T - 1, :, :].expand(*batch, nx, nx)
     p = (Q[..., T - 1, :, :] @ x_d[..., T - 1, :].unsqueeze(-1)).squeeze(-1).expand(*batch, nx)
     Ks, ks, Ps, ps = [], [], [P], [p]
@@ -449,7 +406,7 @@ def solve_dare(
     if validate:
         check_psd("Q", Q)
         check_psd("R", R, strict=True)
-    batch = torch.broadcast_shapes(a.shape[:-2], Q.shape[:-2], R.shape[:-2])
+    batch = check_batch_shapes(A=a.shape[:-2], Q=Q.shape[:-2], R=R.shape[:-2])
     eye = torch.eye(nx, dtype=a.dtype, device=a.device)
     Ak = a.expand(*batch, nx, nx)
     Gk = _sym(b @ _chol_solve("R", R, b.transpose(-1, -2))).expand(*batch, nx, nx)

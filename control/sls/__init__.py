@@ -3,6 +3,8 @@ and robust SLS with chance constraints (thesis Chapter 4, Appendix A.3, Section 
 
 This module is the public face; the code lives in modules named for what they hold:
 
+* :mod:`anticipatory.control.sls.common` — the helpers the modules share (stacked dynamics and
+  shape checks, batched mat-vec);
 * :mod:`anticipatory.control.sls.core` — the stacked system (4.1), (4.4) and its conventions (read its
   docstring first), transfer matrices, the column-by-column solve of (A.19)-(A.23)
   (:func:`sls_feedback`), ``K = Φu Φx^{-1}``;
@@ -12,58 +14,51 @@ This module is the public face; the code lives in modules named for what they ho
 * :mod:`anticipatory.control.sls.structured` — the same solve without ``(N*nx)^2`` matrices (``method=
   "structured"``; the Panda at 50 Hz over 8 s, Section 4.4.2);
 * :mod:`anticipatory.control.sls.iterative` — :func:`isls` (Algorithm 5), :class:`QuadraticCost`,
-  :func:`psd_clip`;
+  :func:`psd_clip`, :func:`linearize`;
 * :mod:`anticipatory.control.sls.admm` — robust SLS with chance constraints by ADMM and the LQT-ADMM baseline
   (Section 8.2).
 """
 
 from __future__ import annotations
 
-from anticipatory.control.sls.admm import LQTADMMResult, RobustSLSResult, lqt_admm, project_chance_box, sls_admm
-from anticipatory.control.sls.core import (
-    SLSFeedback,
-    block_lower_mask,
-    delay_operator,
-    feedback_from_responses,
-    sls_feedback,
-    solve_block_columns,
-    stacked_transfer_matrices,
-    trailing_cholesky,
-    trailing_solve,
-)
-from anticipatory.control.sls.esls import ESLSResult, SLSMethod, esls
-from anticipatory.control.sls.iterative import ISLSResult, QuadraticCost, _linearize, isls, psd_clip
-from anticipatory.control.sls.precision import BlockPrecision, Correlation, Viapoint, build_precision, precision_matmul
-from anticipatory.control.sls.structured import structured_esls
+import importlib
 
-__all__ = [
-    "stacked_transfer_matrices",
-    "delay_operator",
-    "trailing_cholesky",
-    "solve_block_columns",
-    "block_lower_mask",
-    "sls_feedback",
-    "SLSFeedback",
-    "trailing_solve",
-    "feedback_from_responses",
-    "esls",
-    "ESLSResult",
-    "SLSMethod",
-    "structured_esls",
-    "Viapoint",
-    "Correlation",
-    "BlockPrecision",
-    "build_precision",
-    "precision_matmul",
-    "QuadraticCost",
-    "isls",
-    "ISLSResult",
-    "psd_clip",
-    "project_chance_box",
-    "sls_admm",
-    "lqt_admm",
-    "RobustSLSResult",
-    "LQTADMMResult",
-]
+# Public names and the submodule that defines each (the one table).
+_EXPORTS: dict[str, str] = {
+    "stacked_transfer_matrices": ".core",
+    "delay_operator": ".core",
+    "trailing_cholesky": ".core",
+    "solve_block_columns": ".core",
+    "block_lower_mask": ".core",
+    "sls_feedback": ".core",
+    "SLSFeedback": ".core",
+    "trailing_solve": ".core",
+    "feedback_from_responses": ".core",
+    "esls": ".esls",
+    "ESLSResult": ".esls",
+    "SLSMethod": ".esls",
+    "structured_esls": ".structured",
+    "Viapoint": ".precision",
+    "Correlation": ".precision",
+    "BlockPrecision": ".precision",
+    "build_precision": ".precision",
+    "precision_matmul": ".precision",
+    "QuadraticCost": ".iterative",
+    "isls": ".iterative",
+    "ISLSResult": ".iterative",
+    "psd_clip": ".iterative",
+    "linearize": ".iterative",
+    "project_chance_box": ".admm",
+    "sls_admm": ".admm",
+    "lqt_admm": ".admm",
+    "RobustSLSResult": ".admm",
+    "LQTADMMResult": ".admm",
+}
 
-_ = _linearize  # kept importable from anticipatory.control.sls for existing callers (benchmarks)
+__all__ = list(_EXPORTS)
+
+# Imported eagerly, not lazily: the function ``esls`` must win over the submodule ``esls`` (importing a
+# submodule binds its name on the package, which would hide a lazy ``__getattr__``).
+for _name, _module in _EXPORTS.items():
+    globals()[_name] = getattr(importlib.import_module(_module, __name__), _name)
+del _name, _module

@@ -11,18 +11,16 @@ from dataclasses import dataclass
 
 import torch
 
-from anticipatory.control.lqt import check_psd, riccati_lqt
+from anticipatory.control.lqt import riccati_lqt
+from anticipatory.control.sls.common import check_stack, stacked_dynamics
 from anticipatory.control.sls.core import (
-    _check_stack,
-    _check_tensor,
-    _dynamics,
     block_lower_mask,
     feedback_from_responses,
     solve_block_columns,
     stacked_transfer_matrices,
     trailing_cholesky,
 )
-from anticipatory.control.validation import check_same_dtype, check_tensor
+from anticipatory.control.validation import check_psd, check_same_dtype, check_tensor
 
 __all__ = ["project_chance_box", "sls_admm", "lqt_admm", "RobustSLSResult", "LQTADMMResult"]
 
@@ -137,16 +135,16 @@ def sls_admm(
     Returns:
         :class:`RobustSLSResult`.
     """
-    At, Bt, N = _dynamics(A, B, horizon)
+    At, Bt, N = stacked_dynamics(A, B, horizon)
     if At.ndim != 3:
         raise ValueError("sls_admm takes unbatched dynamics")
     nx, nu = Bt.shape[-2], Bt.shape[-1]
-    _check_stack("Q", Q, N * nx)
-    _check_stack("R", R, N * nu)
+    check_stack("Q", Q, N * nx)
+    check_stack("R", R, N * nu)
     check_psd("Q", Q)
     check_psd("R", R, strict=True)
-    _check_tensor("w_mean", w_mean, 1)
-    _check_tensor("w_std", w_std, 1)
+    check_tensor("w_mean", w_mean, 1)
+    check_tensor("w_std", w_std, 1)
     if w_mean.shape != (N * nx,) or w_std.shape != (N * nx,):
         raise ValueError(f"w_mean and w_std must have shape ({N * nx},)")
     if (w_std <= 0).any():

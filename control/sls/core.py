@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import torch
 
-from anticipatory.control.lqt import check_psd
-from anticipatory.control.validation import check_tensor
+from anticipatory.control.sls.common import check_stack, stacked_dynamics
+from anticipatory.control.validation import check_psd, check_tensor
 
 __all__ = [
     "stacked_transfer_matrices",
@@ -47,44 +47,6 @@ __all__ = [
     "trailing_solve",
     "feedback_from_responses",
 ]
-
-
-# --------------------------------------------------------------------------------------------
-# validation
-# --------------------------------------------------------------------------------------------
-_check_tensor = check_tensor
-
-
-def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Batched matrix-vector product ``(*B, n, m) x (*B, m) -> (*B, n)``."""
-    return (M @ v.unsqueeze(-1)).squeeze(-1)
-
-
-def _dynamics(A: torch.Tensor, B: torch.Tensor, horizon: int | None) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """Validate and return ``A_t (*B, N-1, nx, nx)``, ``B_t (*B, N-1, nx, nu)`` and ``N``."""
-    _check_tensor("A", A, 2)
-    _check_tensor("B", B, 2)
-    if A.shape[-1] != A.shape[-2]:
-        raise ValueError(f"A must be square (nx, nx) in its last two dimensions, got {tuple(A.shape)}")
-    if B.shape[-2] != A.shape[-1]:
-        raise ValueError(
-            f"B must have shape (..., nx, nu) with nx = {A.shape[-1]} rows matching A, got {tuple(B.shape)}"
-        )
-    if horizon is None:
-        if A.ndim < 3 or B.ndim < 3 or A.shape[-3] != B.shape[-3]:
-            raise ValueError(
-                "time-varying A (..., N-1, nx, nx) and B (..., N-1, nx, nu) with the same number of "
-                "steps are expected when horizon is None; pass horizon=N for time-invariant dynamics"
-            )
-        At, Bt, N = A, B, A.shape[-3] + 1
-    else:
-        if not isinstance(horizon, int) or horizon < 2:
-            raise ValueError(f"horizon must be an int >= 2 (number of stacked time steps N), got {horizon!r}")
-        N = horizon
-        At = A.unsqueeze(-3).expand(*A.shape[:-2], N - 1, *A.shape[-2:])
-        Bt = B.unsqueeze(-3).expand(*B.shape[:-2], N - 1, *B.shape[-2:])
-    batch = torch.broadcast_shapes(At.shape[:-3], Bt.shape[:-3])
-    return At.expand(*batch, *At.shape[-3:]), Bt.expand(*batch, *Bt.shape[-3:]), N
 
 
 # --------------------------------------------------------------------------------------------
@@ -116,7 +78,7 @@ def stacked_transfer_matrices(
         Sx: ``(*B, N*nx, N*nx)`` unit lower block triangular; Su: ``(*B, N*nx, N*nu)`` strictly
         lower block triangular.
     """
-    At, Bt, N = _dynamics(A, B, horizon)
+    At, Bt, N = stacked_dynamics(A, B, horizon)
     nx, nu = Bt.shape[-2], Bt.shape[-1]
     batch = At.shape[:-3]
     eye = torch.eye(nx, dtype=At.dtype, device=At.device).expand(*batch, nx, nx)
@@ -207,12 +169,6 @@ def feedback_from_responses(Phi_x: torch.Tensor, Phi_u: torch.Tensor) -> torch.T
     return torch.linalg.solve_triangular(Phi_x, Phi_u, upper=False, left=False, unitriangular=True)
 
 
-def _check_stack(name: str, M: torch.Tensor, n: int) -> None:
-    _check_tensor(name, M, 2)
-    if M.shape[-2:] != (n, n):
-        raise ValueError(f"{name} must have shape (..., {n}, {n}) (stacked over N time steps), got {tuple(M.shape)}")
-
-
 @dataclass(frozen=True)
 class SLSFeedback:
     """Closed-loop responses of the SLS problem (4.6) and its controller.
@@ -258,15 +214,15 @@ def sls_feedback(
     Returns:
         :class:`SLSFeedback`.
     """
-    _check_tensor("Sx", Sx, 2)
-    _check_tensor("Su", Su, 2)
+    check_tensor("Sx", Sx, 2)
+    check_tensor("Su", Su, 2)
     if Sx.shape[-1] % nx or Sx.shape[-1] != Sx.shape[-2]:
         raise ValueError(f"Sx must be square with a multiple of nx={nx} rows, got {tuple(Sx.shape)}")
     N = Sx.shape[-1] // nx
     if Su.shape[-2:] != (N * nx, N * nu):
         raise ValueError(f"Su must have shape (..., {N * nx}, {N * nu}), got {tuple(Su.shape)}")
-    _check_stack("Q", Q, N * nx)
-    _check_stack("R", R, N * nu)
+    check_stack("Q", Q, N * nx)
+    check_stack("R", R, N * nu)
     if validate:
         check_psd("Q", Q)
         check_psd("R", R, strict=True)

@@ -13,20 +13,12 @@ from dataclasses import dataclass
 
 import torch
 
-from anticipatory.control.lqt import check_psd
 from anticipatory.control.options import Option
-from anticipatory.control.sls.core import (
-    _check_stack,
-    _check_tensor,
-    _dynamics,
-    _mv,
-    sls_feedback,
-    stacked_transfer_matrices,
-    trailing_solve,
-)
+from anticipatory.control.sls.common import check_stack, mv, stacked_dynamics
+from anticipatory.control.sls.core import sls_feedback, stacked_transfer_matrices, trailing_solve
 from anticipatory.control.sls.precision import BlockPrecision, Precision, precision_matmul
 from anticipatory.control.sls.structured import structured_esls
-from anticipatory.control.validation import check_same_dtype
+from anticipatory.control.validation import check_batch_shapes, check_psd, check_same_dtype, check_tensor
 
 __all__ = ["esls", "ESLSResult", "SLSMethod"]
 
@@ -42,7 +34,7 @@ def _block_sparse_mv(M: torch.Tensor, v: torch.Tensor, n: int, transpose: bool) 
         if 2 * nz.numel() <= v.shape[0] // n:
             idx = (nz.unsqueeze(-1) * n + torch.arange(n, device=v.device)).reshape(-1)
             return M[idx].transpose(0, 1) @ v[idx] if transpose else M[:, idx] @ v[idx]
-    return _mv(M.transpose(-1, -2), v) if transpose else _mv(M, v)
+    return mv(M.transpose(-1, -2), v) if transpose else mv(M, v)
 
 
 class SLSMethod(Option):
@@ -136,23 +128,23 @@ class ESLSResult:
             raise ValueError("give at most one of u_d and r")
         if self.F_q is not None:  # dense maps (Section 4.3.2)
             if x_d is not None:
-                k = _mv(self.F_x, x_d.reshape(*x_d.shape[:-2], -1))
+                k = mv(self.F_x, x_d.reshape(*x_d.shape[:-2], -1))
             else:
                 k = _block_sparse_mv(self.F_q, q, self.nx, transpose=False)
             if u_d is not None:
-                k = k + _mv(self.F_u, u_d.reshape(*u_d.shape[:-2], -1))
+                k = k + mv(self.F_u, u_d.reshape(*u_d.shape[:-2], -1))
             elif r is not None:
-                k = k + _mv(self.F_r, r)
+                k = k + mv(self.F_r, r)
             return k
         # structured: k = F_r (Su' q + r) with q = Q x_d, r = R u_d
         if x_d is not None:
             q = precision_matmul(self.Q, x_d.reshape(-1))
         if u_d is not None:
-            r = _mv(self.R, u_d.reshape(-1))
+            r = mv(self.R, u_d.reshape(-1))
         rhs = _block_sparse_mv(self.Su, q, self.nx, transpose=True)
         if r is not None:
             rhs = rhs + r
-        return _mv(self.F_r, rhs)
+        return mv(self.F_r, rhs)
 
     def rollout(
         self,
@@ -173,17 +165,17 @@ class ESLSResult:
         Returns:
             x: ``(*B, N, nx)``; u: ``(*B, N, nu)``.
         """
-        At, Bt, N = _dynamics(A, B, horizon)
+        At, Bt, N = stacked_dynamics(A, B, horizon)
         k = self.k if k is None else k
         nx, nu = self.nx, self.nu
         xs = [x0]
         us = []
         for t in range(N):
             hist = torch.cat(xs, dim=-1)  # (*B, (t+1)*nx)
-            u = _mv(self.K[..., t * nu : (t + 1) * nu, : (t + 1) * nx], hist) + k[..., t * nu : (t + 1) * nu]
+            u = mv(self.K[..., t * nu : (t + 1) * nu, : (t + 1) * nx], hist) + k[..., t * nu : (t + 1) * nu]
             us.append(u)
             if t < N - 1:
-                xn = _mv(At[..., t, :, :], xs[-1]) + _mv(Bt[..., t, :, :], u)
+                xn = mv(At[..., t, :, :], xs[-1]) + mv(Bt[..., t, :, :], u)
                 if w is not None:
                     xn = xn + w[..., t, :]
                 xs.append(xn)
@@ -197,26 +189,26 @@ def _references(
     if (x_d is None) == (q is None):
         raise ValueError("give exactly one of x_d (*B, N, nx) and q (*B, N*nx)")
     if x_d is not None:
-        _check_tensor("x_d", x_d, 2)
+        check_tensor("x_d", x_d, 2)
         if x_d.shape[-2:] != (N, nx):
             raise ValueError(f"x_d must have shape (..., {N}, {nx}), got {tuple(x_d.shape)}")
         xd = x_d.reshape(*x_d.shape[:-2], N * nx)
-        q = precision_matmul(Q, xd) if isinstance(Q, BlockPrecision) else _mv(Q, xd)
+        q = precision_matmul(Q, xd) if isinstance(Q, BlockPrecision) else mv(Q, xd)
     else:
-        _check_tensor("q", q, 1)
+        check_tensor("q", q, 1)
         if q.shape[-1] != N * nx:
             raise ValueError(f"q must have shape (..., {N * nx}), got {tuple(q.shape)}")
     if u_d is not None and r is not None:
         raise ValueError("give at most one of u_d and r")
     if u_d is not None:
-        _check_tensor("u_d", u_d, 2)
+        check_tensor("u_d", u_d, 2)
         if u_d.shape[-2:] != (N, nu):
             raise ValueError(f"u_d must have shape (..., {N}, {nu}), got {tuple(u_d.shape)}")
-        r = _mv(R, u_d.reshape(*u_d.shape[:-2], N * nu))
+        r = mv(R, u_d.reshape(*u_d.shape[:-2], N * nu))
     elif r is None:
         r = q.new_zeros(N * nu)
     else:
-        _check_tensor("r", r, 1)
+        check_tensor("r", r, 1)
         if r.shape[-1] != N * nu:
             raise ValueError(f"r must have shape (..., {N * nu}), got {tuple(r.shape)}")
     return q, r
@@ -260,7 +252,7 @@ def esls(
     Returns:
         :class:`ESLSResult`.
     """
-    At, Bt, N = _dynamics(A, B, horizon)
+    At, Bt, N = stacked_dynamics(A, B, horizon)
     nx, nu = Bt.shape[-2], Bt.shape[-1]
     check_same_dtype(A=At, B=Bt, Q=Q.diag if isinstance(Q, BlockPrecision) else Q, R=R, x_d=x_d, u_d=u_d, q=q, r=r)
     method = SLSMethod.parse(method, "method")
@@ -273,9 +265,14 @@ def esls(
         if not structured:
             Q = Q.to_dense()
     else:
-        _check_stack("Q", Q, N * nx)
-    _check_stack("R", R, N * nu)
+        check_stack("Q", Q, N * nx)
+    check_stack("R", R, N * nu)
+    shapes = {"A": At.shape[:-3], "Q": Q.shape[:-2], "R": R.shape[:-2]}
+    for name, v, nd in (("x_d", x_d, 2), ("q", q, 1), ("u_d", u_d, 2), ("r", r, 1)):
+        if torch.is_tensor(v):
+            shapes[name] = v.shape[:-nd]
     q, r = _references(N, nx, nu, Q, R, x_d, u_d, q, r)
+    check_batch_shapes(**shapes)  # a ValueError naming the argument, not torch's RuntimeError deep inside
     if structured:
         if At.ndim != 3 or (not isinstance(Q, BlockPrecision) and Q.ndim != 2) or R.ndim != 2 or q.ndim != 1:
             raise ValueError("method='structured' takes unbatched A (N-1, nx, nx), B, Q, R, q and r")
@@ -293,12 +290,12 @@ def esls(
     Sx, Su = stacked_transfer_matrices(At, Bt)
     fb = sls_feedback(Sx, Su, Q, R, nx, nu, validate=validate)
     U, K = fb.U, fb.K
-    rhs = _mv(Su.transpose(-1, -2), q) + r  # (*B, N*nu): Su'Q x_d + R u_d
+    rhs = mv(Su.transpose(-1, -2), q) + r  # (*B, N*nu): Su'Q x_d + R u_d
     batch = torch.broadcast_shapes(U.shape[:-2], rhs.shape[:-1])
     Ub = U.expand(*batch, *U.shape[-2:])
     d_u = trailing_solve(Ub, rhs.expand(*batch, rhs.shape[-1]).unsqueeze(-1)).squeeze(-1)  # (A.26)
-    d_x = _mv(Su, d_u)  # (A.27)
-    k = d_u - _mv(K, d_x)  # k = (I - K Su) d_u
+    d_x = mv(Su, d_u)  # (A.27)
+    k = d_u - mv(K, d_x)  # k = (I - K Su) d_u
     F_x = F_u = F_q = F_r = None
     if adaptation:
         eye = torch.eye(N * nu, dtype=U.dtype, device=U.device).expand(*batch, N * nu, N * nu)

@@ -14,12 +14,12 @@ from dataclasses import dataclass, field
 
 import torch
 
-from anticipatory.control.lqt import check_psd
-from anticipatory.control.sls.core import _check_stack, _check_tensor, _mv
+from anticipatory.control.sls.common import check_stack, mv
 from anticipatory.control.sls.esls import ESLSResult, SLSMethod, esls
 from anticipatory.control.sls.precision import BlockPrecision, Precision, precision_matmul
+from anticipatory.control.validation import check_psd, check_tensor
 
-__all__ = ["QuadraticCost", "isls", "ISLSResult", "psd_clip"]
+__all__ = ["QuadraticCost", "isls", "ISLSResult", "psd_clip", "linearize"]
 
 
 def _qmv(Q: Precision, v: torch.Tensor) -> torch.Tensor:
@@ -27,7 +27,7 @@ def _qmv(Q: Precision, v: torch.Tensor) -> torch.Tensor:
     if isinstance(Q, BlockPrecision):
         flat = v.reshape(-1, v.shape[-1])  # (b, N*nx)
         return Q.matmul(flat.transpose(0, 1)).transpose(0, 1).reshape(v.shape)
-    return _mv(Q, v)
+    return mv(Q, v)
 
 
 class _PSDClip(torch.autograd.Function):
@@ -97,7 +97,7 @@ class QuadraticCost:
         """Value for ``x`` ``(*B, N, nx)``, ``u`` ``(*B, N, nu)``; returns ``(*B,)``."""
         xs = x.reshape(*x.shape[:-2], -1)
         us = u.reshape(*u.shape[:-2], -1)
-        quad = (xs * (_qmv(self.Q, xs) - 2 * self.q)).sum(-1) + (us * (_mv(self.R, us) - 2 * self.r)).sum(-1)
+        quad = (xs * (_qmv(self.Q, xs) - 2 * self.q)).sum(-1) + (us * (mv(self.R, us) - 2 * self.r)).sum(-1)
         return quad + self.const
 
 
@@ -157,7 +157,7 @@ class ISLSResult:
                 dr = None
             return self.controller.k + self.controller.adapt(q=dq, r=dr)
         Qx = _qmv(cost.Q, self.x.reshape(-1)) if self.Qx is None else self.Qx
-        Ru = _mv(cost.R, self.u.reshape(-1)) if self.Ru is None else self.Ru
+        Ru = mv(cost.R, self.u.reshape(-1)) if self.Ru is None else self.Ru
         return self.controller.adapt(q=cost.q - Qx, r=cost.r - Ru)
 
     def rollout(
@@ -176,7 +176,7 @@ def _closed_loop(f, x0, x_hat, u_hat, K, k, w=None):
     nu = u_hat.shape[-1]
     xs, us, dxs = [x0], [], [x0 - x_hat[0]]
     for t in range(N):
-        du = _mv(K[t * nu : (t + 1) * nu, : (t + 1) * nx], torch.cat(dxs)) + k[t * nu : (t + 1) * nu]
+        du = mv(K[t * nu : (t + 1) * nu, : (t + 1) * nx], torch.cat(dxs)) + k[t * nu : (t + 1) * nu]
         u = u_hat[t] + du
         us.append(u)
         if t < N - 1:
@@ -195,7 +195,7 @@ def _rollout_open(f, x0, u):
     return torch.stack(xs)
 
 
-def _linearize(f, x, u):
+def linearize(f, x, u):
     """Jacobians ``A_t = df/dx``, ``B_t = df/du`` at ``(x_t, u_t)``, ``t = 0..N-2``, by ``torch.func``.
 
     ``f`` must map ``(nx,), (nu,) -> (nx,)``; it is vmapped over time. If ``f`` is not vmap-able,
@@ -235,7 +235,7 @@ def _quadratize(cost, x, u):
     """
     xs, us = x.reshape(-1), u.reshape(-1)
     if isinstance(cost, QuadraticCost):
-        return cost.Q, cost.q - _qmv(cost.Q, xs), cost.R, cost.r - _mv(cost.R, us)
+        return cost.Q, cost.q - _qmv(cost.Q, xs), cost.R, cost.r - mv(cost.R, us)
     N, nx = x.shape
     nu = u.shape[-1]
 
@@ -298,8 +298,8 @@ def isls(
     (4.10)-(4.11) is then exact to second order); for nonlinear ``f`` it is the Gauss-Newton
     approximation that drops the ``λ'∇²f`` terms, as iLQR's.
     """
-    _check_tensor("x0", x0, 1)
-    _check_tensor("u_init", u_init, 2)
+    check_tensor("x0", x0, 1)
+    check_tensor("u_init", u_init, 2)
     if not callable(f):
         raise TypeError("f must be callable f(x, u) -> x_next")
     if not (isinstance(cost, QuadraticCost) or callable(cost)):
@@ -314,8 +314,8 @@ def isls(
             if cost.Q.shape != (N * nx, N * nx):
                 raise ValueError(f"cost.Q must have shape ({N * nx}, {N * nx}), got {tuple(cost.Q.shape)}")
         else:
-            _check_stack("cost.Q", cost.Q, N * nx)
-        _check_stack("cost.R", cost.R, N * nu)
+            check_stack("cost.Q", cost.Q, N * nx)
+        check_stack("cost.R", cost.R, N * nu)
         if validate:
             check_psd("cost.Q", cost.Q.diag if isinstance(cost.Q, BlockPrecision) else cost.Q)
             check_psd("cost.R", cost.R, strict=True)
@@ -335,7 +335,7 @@ def isls(
     for it in range(1, max_iter + 1):
         iterations = it
         t0 = time.perf_counter()
-        A, B = _linearize(f, x, u)
+        A, B = linearize(f, x, u)
         Q, q, R, r = _quadratize(cost, x, u)
         ctrl = None  # free the previous controller before the new solve (memory at large N)
         ctrl = esls(A, B, Q, R, q=q, r=r, validate=False, method=method)
@@ -361,14 +361,14 @@ def isls(
             converged = True
             break
     # final controller at the returned nominal, with the adaptation maps (Section 4.3.2)
-    A, B = _linearize(f, x, u)
+    A, B = linearize(f, x, u)
     Q, q, R, r = _quadratize(cost, x, u)
     ctrl = None
     ctrl = esls(A, B, Q, R, q=q, r=r, adaptation=True, validate=False, method=method)
     return ISLSResult(
         x=x, u=u, controller=ctrl, cost=c, converged=converged, iterations=iterations, history=history,
         n_rollouts=n_roll, times=times, Qx=_qmv(Q, x.reshape(-1)) if isinstance(cost, QuadraticCost) else None,
-        Ru=_mv(R, u.reshape(-1)) if isinstance(cost, QuadraticCost) else None,
+        Ru=mv(R, u.reshape(-1)) if isinstance(cost, QuadraticCost) else None,
         q_solve=cost.q if isinstance(cost, QuadraticCost) else None,
         r_solve=cost.r if isinstance(cost, QuadraticCost) else None,
     )  # fmt: skip

@@ -15,8 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from anticipatory.control.lqt import check_psd
-from anticipatory.control.validation import check_tensor
+from anticipatory.control.validation import check_psd, check_tensor
 
 __all__ = ["Viapoint", "Correlation", "BlockPrecision", "build_precision", "precision_matmul"]
 

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 
 import torch
 
-from anticipatory.control.sls.core import _mv, trailing_cholesky, trailing_solve
+from anticipatory.control.sls.common import mv
+from anticipatory.control.sls.core import trailing_cholesky, trailing_solve
 from anticipatory.control.sls.precision import Precision, precision_matmul
 
 __all__ = ["StructuredSolve", "structured_esls", "su_matmul", "su_transpose_matvec", "transfer_su"]
@@ -212,7 +213,7 @@ def structured_esls(
     del P
     rhs = su_transpose_matvec(At, Bt, q) + r  # Su'q + r
     d_u = trailing_solve(U, rhs.unsqueeze(-1)).squeeze(-1)  # (A.26)
-    d_x = _mv(Su, d_u)  # (A.27)
+    d_x = mv(Su, d_u)  # (A.27)
     k = torch.linalg.solve_triangular(IM, d_u.unsqueeze(-1), upper=False, unitriangular=True).squeeze(-1)
     F_r = F_u = None
     if adaptation:

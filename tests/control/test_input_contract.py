@@ -52,3 +52,47 @@ def test_lqt_admm_nan_x0_dtype_and_shapes(lq):
     res = lqt_admm(A, B, Qb, Rb, xd + 1.0, x0, -0.5, 0.5, T)
     assert res.converged and float(res.u.abs().max()) <= 0.5 + 1e-6
 
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 24: mismatched batch shapes gave torch's RuntimeError ("The size of tensor a (3) must
+# match the size of tensor b (4)") without the argument's name
+# ---------------------------------------------------------------------------------------------
+
+
+def test_batch_lqt_mismatched_batch_shapes_name_the_argument(lq):
+    A, B, Q, R, xd = lq
+    A3, B3 = A.expand(3, 2, 2), B.expand(3, 2, 1)
+    with pytest.raises(ValueError, match=r"x0 has batch shape \(4,\)"):
+        batch_lqt(A3, B3, torch.zeros(4, 2, dtype=f64), xd, Q, R, horizon=T)
+    with pytest.raises(ValueError, match=r"x_d has batch shape \(4,\)"):
+        batch_lqt(A, B, torch.zeros(3, 2, dtype=f64), torch.zeros(4, T, 2, dtype=f64), Q, R, horizon=T)
+    with pytest.raises(ValueError, match=r"Q has batch shape \(4,\)"):
+        batch_lqt(A3, B3, torch.zeros(3, 2, dtype=f64), xd, Q.expand(4, 2 * T, 2 * T), R, horizon=T)
+    res = batch_lqt(A3, B3, torch.zeros(3, 2, dtype=f64), xd, Q, R, horizon=T)  # broadcasting batches: fine
+    assert res.u.shape == (3, T, 1)
+
+
+def test_riccati_lqt_mismatched_batch_shapes_name_the_argument(lq):
+    from anticipatory.control.lqt import riccati_lqt
+
+    A, B, _, _, xd = lq
+    Qb = torch.eye(2, dtype=f64).expand(T, 2, 2)
+    Rb = torch.eye(1, dtype=f64).expand(T, 1, 1)
+    with pytest.raises(ValueError, match=r"x_d has batch shape \(4,\)"):
+        riccati_lqt(A.expand(3, 2, 2), B.expand(3, 2, 1), Qb, Rb, torch.zeros(4, T, 2, dtype=f64), horizon=T)
+    with pytest.raises(ValueError, match=r"R has batch shape \(4,\)"):
+        riccati_lqt(A.expand(3, 2, 2), B.expand(3, 2, 1), Qb, Rb.expand(4, T, 1, 1), xd, horizon=T)
+    assert riccati_lqt(A.expand(3, 2, 2), B.expand(3, 2, 1), Qb, Rb, xd, horizon=T).K.shape == (3, T, 1, 2)
+
+
+def test_esls_mismatched_batch_shapes_name_the_argument(lq):
+    A, B, Q, R, xd = lq
+    A3, B3 = A.expand(3, 2, 2), B.expand(3, 2, 1)
+    with pytest.raises(ValueError, match=r"Q has batch shape \(4,\)"):
+        esls(A3, B3, Q.expand(4, 2 * T, 2 * T), R, x_d=xd, horizon=T)
+    with pytest.raises(ValueError, match=r"x_d has batch shape \(4,\)"):
+        esls(A3, B3, Q, R, x_d=torch.zeros(4, T, 2, dtype=f64), horizon=T)
+    with pytest.raises(ValueError, match=r"r has batch shape \(2,\)"):
+        esls(A3, B3, Q, R, x_d=xd, r=torch.zeros(2, T, dtype=f64), horizon=T)
+    assert esls(A3, B3, Q, R, x_d=xd, horizon=T).K.shape == (3, 2 * T // 2, 2 * T)
