@@ -90,7 +90,7 @@ def summarize(plan: PushPlan) -> dict:
     }
 
 
-def _figure(results: dict, methods: list[str], n_curves: int):
+def _figure(results: dict, methods: list[str], n_curves: int, solver: dict | None = None):
     use_agg()
     import matplotlib.pyplot as plt
 
@@ -102,7 +102,8 @@ def _figure(results: dict, methods: list[str], n_curves: int):
               label="thesis Table 6.1")  # fmt: skip
     ax[0].set_xticks(x, [LABELS[m] for m in methods])
     ax[0].set_ylabel("success rate [%]")
-    ax[0].set_title("(a) Table 6.1: success (|x|,|y| < 1 cm, |θ| < 5°)")
+    variant = ", ".join(f"{k} {v:g}" for k, v in (solver or {}).items() if k in SOLVER and SOLVER[k] != v)
+    ax[0].set_title("(a) Table 6.1: success (|x|,|y| < 1 cm, |θ| < 5°)" + (f"\nvariant: {variant}" if variant else ""))
     ax[0].legend()
     colors = {"ddp": "gray", "ds": "C0", "dc": "C1", "ws": "C2"}
     for m in methods:
@@ -164,7 +165,7 @@ def merge(paths: list, out) -> dict:
     metrics = {"config": config, "results": results, "thesis": THESIS, "merged_from": sources,
                "wall_s": sum(r["wall_s"] for r in runs)}  # fmt: skip
     metrics["ordering"] = ordering(results)
-    save_results(out, NAME, metrics, _figure(results, order, min(10, config["n_targets"])))
+    save_results(out, NAME, metrics, _figure(results, order, min(10, config["n_targets"]), config["solver"]))
     return metrics
 
 
@@ -222,7 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
         metrics = {"config": config, "results": results, "thesis": THESIS, "wall_s": time.perf_counter() - start}
         save_results(args.out, NAME, metrics)  # partial results after every method
     metrics["ordering"] = ordering(results)
-    save_results(args.out, NAME, metrics, _figure(results, order, min(10, n)))
+    save_results(args.out, NAME, metrics, _figure(results, order, min(10, n), solver))
     return metrics
 
 

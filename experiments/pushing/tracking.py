@@ -283,6 +283,7 @@ def _figure(m: dict):
     for ax, name in zip(axes, names):
         v = m["variants"][name]
         tag = f"{name}: d₀ = {100 * v['corner_margin_m']:.1f} cm, c = {100 * v['model_c_m']:.1f} cm"
+        tag += "" if m["config"].get("project_contact", True) else ", variant: plain Euler plan"
         for col, kind, where in ((0, "model", "model as plant"), (2, "pybullet", "PyBullet")):
             for j, (r, rows) in enumerate(v["sweeps"][kind].items()):
                 xm = [100 * s["x_M"] for s in rows]
