@@ -76,6 +76,7 @@ __all__ = [
     "QuadraticRunningCost",
     "QuadraticTerminalCost",
     "ilqr",
+    "graph_gains",
     "rollout",
     "trajectory_cost",
 ]
@@ -236,6 +237,9 @@ def _check_inputs(x0: Tensor, u_init: Tensor) -> None:
         raise ValueError(f"x0 must have shape (*B, n), got {tuple(x0.shape)}")
     if u_init.ndim < 2 or u_init.shape[-2] < 1:
         raise ValueError(f"u_init must have shape (*B, T, m) with T >= 1, got {tuple(u_init.shape)}")
+    if x0.ndim >= 1 and any(d == 0 for d in x0.shape[:-1]):
+        raise ValueError(f"x0 must hold at least one problem: its batch shape *B of (*B, n) is empty, got "
+                         f"{tuple(x0.shape)}")  # fmt: skip
     if u_init.shape[:-2] != x0.shape[:-1]:
         raise ValueError(
             f"x0 (*B, n) and u_init (*B, T, m) must share the batch shape *B, got "
@@ -370,6 +374,7 @@ def ilqr(
         derivs = p.derivatives(res.x, res.u)
         K, k, *_ = p.backward(derivs, res.u, p.final_mu, p.last_side)
         res.K, res.k = K, k
+        p.compiled = use_compiled
     res.x = res.x.reshape(*batch, T + 1, n)
     res.u = res.u.reshape(*batch, T, m)
     res.K = res.K.reshape(*batch, T, m, n).contiguous()  # shared gains arrive as a zero-stride view
@@ -378,6 +383,24 @@ def ilqr(
         setattr(res, name, getattr(res, name).reshape(batch))
     res.history = [{key: v.reshape(batch) for key, v in h.items()} for h in res.history]
     return res
+
+
+def graph_gains(dynamics: Dynamics, running_cost: RunningCost, terminal_cost: TerminalCost, x: Tensor, u: Tensor,
+                mu: Tensor, bounds: tuple[Tensor, Tensor] | None = None, jacobians: Jacobians | None = None,
+                terminal_vmap: bool = True) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """The gains ``K (N, T, m, n)``, ``k (N, T, m)`` of Eq. (6.3) at a nominal ``x (N, T+1, n)``,
+    ``u (N, T, m)`` by :func:`ilqr`'s backward pass in torch (unregularised where ``Q_uu ≻ 0``, else
+    with the Levenberg term ``μ (N,)``; ``bounds`` each ``(N, T, m)`` or None), graph-connected to
+    ``x``, ``u`` and the tensors the callables close over."""
+    p = _Problem(dynamics, running_cost, terminal_cost, jacobians, terminal_vmap, bounds, False)
+    derivs = p.derivatives(x, u)
+    # μ = 0 where Q_uu ≻ 0: the gains are then a function of the solution alone (the solver's final μ
+    # depends on its iteration path, and d/dθ of a path-dependent μ is not defined); else the given μ.
+    K, k, _, _, ok = p.backward(derivs, u, torch.zeros_like(mu))
+    if not bool(ok.all()):
+        K2, k2, *_ = p.backward(derivs, u, torch.where(ok, torch.zeros_like(mu), mu))
+        K, k = K2, k2
+    return K, k
 
 
 def _use_compiled(recursion: str, device: torch.device) -> bool:

@@ -76,6 +76,8 @@ import torch
 from torch import Tensor
 from torch.func import hessian, jacrev, vmap
 
+from anticipatory.control.ilqr import _bounds as _ilqr_bounds
+from anticipatory.control.ilqr import graph_gains as _ilqr_gains
 from anticipatory.control.ilqr import ilqr as _ilqr
 from anticipatory.control.ilqr import rollout as _ilqr_rollout
 from anticipatory.control.ilqr import trajectory_cost as _trajectory_cost
@@ -92,6 +94,9 @@ __all__ = [
     "shooting_differentiable",
     "shooting_implicit",
     "lq_adjoint",
+    "lq_factor",
+    "lq_solve",
+    "DegenerateSolutionError",
 ]
 
 Dynamics = Callable[[Tensor, Tensor], Tensor]
@@ -117,10 +122,11 @@ class DifferentiableSolution:
         x: states, graph-connected; iLQR ``(*B, T+1, n)`` (``x_0`` first), shooting ``(*B, T, dx)``
             (``x_1 … x_T``, as :class:`~anticipatory.control.shooting.ShootingResult`).
         u: controls ``(*B, T, m)``, graph-connected.
-        K, k: the solver's feedback gains (iLQR, detached; ``None`` for shooting).
+        K, k: the feedback gains of Eq. (6.3) at the solution (iLQR: ``(*B, T, m, n)``, ``(*B, T, m)``,
+            graph-connected when grad mode is on; ``None`` for shooting).
         converged: ``(*B,)`` bool, from the solver.
-        stationarity: ``(*B,)`` max-norm of the KKT stationarity residual at the solution (the
-            implicit gradient is exact only when it is ≈ 0); NaN for ``"unroll"``.
+        stationarity: ``(*B,)`` max-norm of the KKT stationarity residual at the solution, over the
+            free components (the implicit gradient is exact only when it is ≈ 0); NaN for ``"unroll"``.
         mode: the :class:`GradMode` used.
         solution: the solver's own result (:class:`~anticipatory.control.ilqr.ILQRResult` or
             :class:`~anticipatory.control.shooting.ShootingResult`).
@@ -161,61 +167,114 @@ def _grads(S: Tensor, inputs: Sequence[Tensor]) -> list[Tensor]:
 
 
 # ============================================================================ LQ adjoint
-def lq_adjoint(
-    A: Tensor, B: Tensor, H: Tensor, HT: Tensor, gx: Tensor, gu: Tensor, name: str = "KKT"
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Solve the equality-constrained LQ problem of a KKT system by a Riccati recursion.
+def _reduce(B: Tensor, H: Tensor, free: Tensor | None) -> tuple[Tensor, Tensor]:
+    """Fix the controls with ``free = False`` at zero: ``B D`` and ``H`` with the fixed rows/columns
+    of its control block replaced by identity (``D`` the free-set selector, ``free (N, T, m)``)."""
+    if free is None:
+        return B, H
+    n = B.shape[-2]
+    f = free.to(B.dtype)
+    fz = torch.cat([torch.ones_like(f[..., :1]).expand(*f.shape[:-1], n), f], -1)  # (N, T, n+m)
+    Hr = H * (fz.unsqueeze(-1) * fz.unsqueeze(-2))
+    eye_u = torch.diag_embed(torch.cat([torch.zeros_like(fz[..., :n]), 1 - f], -1))  # fixed controls: 1
+    return B * f.unsqueeze(-2), Hr + eye_u
 
-    ``min_δ ½ Σ_t δz_tᵀ H_t δz_t + ½ δx_Tᵀ H_T δx_T − Σ_t (g_{x,t}ᵀ δx_t + g_{u,t}ᵀ δu_t)``
-    s.t. ``δx_{t+1} = A_t δx_t + B_t δu_t``, ``δx_0 = 0``, with ``δz_t = [δx_t; δu_t]``.
-    Its stationarity conditions are ``[[H, Jᵀ], [J, 0]] [δz; ν] = [g; 0]`` (``H`` block diagonal in
-    time, ``J`` the linearised dynamics), i.e. one solve with the OCP's KKT matrix.
+
+def lq_factor(A: Tensor, B: Tensor, H: Tensor, HT: Tensor, name: str = "KKT",
+              free: Tensor | None = None) -> tuple[Tensor, ...]:  # fmt: skip
+    """The right-hand-side-independent half of :func:`lq_adjoint`: the Riccati sweep of the LQ
+    problem's Hessian, checking the second-order sufficient condition at every step.
 
     Args:
-        A: ``(N, T, n, n)``; B: ``(N, T, n, m)``; H: ``(N, T, n+m, n+m)``; HT: ``(N, n, n)``;
-        gx: ``(N, T+1, n)`` (t = 0 … T); gu: ``(N, T, m)``.
+        A ``(N, T, n, n)``, B ``(N, T, n, m)``, H ``(N, T, n+m, n+m)``, HT ``(N, n, n)``: as for
+        :func:`lq_adjoint`; free: ``(N, T, m)`` bool or None — controls with ``False`` are fixed at
+        zero (active bounds), so the factor is that of the reduced KKT system.
 
     Returns:
-        ``dx (N, T+1, n)`` (``dx_0 = 0``), ``du (N, T, m)``, ``nu (N, T+1, n)``: the multipliers,
-        ``ν_0`` of ``δx_0 = 0`` and ``ν_{t+1}`` of step t's dynamics (``ν_t = V_t δx_t + v_t``).
+        An opaque tuple for :func:`lq_solve`.
+
+    Raises:
+        ValueError: the reduced Hessian is not positive definite at some step.
     """
+    B, H = _reduce(B, H, free)
     N, T, n, m = B.shape
-    V, v = HT, -gx[:, T]  # value-to-go of the LQ problem: ½ δxᵀVδx + vᵀδx
-    Ks, ks, Vs, vs = [], [], [V], [v]
+    V = HT
+    Ls, Qus, Vs = [], [], [V]
     for t in range(T - 1, -1, -1):
         At, Bt, Ht = A[:, t], B[:, t], H[:, t]
         VA, VB = V @ At, V @ Bt
-        Qxx = Ht[:, :n, :n] + At.transpose(-1, -2) @ VA
-        Qux = Ht[:, n:, :n] + Bt.transpose(-1, -2) @ VA
-        Quu = Ht[:, n:, n:] + Bt.transpose(-1, -2) @ VB
-        qx = -gx[:, t] + (At.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
-        qu = -gu[:, t] + (Bt.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
-        L, info = torch.linalg.cholesky_ex(0.5 * (Quu + Quu.transpose(-1, -2)))
+        Qxx = Ht[:, :n, :n] + At.mT @ VA
+        Qux = Ht[:, n:, :n] + Bt.mT @ VA
+        Quu = Ht[:, n:, n:] + Bt.mT @ VB
+        L, info = torch.linalg.cholesky_ex(0.5 * (Quu + Quu.mT))
         if bool((info != 0).any()):
             raise ValueError(
                 f"{name}: the reduced Hessian is not positive definite at step {t} (the solution is not a "
                 "strict local minimum, or it has not converged); implicit differentiation is not valid here, "
                 "use mode='unroll'"
             )
-        sol = -torch.cholesky_solve(torch.cat([Qux, qu.unsqueeze(-1)], -1), L)  # [K | k] (N, m, n+1)
-        Kt, kt = sol[..., :n], sol[..., n]
-        V = Qxx + Qux.transpose(-1, -2) @ Kt
-        V = 0.5 * (V + V.transpose(-1, -2))
-        v = qx + (Qux.transpose(-1, -2) @ kt.unsqueeze(-1)).squeeze(-1)
-        Ks.append(Kt)
-        ks.append(kt)
+        Kt = -torch.cholesky_solve(Qux, L)
+        V = Qxx + Qux.mT @ Kt
+        V = 0.5 * (V + V.mT)
+        Ls.append(L)
+        Qus.append(Qux)
         Vs.append(V)
+    return A, B, free, Ls[::-1], Qus[::-1], Vs[::-1]
+
+
+def lq_solve(fac: tuple[Tensor, ...], gx: Tensor, gu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Solve the LQ problem of :func:`lq_adjoint` for a right-hand side, given :func:`lq_factor`'s
+    factor. gx ``(N, T+1, n)``, gu ``(N, T, m)``; returns ``dx, du, nu`` as :func:`lq_adjoint`."""
+    A, B, free, Ls, Qus, Vs = fac
+    N, T, n, m = B.shape
+    if free is not None:
+        gu = gu * free.to(gu.dtype)
+    v = -gx[:, T]
+    ks, vs = [], [v]
+    for t in range(T - 1, -1, -1):
+        qx = -gx[:, t] + (A[:, t].mT @ v.unsqueeze(-1)).squeeze(-1)
+        qu = -gu[:, t] + (B[:, t].mT @ v.unsqueeze(-1)).squeeze(-1)
+        kt = -torch.cholesky_solve(qu.unsqueeze(-1), Ls[t]).squeeze(-1)
+        v = qx + (Qus[t].mT @ kt.unsqueeze(-1)).squeeze(-1)
+        ks.append(kt)
         vs.append(v)
-    Ks, ks, Vs, vs = Ks[::-1], ks[::-1], Vs[::-1], vs[::-1]  # index t = 0 … T (V, v), 0 … T−1 (K, k)
+    ks, vs = ks[::-1], vs[::-1]  # index t = 0 … T−1 (k), 0 … T (v)
     dx = [gx.new_zeros(N, n)]
     du = []
     for t in range(T):
-        dut = (Ks[t] @ dx[-1].unsqueeze(-1)).squeeze(-1) + ks[t]
+        Kt = -torch.cholesky_solve(Qus[t], Ls[t])
+        dut = (Kt @ dx[-1].unsqueeze(-1)).squeeze(-1) + ks[t]
         du.append(dut)
         dx.append((A[:, t] @ dx[-1].unsqueeze(-1)).squeeze(-1) + (B[:, t] @ dut.unsqueeze(-1)).squeeze(-1))
     dx_t = torch.stack(dx, 1)
     nu = torch.stack([(Vs[t] @ dx[t].unsqueeze(-1)).squeeze(-1) + vs[t] for t in range(T + 1)], 1)
-    return dx_t, torch.stack(du, 1), nu
+    du_t = torch.stack(du, 1)
+    if free is not None:
+        du_t = du_t * free.to(du_t.dtype)  # exactly zero on the fixed controls
+    return dx_t, du_t, nu
+
+
+def lq_adjoint(
+    A: Tensor, B: Tensor, H: Tensor, HT: Tensor, gx: Tensor, gu: Tensor, name: str = "KKT",
+    free: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    """Solve the equality-constrained LQ problem of a KKT system by a Riccati recursion.
+
+    ``min_δ ½ Σ_t δz_tᵀ H_t δz_t + ½ δx_Tᵀ H_T δx_T − Σ_t (g_{x,t}ᵀ δx_t + g_{u,t}ᵀ δu_t)``
+    s.t. ``δx_{t+1} = A_t δx_t + B_t δu_t``, ``δx_0 = 0``, with ``δz_t = [δx_t; δu_t]``
+    (and ``δu_{t,i} = 0`` where ``free[t, i]`` is False: the active control bounds).
+    Its stationarity conditions are ``[[H, Jᵀ], [J, 0]] [δz; ν] = [g; 0]`` (``H`` block diagonal in
+    time, ``J`` the linearised dynamics), i.e. one solve with the OCP's (reduced) KKT matrix.
+
+    Args:
+        A: ``(N, T, n, n)``; B: ``(N, T, n, m)``; H: ``(N, T, n+m, n+m)``; HT: ``(N, n, n)``;
+        gx: ``(N, T+1, n)`` (t = 0 … T); gu: ``(N, T, m)``; free: ``(N, T, m)`` bool or None.
+
+    Returns:
+        ``dx (N, T+1, n)`` (``dx_0 = 0``), ``du (N, T, m)``, ``nu (N, T+1, n)``: the multipliers,
+        ``ν_0`` of ``δx_0 = 0`` and ``ν_{t+1}`` of step t's dynamics (``ν_t = V_t δx_t + v_t``).
+    """
+    return lq_solve(lq_factor(A, B, H, HT, name, free), gx, gu)
 
 
 # ============================================================================ iLQR
@@ -239,7 +298,7 @@ def _ilqr_terms(dynamics, running_cost, terminal_cost, x, u, terminal_vmap):
         lam.append(gx[:, t] + (A[:, t].transpose(-1, -2) @ lam[-1].unsqueeze(-1)).squeeze(-1))
     lam_next = torch.stack(lam[::-1], 1)  # (N, T, n): λ_{t+1}, t = 0 … T−1
     resid = gu + (B.transpose(-1, -2) @ lam_next.unsqueeze(-1)).squeeze(-1)  # ∇_u L (N, T, m)
-    return A, B, lam_next, resid
+    return A, B, lam_next, resid, torch.cat([gx, gT.unsqueeze(1)], 1), gu
 
 
 def _ilqr_hessians(dynamics, running_cost, terminal_cost, x, u, lam_next, second_order, terminal_vmap):
@@ -284,9 +343,9 @@ class _ILQRImplicit(torch.autograd.Function):
         n = x.shape[-1]
         x_bar = torch.zeros_like(x) if x_bar is None else x_bar
         u_bar = torch.zeros_like(u) if u_bar is None else u_bar
-        A, B, lam_next = sp["A"], sp["B"], sp["lam_next"]
-        H, HT = sp["H"], sp["HT"]
-        dx, du, nu = lq_adjoint(A, B, H, HT, x_bar, u_bar, name="iLQR KKT")
+        lam_next = sp["lam_next"]
+        # The reduced KKT system (active bounds fixed, their multipliers θ-independent: they drop out).
+        dx, du, nu = lq_solve(sp["fac"], x_bar, u_bar)
         inputs = (ctx.x0, *ctx.params)
         with torch.enable_grad():
             x0r = ctx.x0.reshape(N, n)
@@ -310,13 +369,100 @@ class _ILQRImplicit(torch.autograd.Function):
         return (None, *[-g for g in grads])
 
 
-def _ilqr_prepare(dynamics, running_cost, terminal_cost, x, u, mode, terminal_vmap):
+class DegenerateSolutionError(ValueError):
+    """The implicit gradient does not exist or is not exact at this solution (a control at a bound
+    with a zero multiplier, or a non-positive-definite reduced Hessian). A ``ValueError``;
+    :func:`ilqr_differentiable` catches it, warns and falls back to ``mode="unroll"``."""
+
+
+def _active_bounds(u, resid, lo, hi, bound_tol, active_tol):
+    """Free mask ``(N, T, m)`` and the degenerate mask (at a bound, multiplier ≈ 0) of a solution.
+
+    A component is at its lower bound when ``u ≤ lo + bound_tol·(1 + |lo|)`` (upper alike). At a
+    strictly complementary KKT point the Lagrangian gradient ``∇_u L = resid`` points outwards there
+    (``> 0`` at ``lo``, ``< 0`` at ``hi``) by more than ``active_tol·(1 + max|resid|)``; such a
+    component is fixed (zero derivative). At a bound with ``|resid|`` below that: degenerate (weakly
+    active: the solution map has a kink). At a bound with the gradient pointing inwards: the solution
+    is not a KKT point for that component; it is left free (its residual shows in ``stationarity``).
+    """
+    at_lo = torch.zeros_like(u, dtype=torch.bool) if lo is None else u <= lo + bound_tol * (1 + lo.abs())
+    at_hi = torch.zeros_like(u, dtype=torch.bool) if hi is None else u >= hi - bound_tol * (1 + hi.abs())
+    scale = active_tol * (1 + resid.abs().amax((-1, -2), keepdim=True))
+    fixed = (at_lo & (resid > scale)) | (at_hi & (resid < -scale))
+    degenerate = (at_lo | at_hi) & (resid.abs() <= scale)
+    return ~fixed, degenerate
+
+
+def _ilqr_prepare(dynamics, running_cost, terminal_cost, x, u, mode, terminal_vmap, bounds=None,
+                  bound_tol=1e-9, active_tol=1e-6):  # fmt: skip
     with torch.no_grad():
-        A, B, lam_next, resid = _ilqr_terms(dynamics, running_cost, terminal_cost, x, u, terminal_vmap)
+        A, B, lam_next, resid, g_x, g_u = _ilqr_terms(dynamics, running_cost, terminal_cost, x, u, terminal_vmap)
         H, HT = _ilqr_hessians(
             dynamics, running_cost, terminal_cost, x, u, lam_next, mode is GradMode.IMPLICIT, terminal_vmap
         )
-    return {"A": A, "B": B, "lam_next": lam_next, "H": H, "HT": HT, "resid": resid}
+        free = None
+        stat = resid.abs().amax((-1, -2))
+        if bounds is not None:
+            free, degenerate = _active_bounds(u, resid, bounds[0], bounds[1], bound_tol, active_tol)
+            if bool(degenerate.any()):
+                idx = degenerate.nonzero()[0].tolist()
+                raise DegenerateSolutionError(
+                    f"iLQR KKT: {int(degenerate.sum())} control component(s) sit at a bound with a zero "
+                    f"multiplier (first: problem {idx[0]}, step {idx[1]}, control {idx[2]}): the solution is "
+                    "not strictly complementary and its derivative does not exist there; use mode='unroll' "
+                    "(ilqr_differentiable falls back to it), or move the bound off the unconstrained optimum"
+                )
+            stat = torch.where(free, resid, torch.zeros_like(resid)).abs().amax((-1, -2))
+        try:
+            fac = lq_factor(A, B, H, HT, name="iLQR KKT", free=free)
+        except ValueError as e:
+            raise DegenerateSolutionError(str(e)) from None
+    return {"A": A, "B": B, "lam_next": lam_next, "H": H, "HT": HT, "resid": resid, "free": free, "fac": fac,
+            "stat": stat, "g_x": g_x, "g_u": g_u}  # fmt: skip
+
+
+def _newton_polish(dynamics, running_cost, terminal_cost, x0, x, u, mode, terminal_vmap, bounds, bound_tol,
+                   active_tol, steps):  # fmt: skip
+    """Up to ``steps`` Newton (SQP) steps on the KKT conditions with the active bounds fixed, from a
+    solver's solution ``x (N, T+1, n)``, ``u (N, T, m)``; returns ``x, u`` and the spec at them.
+
+    The solver stops on its cost decrease, which round-off limits to a stationarity of about
+    ``sqrt(eps·|J|·‖H‖)`` (≈1e-7 on a swing-up); the implicit gradient's error is of that order. One
+    step of Newton's method on the stationarity conditions (the reduced KKT matrix the gradient uses
+    anyway, ``λᵀ∇²f`` included) brings it to round-off. A step is kept only when it lowers the
+    stationarity and keeps every free control inside its bounds (the active set unchanged)."""
+    spec = _ilqr_prepare(dynamics, running_cost, terminal_cost, x, u, mode, terminal_vmap, bounds, bound_tol,
+                         active_tol)  # fmt: skip
+    if mode is not GradMode.IMPLICIT:
+        return x, u, spec
+    with torch.no_grad():
+        for _ in range(steps):
+            if float(spec["stat"].max()) <= 1e-13 * (1 + float(spec["g_u"].abs().max())):
+                break
+            _, du, _ = lq_solve(spec["fac"], -spec["g_x"], -spec["g_u"])  # Newton: min ½δᵀHδ + ∇cᵀδ
+            u_new = u + du
+            keep = torch.isfinite(du).all(-1).all(-1)  # (N,)
+            if bounds is not None:
+                keep = keep & ~((u_new < bounds[0]) | (u_new > bounds[1])).any(-1).any(-1)
+            x_new = _ilqr_rollout(dynamics, x0, u_new)
+            try:
+                spec_new = _ilqr_prepare(dynamics, running_cost, terminal_cost, x_new, u_new, mode, terminal_vmap,
+                                         bounds, bound_tol, active_tol)  # fmt: skip
+            except DegenerateSolutionError:
+                break
+            keep = keep & (spec_new["stat"] < spec["stat"])
+            if spec["free"] is not None:
+                keep = keep & (spec_new["free"] == spec["free"]).all(-1).all(-1)
+            if not bool(keep.any()):
+                break
+            if bool(keep.all()):
+                x, u, spec = x_new, u_new, spec_new
+                continue
+            x = torch.where(keep[:, None, None], x_new, x)
+            u = torch.where(keep[:, None, None], u_new, u)
+            spec = _ilqr_prepare(dynamics, running_cost, terminal_cost, x, u, mode, terminal_vmap, bounds, bound_tol,
+                                 active_tol)  # fmt: skip
+    return x, u, spec
 
 
 def ilqr_implicit(
@@ -329,8 +475,18 @@ def ilqr_implicit(
     params: Sequence[Tensor] = (),
     mode: GradMode | str = GradMode.IMPLICIT,
     terminal_vmap: bool = True,
+    *,
+    u_lower: Tensor | float | None = None,
+    u_upper: Tensor | float | None = None,
+    bound_tol: float = 1e-9,
+    active_tol: float = 1e-6,
+    polish: int = 3,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Attach implicit gradients to a solved OCP ``(x, u)`` (e.g. from :func:`anticipatory.control.ilqr.ilqr`).
+
+    With control bounds, the components at an active bound (at the bound, Lagrangian gradient
+    pointing outwards) are fixed — their derivative is zero — and the reduced KKT system of the
+    free components is solved: exact at a strictly complementary solution.
 
     Args:
         dynamics, running_cost, terminal_cost: as for :func:`anticipatory.control.ilqr.ilqr` (stage-wise costs;
@@ -339,10 +495,22 @@ def ilqr_implicit(
         x: ``(*B, T+1, n)``, u: ``(*B, T, m)``: the solution (detached internally).
         params: tensors the callables close over that should receive gradients.
         mode: ``"implicit"`` (exact, with ``λᵀ∇²f``) or ``"lqr"`` (approximate, without it).
+        u_lower, u_upper: the solve's control bounds, broadcastable to ``(*B, T, m)``, or None.
+        bound_tol: a control within ``bound_tol·(1 + |bound|)`` of a bound is at it.
+        active_tol: a bound is active when its multiplier ``|∇_u L|`` exceeds ``active_tol·(1 + max|∇_u L|)``;
+            at a bound with a smaller one the solution is degenerate.
+        polish: at most this many Newton steps on the KKT conditions (active set fixed) refine the
+            given solution before differentiating (``"implicit"`` only; a step is kept only where it
+            lowers the stationarity): the solver stops at a stationarity of ≈1e-7, limited by
+            round-off in its cost comparisons, the gradient's error is of that order; ``0`` to skip.
 
     Returns:
-        ``x (*B, T+1, n)`` and ``u (*B, T, m)`` graph-connected to ``x0`` and ``params``, and the
-        stationarity residual ``max_t ‖∇_{u_t} L‖_∞`` ``(*B,)``.
+        ``x (*B, T+1, n)`` and ``u (*B, T, m)`` (the polished solution) graph-connected to ``x0`` and
+        ``params``, and the stationarity residual ``max ‖∇_u L‖_∞`` over the free components ``(*B,)``.
+
+    Raises:
+        DegenerateSolutionError (a ``ValueError``): a control at a bound with a zero multiplier, or
+            the reduced Hessian is not positive definite; the message says what to do.
     """
     mode = GradMode.parse(mode)
     if mode is GradMode.UNROLL:
@@ -352,18 +520,32 @@ def ilqr_implicit(
     n, (T, m) = x0.shape[-1], u.shape[-2:]
     xf = x.detach().reshape(-1, T + 1, n)
     uf = u.detach().reshape(-1, T, m)
-    spec = _ilqr_prepare(dynamics, running_cost, terminal_cost, xf, uf, mode, terminal_vmap)
+    bounds = _ilqr_bounds(u_lower, u_upper, u.detach())
+    if bounds is not None:
+        bounds = tuple(b.reshape(-1, T, m) for b in bounds)
+    xf, uf, spec = _newton_polish(dynamics, running_cost, terminal_cost, x0.detach().reshape(-1, n), xf, uf, mode,
+                                  terminal_vmap, bounds, bound_tol, active_tol, polish)  # fmt: skip
     spec.update(dynamics=dynamics, running_cost=running_cost, terminal_cost=terminal_cost, x=xf, u=uf)
     xo, uo = _ILQRImplicit.apply(spec, x0, *params)
-    stat = spec["resid"].abs().amax((-1, -2)).reshape(batch)
+    stat = spec["stat"].reshape(batch)
     return xo.reshape(*batch, T + 1, n), uo.reshape(*batch, T, m), stat
 
 
-def _ilqr_unroll(dynamics, running_cost, terminal_cost, x0, u_init, max_iter, tol, mu, max_line_search):
-    """Differentiable Gauss–Newton iLQR iterations (step sizes chosen on detached values)."""
+def _clamp_graph(v: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """``clamp(v, lo, hi)`` whose derivative is exactly zero at (and beyond) a bound."""
+    return torch.where(v >= hi, hi, torch.where(v <= lo, lo, v))
+
+
+def _ilqr_unroll(dynamics, running_cost, terminal_cost, x0, u_init, max_iter, tol, mu, max_line_search,
+                 bounds=None, active_tol=1e-6):  # fmt: skip
+    """Differentiable Gauss–Newton iLQR iterations (step sizes chosen on detached values).
+
+    With ``bounds (lo, hi)`` each ``(N, T, m)``: projected Newton steps — the controls at a bound
+    whose reduced gradient points outwards are fixed in the step (reduced LQ problem), the others
+    step and are clamped (derivative zero where clamped)."""
     N, T, m = u_init.shape
     n = x0.shape[-1]
-    u = u_init
+    u = u_init if bounds is None else _clamp_graph(u_init, *bounds)
     x = _ilqr_rollout(dynamics, x0, u)
     J = _trajectory_cost(running_cost, terminal_cost, x, u)
     for _ in range(max_iter):
@@ -382,13 +564,25 @@ def _ilqr_unroll(dynamics, running_cost, terminal_cost, x0, u_init, max_iter, to
         gT = vmap(jacrev(terminal_cost))(x[:, -1])
         HT = vmap(hessian(terminal_cost))(x[:, -1])
         g_x = torch.cat([gx.reshape(N, T, n), gT.unsqueeze(1)], 1)
+        gu = gu.reshape(N, T, m)
+        free = None
+        if bounds is not None:
+            with torch.no_grad():  # costates → reduced gradient ∇_u J = l_u + Bᵀλ_{t+1}
+                lam = [gT.detach()]
+                for t in range(T - 1, 0, -1):
+                    lam.append(g_x[:, t].detach() + (A[:, t].detach().mT @ lam[-1].unsqueeze(-1)).squeeze(-1))
+                lam_next = torch.stack(lam[::-1], 1)
+                resid = gu.detach() + (B.detach().mT @ lam_next.unsqueeze(-1)).squeeze(-1)
+                free, _ = _active_bounds(u.detach(), resid, bounds[0], bounds[1], 1e-9, active_tol)
         # Newton/Gauss–Newton step of the LQ model: minimise ½δᵀHδ + gᵀδ, i.e. lq_adjoint with −g.
-        dx, du, _ = lq_adjoint(A, B, H, HT, -g_x, -gu.reshape(N, T, m), name="iLQR unroll")
+        dx, du, _ = lq_adjoint(A, B, H, HT, -g_x, -gu, name="iLQR unroll", free=free)
         accepted = False
         alpha = 1.0
         for _ls in range(max_line_search):
             with torch.no_grad():
                 uc = u + alpha * du
+                if bounds is not None:
+                    uc = _clamp_graph(uc, *bounds)
                 xc = _ilqr_rollout(dynamics, x0, uc)
                 Jc = _trajectory_cost(running_cost, terminal_cost, xc, uc)
             if bool(torch.isfinite(Jc).all()) and bool((Jc <= J.detach()).all()):
@@ -398,6 +592,8 @@ def _ilqr_unroll(dynamics, running_cost, terminal_cost, x0, u_init, max_iter, to
         if not accepted:
             break
         u = u + alpha * du
+        if bounds is not None:
+            u = _clamp_graph(u, *bounds)
         x = _ilqr_rollout(dynamics, x0, u)
         J_new = _trajectory_cost(running_cost, terminal_cost, x, u)
         dec = float((J.detach() - J_new.detach()).max())
@@ -416,48 +612,81 @@ def ilqr_differentiable(
     params: Sequence[Tensor] = (),
     mode: GradMode | str = GradMode.IMPLICIT,
     unroll_iters: int = 50,
+    active_tol: float = 1e-6,
+    polish: int = 3,
     **ilqr_options: Any,
 ) -> DifferentiableSolution:
     """Solve with :func:`anticipatory.control.ilqr.ilqr` and return a graph-connected solution.
 
     Gradients of ``x``/``u`` reach ``x0`` and ``params`` by implicit differentiation of the KKT
     conditions with the second-order dynamics terms (``"implicit"``, exact at a converged strict
-    local minimum), the same without ``λᵀ∇²f`` (``"lqr"``, approximate), or by unrolling
-    ``unroll_iters`` differentiable Gauss–Newton iterations from ``u_init`` (``"unroll"``).
+    local minimum; with control bounds the active components are fixed and the reduced KKT system
+    is solved, exact at a strictly complementary solution), the same without ``λᵀ∇²f`` (``"lqr"``,
+    approximate), or by unrolling ``unroll_iters`` differentiable (projected) Gauss–Newton
+    iterations from ``u_init`` (``"unroll"``).
+
+    Where the implicit gradient does not exist or is not exact — a control at a bound with a zero
+    multiplier (not strictly complementary), or a reduced Hessian that is not positive definite —
+    a ``RuntimeWarning`` says so and the gradient falls back to ``"unroll"`` (``sol.mode`` tells
+    which was used); :func:`ilqr_implicit` raises :class:`DegenerateSolutionError` instead.
+
+    The feedback gains ``K``, ``k`` are recomputed at the returned ``x``, ``u`` with autograd (the
+    solver's backward pass, its final ``μ``), so they are graph-connected too and the closed loop
+    ``u = û + K(x − x̂) + k`` of Eq. (6.3) is differentiable in ``x0`` and ``params``.
 
     Args:
         dynamics, running_cost, terminal_cost, x0 ``(*B, n)``, u_init ``(*B, T, m)``: as for
             :func:`anticipatory.control.ilqr.ilqr`.
         params: tensors the callables close over that should receive gradients.
         mode: :class:`GradMode`.
-        ilqr_options: forwarded to :func:`anticipatory.control.ilqr.ilqr` (e.g. ``tol``, ``max_iter``). A tight
-            ``tol`` (≈1e-10) makes the implicit gradient accurate.
+        active_tol, polish: see :func:`ilqr_implicit` (``polish`` Newton steps refine the solver's
+            solution before it is differentiated and returned; ``0`` returns the solver's own).
+        ilqr_options: forwarded to :func:`anticipatory.control.ilqr.ilqr` (e.g. ``tol``, ``max_iter``,
+            ``u_lower``, ``u_upper``). A tight ``tol`` (≈1e-10) makes the implicit gradient accurate.
 
     Returns:
-        :class:`DifferentiableSolution` (``x (*B, T+1, n)``, ``u (*B, T, m)``).
+        :class:`DifferentiableSolution` (``x (*B, T+1, n)``, ``u (*B, T, m)``, ``K (*B, T, m, n)``,
+        ``k (*B, T, m)``).
     """
     mode = GradMode.parse(mode)
     params = _check_params(params)
     terminal_vmap = bool(ilqr_options.get("terminal_vmap", True))
-    res = _ilqr(dynamics, running_cost, terminal_cost, x0.detach(), u_init.detach(), **ilqr_options)
+    with torch.no_grad():
+        res = _ilqr(dynamics, running_cost, terminal_cost, x0.detach(), u_init.detach(), **ilqr_options)
+    batch = x0.shape[:-1]
+    n, (T, m) = x0.shape[-1], u_init.shape[-2:]
+    u_lower, u_upper = ilqr_options.get("u_lower"), ilqr_options.get("u_upper")
+    bounds = _ilqr_bounds(u_lower, u_upper, u_init.detach())
+    if bounds is not None:
+        bounds = tuple(b.reshape(-1, T, m) for b in bounds)
+    stat = None
+    if mode is not GradMode.UNROLL:
+        if not bool(res.converged.all()):
+            warnings.warn("ilqr did not converge for every problem: the implicit gradient assumes a converged "
+                          "solution", RuntimeWarning, stacklevel=2)  # fmt: skip
+        try:
+            x, u, stat = ilqr_implicit(dynamics, running_cost, terminal_cost, x0, res.x, res.u, params, mode,
+                                       terminal_vmap, u_lower=u_lower, u_upper=u_upper,
+                                       active_tol=active_tol, polish=polish)  # fmt: skip
+        except DegenerateSolutionError as e:
+            warnings.warn(f"{e}. Falling back to mode='unroll' for this gradient.", RuntimeWarning, stacklevel=2)
+            mode = GradMode.UNROLL
     if mode is GradMode.UNROLL:
         if not isinstance(unroll_iters, int) or unroll_iters < 1:
             raise ValueError(f"unroll_iters must be a positive int, got {unroll_iters!r}")
-        batch = x0.shape[:-1]
-        n, (T, m) = x0.shape[-1], u_init.shape[-2:]
         x, u = _ilqr_unroll(
             dynamics, running_cost, terminal_cost, x0.reshape(-1, n), u_init.reshape(-1, T, m),
             unroll_iters, float(ilqr_options.get("tol", 1e-6)), float(ilqr_options.get("mu_init", 1e-6)),
-            int(ilqr_options.get("max_line_search", 12)),
+            int(ilqr_options.get("max_line_search", 12)), bounds, active_tol,
         )  # fmt: skip
-        nan = torch.full(batch, math.nan, dtype=x0.dtype, device=x0.device)
-        return DifferentiableSolution(x.reshape(*batch, T + 1, n), u.reshape(*batch, T, m), res.K, res.k,
-                                      res.converged, nan, mode, res)  # fmt: skip
-    if not bool(res.converged.all()):
-        warnings.warn("ilqr did not converge for every problem: the implicit gradient assumes a converged "
-                      "solution", RuntimeWarning, stacklevel=2)  # fmt: skip
-    x, u, stat = ilqr_implicit(dynamics, running_cost, terminal_cost, x0, res.x, res.u, params, mode, terminal_vmap)
-    return DifferentiableSolution(x, u, res.K, res.k, res.converged, stat, mode, res)
+        x, u = x.reshape(*batch, T + 1, n), u.reshape(*batch, T, m)
+        stat = torch.full(batch, math.nan, dtype=x0.dtype, device=x0.device)
+    mu = res.history[-1]["mu"].reshape(-1)
+    # The gains at the returned (polished) solution, graph-connected in grad mode.
+    K, k = _ilqr_gains(dynamics, running_cost, terminal_cost, x.reshape(-1, T + 1, n), u.reshape(-1, T, m), mu,
+                       bounds, ilqr_options.get("jacobians"), terminal_vmap)  # fmt: skip
+    K, k = K.reshape(*batch, T, m, n), k.reshape(*batch, T, m)
+    return DifferentiableSolution(x, u, K, k, res.converged, stat, mode, res)
 
 
 # ============================================================================ shooting

@@ -410,3 +410,9 @@ def test_parallel_line_search_accepts_the_same_steps_as_sequential():
         assert any(bool((h["alpha"] < 1).any()) for h in seq.history[1:])  # backtracking happened
     with pytest.raises(ValueError, match="line_search"):
         ilqr(f, lt, lT, x0, u0, line_search="fast")
+
+
+def test_empty_batch_is_a_value_error_naming_x0():
+    with pytest.raises(ValueError, match="x0 must hold at least one problem"):
+        ilqr(lambda x, u: x + u, lambda x, u, t: (u**2).sum(-1), lambda x: (x**2).sum(-1),
+             torch.zeros(0, 2, dtype=D), torch.zeros(0, 5, 2, dtype=D))  # fmt: skip

@@ -315,9 +315,8 @@ def test_ilqr_implicit_rejects_a_non_minimum():
     x0 = torch.zeros(1, dtype=D, requires_grad=True)
     x = torch.zeros(4, 1, dtype=D)
     u = torch.zeros(3, 1, dtype=D)
-    xo, uo, _ = ilqr_implicit(f, lt, lT, x0, x, u)
-    with pytest.raises(ValueError, match="not positive definite"):
-        uo.sum().backward()
+    with pytest.raises(ValueError, match="not positive definite"):  # checked when the gradient is attached
+        ilqr_implicit(f, lt, lT, x0, x, u)
 
 
 def test_bad_arguments():
@@ -421,6 +420,10 @@ def test_ilqr_reference_solution_unchanged():
     f, lt, lT = make(torch.tensor(1.0, dtype=D), 0.5)
     x0 = torch.tensor([0.1, 0.0], dtype=D)
     ref = ilqr(f, lt, lT, x0, torch.zeros(T, 1, dtype=D), **TIGHT)
-    sol = ilqr_differentiable(f, lt, lT, x0, torch.zeros(T, 1, dtype=D), **TIGHT)
+    sol = ilqr_differentiable(f, lt, lT, x0, torch.zeros(T, 1, dtype=D), polish=0, **TIGHT)
     torch.testing.assert_close(sol.u, ref.u, rtol=0, atol=0)
     torch.testing.assert_close(sol.x, ref.x, rtol=0, atol=0)
+    # the default polishes it by Newton steps on the KKT conditions: close, and more stationary
+    pol = ilqr_differentiable(f, lt, lT, x0, torch.zeros(T, 1, dtype=D), **TIGHT)
+    torch.testing.assert_close(pol.u, ref.u, rtol=0, atol=1e-5)
+    assert float(pol.stationarity) < min(1e-11, 0.1 * float(sol.stationarity))
