@@ -89,7 +89,7 @@ def _nav_pages(node) -> list[str]:
 
 
 def test_every_page_is_in_the_nav():
-    import yaml
+    yaml = pytest.importorskip("yaml")
 
     cfg = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
     nav = set(_nav_pages(cfg["nav"]))
