@@ -1,1 +1,48 @@
-"""Robot models."""
+"""Robot models (thesis Eq. 2.8): any serial-chain URDF, the Franka Panda, a point mass.
+
+This module is the public face; the code lives in modules named for what they hold:
+
+- :mod:`~anticipatory.control.robots.model`: the :class:`RobotModel` protocol, :class:`Pose`,
+  :class:`PointMass`;
+- :mod:`~anticipatory.control.robots.urdf`: :class:`URDFRobot` (pytorch-kinematics FK, MuJoCo
+  ``M``, ``C q̇``, ``g``; the one MuJoCo evaluator);
+- :mod:`~anticipatory.control.robots.panda`: :class:`Panda` (a ``URDFRobot``), :class:`EEFrame`,
+  ``PANDA_URDF``, :func:`panda_hand_position`;
+- :mod:`~anticipatory.control.robots.compiled_kinematics`: batched tree kinematics compiled for
+  many-start IK.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# Public names and the submodule that defines each (the one table; imported on first use, PEP 562,
+# so that `import anticipatory.control.robots` does not load MuJoCo).
+_EXPORTS: dict[str, str] = {
+    "RobotModel": ".model",
+    "Pose": ".model",
+    "PointMass": ".model",
+    "URDFRobot": ".urdf",
+    "Panda": ".panda",
+    "EEFrame": ".panda",
+    "PANDA_URDF": ".panda",
+    "PANDA_ARM_JOINTS": ".panda",
+    "panda_hand_position": ".panda",
+    "TreeKinematics": ".compiled_kinematics",
+    "forward_kinematics": ".compiled_kinematics",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
