@@ -19,9 +19,8 @@ from dataclasses import dataclass
 
 import torch
 
+from anticipatory.control.validation import check_finite, check_psd, check_square
 from anticipatory.lfd.linalg import (
-    check_finite,
-    check_square,
     cho_solve,
     logdet_chol,
     mahalanobis_sq,
@@ -120,7 +119,11 @@ class Gaussian:
 
     Exactly one of ``cov`` and ``scale_tril`` is given. Batch dimensions of ``mean`` and the
     matrix broadcast. A singular (PSD) covariance is accepted — e.g. a ProMP's trajectory
-    distribution ``Φ Σ_w Φᵀ`` — and is factorised with a small jitter where a density is needed.
+    distribution ``Φ Σ_w Φᵀ`` — and is factorised with a small jitter where a density is needed
+    (so ``log_prob`` of a singular covariance is that of the jittered one). With ``validate``,
+    ``ValueError`` for ``D = 0``, a covariance that is zero (a point mass: no density, its jittered
+    ``log_prob`` would be meaningless), not symmetric or not PSD, and a ``scale_tril`` with
+    non-zeros above the diagonal (they would be dropped silently).
     """
 
     def __init__(
@@ -140,8 +143,8 @@ class Gaussian:
                 raise TypeError(f"mean must be a torch.Tensor, got {type(mean).__name__}")
             if not torch.is_tensor(mat):
                 raise TypeError(f"{mname} must be a torch.Tensor, got {type(mat).__name__}")
-            if mean.dim() < 1:
-                raise ValueError(f"mean must have shape (*B, D), got {tuple(mean.shape)}")
+            if mean.dim() < 1 or mean.shape[-1] < 1:
+                raise ValueError(f"mean must have shape (*B, D) with D >= 1, got {tuple(mean.shape)}")
             check_square(mat, mname)
             if mat.shape[-1] != mean.shape[-1]:
                 raise ValueError(
@@ -167,7 +170,11 @@ class Gaussian:
         if cov is not None:
             cov = cov.expand(*batch, D, D)
             if validate:
-                _check_psd(cov, "cov")
+                check_psd("cov", cov, sym_rtol=1e3 * torch.finfo(cov.dtype).eps)
+                zero = cov.detach().abs().amax(dim=(-2, -1)) == 0
+                if bool(zero.any()):
+                    raise ValueError("cov is zero (a point mass has no density; give a positive variance "
+                                     "in at least one direction)")  # fmt: skip
             self._cov = cov
         else:
             L = scale_tril.expand(*batch, D, D)
@@ -175,7 +182,9 @@ class Gaussian:
                 diag = L.diagonal(dim1=-2, dim2=-1)
                 if not bool((diag > 0).all()):
                     raise ValueError("scale_tril must have a strictly positive diagonal")
-                L = torch.tril(L)
+                if bool((torch.triu(L.detach(), diagonal=1) != 0).any()):
+                    raise ValueError("scale_tril must be lower triangular (its upper triangle holds non-zeros, "
+                                     "which would be ignored)")  # fmt: skip
             self._L = L
 
     # ------------------------------------------------------------------ properties
@@ -349,19 +358,6 @@ class Gaussian:
     def to(self, *args, **kwargs) -> Gaussian:
         """``Tensor.to`` applied to every parameter."""
         return Gaussian(self._mean.to(*args, **kwargs), cov=self.cov.to(*args, **kwargs), validate=False)
-
-
-def _check_psd(cov: torch.Tensor, name: str) -> None:
-    """Raise unless ``cov`` is symmetric positive semi-definite (up to round-off)."""
-    scale = cov.abs().amax(dim=(-1, -2), keepdim=True).clamp_min(torch.finfo(cov.dtype).tiny)
-    tol = 1e3 * torch.finfo(cov.dtype).eps
-    if not bool(((cov - cov.transpose(-1, -2)).abs() <= tol * scale + 1e-12).all()):
-        raise ValueError(f"{name} must be symmetric")
-    _, info = torch.linalg.cholesky_ex(cov.detach())
-    if bool((info != 0).any()):
-        eig = torch.linalg.eigvalsh(sym(cov.detach()))
-        if bool((eig.amin(-1) < -1e2 * tol * scale[..., 0, 0]).any()):
-            raise ValueError(f"{name} is not positive semi-definite (min eigenvalue {eig.min().item():.3g})")
 
 
 def _check_log_weights(log_weights: torch.Tensor, K: int | None = None) -> torch.Tensor:

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import torch
 
+# The input checks live in the one validation module of both packages (re-exported here for lfd's callers).
+from anticipatory.control.validation import check_finite, check_square
+
 __all__ = [
     "sym",
     "check_finite",
@@ -27,20 +30,6 @@ __all__ = [
 def sym(A: torch.Tensor) -> torch.Tensor:
     """Symmetric part ``(A + Aᵀ)/2`` of ``A`` (*B, D, D)."""
     return 0.5 * (A + A.transpose(-1, -2))
-
-
-def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise ``ValueError`` naming ``name`` if ``x`` holds NaN or ±inf."""
-    if not torch.is_tensor(x):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or infinite values")
-
-
-def check_square(A: torch.Tensor, name: str) -> None:
-    """Raise ``ValueError`` unless ``A`` is a (batch of) square matrices (*B, D, D)."""
-    if A.dim() < 2 or A.shape[-1] != A.shape[-2]:
-        raise ValueError(f"{name} must have shape (*B, D, D) (square matrices), got {tuple(A.shape)}")
 
 
 def safe_cholesky(

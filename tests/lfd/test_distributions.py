@@ -335,7 +335,7 @@ def test_bad_input_errors():
     m, S = _randn(3), _spd(3)
     with pytest.raises(ValueError, match="cov has shape"):
         Gaussian(m, cov=_spd(2))
-    with pytest.raises(ValueError, match="cov is not positive semi-definite"):
+    with pytest.raises(ValueError, match="cov must be symmetric positive semidefinite"):
         Gaussian(m, cov=-S)
     with pytest.raises(ValueError, match="cov must be symmetric"):
         Gaussian(m, cov=S + torch.triu(torch.ones(3, 3, dtype=DT), 1))
@@ -361,6 +361,27 @@ def test_bad_input_errors():
         StudentTMixture(
             torch.zeros(2, dtype=DT), _randn(2, 3), torch.tensor([-1.0, 3.0], dtype=DT), scale=_spd(3, (2,))
         )
+
+
+def test_gaussian_inputs_of_issue_24():
+    """Reproductions: the upper triangle of scale_tril was dropped silently, D = 0 gave an
+    IndexError, a zero covariance was accepted with an inconsistent log_prob (+729.6 at the mean)."""
+    m = torch.zeros(2, dtype=DT)
+    with pytest.raises(ValueError, match="scale_tril must be lower triangular"):
+        Gaussian(m, scale_tril=torch.tensor([[1.0, 1.0], [0.0, 1.0]], dtype=DT))
+    with pytest.raises(ValueError, match="mean must have shape \\(\\*B, D\\) with D >= 1"):
+        Gaussian(torch.zeros(0, dtype=DT), cov=torch.zeros(0, 0, dtype=DT))
+    with pytest.raises(ValueError, match="mean must have shape \\(\\*B, D\\) with D >= 1"):
+        Gaussian(torch.zeros(3, 0, dtype=DT), scale_tril=torch.zeros(3, 0, 0, dtype=DT))
+    with pytest.raises(ValueError, match="cov is zero"):
+        Gaussian(m, cov=torch.zeros(2, 2, dtype=DT))
+    with pytest.raises(ValueError, match="cov is zero"):  # one zero covariance in a batch
+        Gaussian(torch.zeros(2, 2, dtype=DT), cov=torch.stack([torch.eye(2, dtype=DT), torch.zeros(2, 2, dtype=DT)]))
+    # still accepted: a lower-triangular factor, a singular PSD covariance (documented: jittered density)
+    L = torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=DT)
+    g = Gaussian(m, scale_tril=L)
+    np.testing.assert_allclose(g.cov.numpy(), (L @ L.T).numpy())
+    Gaussian(m, cov=torch.diag(torch.tensor([1.0, 0.0], dtype=DT)))
 
 
 # ---------------------------------------------------------------- linear observations
