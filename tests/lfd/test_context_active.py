@@ -213,3 +213,34 @@ def test_entropy_falls_with_ours_on_synthetic_task():
     mode.run(6)
     np.testing.assert_array_equal(mode.contexts, sess.contexts)
     np.testing.assert_allclose([h["mean_entropy"] for h in mode.history], ent, rtol=1e-12)
+
+
+def test_commit_honours_lfd_lock_timeout(tmp_path, monkeypatch):
+    """Issue 24: a session's commit waits LFD_LOCK_TIMEOUT seconds for the folder's lock (the CLI's
+    `run` commits through ActiveLearningSession.save), not the 600 s default; bad values are refused."""
+    import time
+
+    from filelock import FileLock
+
+    from anticipatory.lfd.context_active import lock_timeout
+    from anticipatory.lfd.io import LOCK_NAME, LockTimeout
+
+    task = SyntheticTiltTask(dims=1, n_candidates=10)
+    sess = ActiveLearningSession.create(task, LoopConfig(strategy="random", seed=0, n_basis=6), tmp_path)
+    other = FileLock(str(tmp_path / LOCK_NAME))  # another holder (flock: a separate open file)
+    other.acquire()
+    try:
+        monkeypatch.setenv("LFD_LOCK_TIMEOUT", "0.3")
+        assert lock_timeout() == 0.3
+        t0 = time.perf_counter()
+        with pytest.raises(LockTimeout):
+            sess.step()
+        assert time.perf_counter() - t0 < 30
+    finally:
+        other.release()
+    monkeypatch.delenv("LFD_LOCK_TIMEOUT")
+    assert lock_timeout() == 600.0
+    for bad in ("soon", "-1", "nan", "inf"):
+        monkeypatch.setenv("LFD_LOCK_TIMEOUT", bad)
+        with pytest.raises(ValueError, match="LFD_LOCK_TIMEOUT"):
+            lock_timeout()

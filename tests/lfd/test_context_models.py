@@ -121,3 +121,64 @@ def test_status_prints_the_stopping_rule(capsys):
     assert "unlikely to help" in out and "since 1 requested" in out
     _print_stopping(hist[:2])
     assert "keep demonstrating" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("n_demos", [5, 10, 20])
+def test_fixed_model_entropy_lower_where_demonstrated_at_three_data_sizes(n_demos):
+    """Issue 23: the default model (most-likely-component readout) keeps the epistemic entropy lower
+    at demonstrated contexts than midway between neighbouring ones, with 5, 10 and 20 demonstrations
+    (the readout changes the executed trajectory only)."""
+    rng = np.random.default_rng(n_demos)
+    S = np.sort(rng.uniform(0.05, 1.0, n_demos))[:, None]
+    Y = _demos(S, seed=n_demos)
+    model = BGMMContextModel(n_basis=8, context_bounds=np.array([[0.05, 1.0]])).fit(S, Y, seed=0)
+    assert model.readout.value == "mode"
+    gaps = np.diff(S[:, 0])
+    widest = np.argsort(gaps)[-2:]  # the two widest gaps
+    mid = (S[widest, 0] + 0.5 * gaps[widest])[:, None]
+    h_demo, h_gap = model.score(S), model.score(mid)
+    assert np.median(h_demo) < h_gap.min(), (h_demo, h_gap)
+    neighbours = np.concatenate([S[widest], S[widest + 1]])
+    assert model.score(neighbours).max() < h_gap.max()
+
+
+def _numpy_readouts(model, s):
+    """Reference readouts from the predictive Student-t parameters, numpy/scipy only: component
+    weights π_k t(s | m_k,s, L_k,ss, ν_k) (Eq. 7.7), conditional means m_k,w + L_k,ws L_k,ss⁻¹ (s − m_k,s)
+    (Eq. 7.9); mean readout Σ_k π_k(s) μ_k(s), mode readout μ_{k*}(s), then the ProMP basis."""
+    from scipy.stats import multivariate_t
+
+    log_w, loc, scale, df = (t.detach().numpy() for t in model.bgmm.predictive_params())
+    d = model.n_context
+    mus, lps = [], []
+    for k in range(loc.shape[0]):
+        Sii, Soi = scale[k][:d, :d], scale[k][d:, :d]
+        mus.append(loc[k][d:] + (Soi @ np.linalg.solve(Sii, (s - loc[k][:d]).T)).T)  # (M, M_w)
+        lps.append(log_w[k] + multivariate_t(loc[k][:d], Sii, df=df[k]).logpdf(s).reshape(-1))
+    mus, lps = np.stack(mus, 1), np.stack(lps, 1)  # (M, K, M_w), (M, K)
+    pi = np.exp(lps - lps.max(1, keepdims=True))
+    pi /= pi.sum(1, keepdims=True)
+    w_mean = (pi[..., None] * mus).sum(1)
+    w_mode = mus[np.arange(len(s)), lps.argmax(1)]
+    return w_mean, w_mode
+
+
+def test_readouts_match_numpy_reference():
+    S = np.linspace(0.05, 1.0, 12)[:, None]
+    Y = _demos(S, seed=3)
+    grid = np.linspace(0.05, 1.0, 17)[:, None]
+    fitted = {}
+    for readout in ("mean", "mode"):
+        m = BGMMContextModel(n_basis=8, context_bounds=np.array([[0.05, 1.0]]), readout=readout).fit(S, Y, seed=1)
+        fitted[readout] = m
+        w_mean, w_mode = _numpy_readouts(m, grid)
+        ref = w_mean if readout == "mean" else w_mode
+        np.testing.assert_allclose(m.mean_weights(grid).detach().numpy(), ref, rtol=1e-8, atol=1e-8)
+        Phi = m.promp.basis_matrix(Y.shape[1]).numpy()  # (T, M), one trajectory dimension here
+        np.testing.assert_allclose(m.trajectory(grid)[..., 0], ref @ Phi.T, rtol=1e-8, atol=1e-8)
+    assert fitted["mean"].bgmm.n_fitted_components > 1
+    assert np.abs(fitted["mean"].trajectory(grid) - fitted["mode"].trajectory(grid)).max() > 1e-3  # they differ
+    # same fit, same entropies: the readout only changes the executed trajectory
+    np.testing.assert_allclose(fitted["mean"].score(grid), fitted["mode"].score(grid), rtol=1e-12)
+    with pytest.raises(ValueError, match="readout must be one of"):
+        BGMMContextModel(readout="median")
