@@ -5,10 +5,11 @@ Each section (row) cites its files: ``docs/results/NAME.json`` (or ``NAME.{json,
 Every number written literally in the section's prose and tables must equal a number of a cited file at
 the precision it is printed with (read by the unit printed after it: % as a fraction, m → cm / mm,
 s → ms), a thesis value those files record (their ``thesis`` entries), or one of
-``docs/thesis_values.json``. Numbers that are not results are not checked: references (Eq. 6.6, Fig. 3.2,
-Table 6.1, Section 7.4, Alg. 4, Chapter 3, (6.6), issue 11), numbers inside code spans and code blocks
-(commands, file names), the values the page macros insert (``{{ table(...) }}``, ``{{ value(...) }}``,
-``{{ include(...) }}``: generated at build time), small counts (0–10) and the fixed words of :data:`WORDS`.
+``docs/thesis_values.json``. Numbers that are not results are not checked: references (Eq. 6.6,
+Fig. 3.2, Table 6.1, Section 7.4, Alg. 4, Chapter 3, (6.6), issue 11, a table row's leading section
+numbers), numbers inside code spans and code blocks (commands, file names), the values the page macros
+insert (``{{ table(...) }}``, ``{{ value(...) }}``, ``{{ include(...) }}``: generated at build time), small
+counts (0–10) and the fixed words of :data:`WORDS`.
 
 Run ``python docs/numbers.py docs/PAGE.md`` to list the numbers of a page that no cited file holds.
 """
@@ -44,6 +45,8 @@ _REF = re.compile(
     r"(?:Eqs?\.|Equations?|Figs?\.|Figures?|Tables?|Sections?|Sec\.|Algs?\.|Algorithms?|Chapters?|Theorem|issues?"
     rf"|items?|Appendix)\s*\(?{_REFNUM}\)?(?:\s*(?:,|–|-|/|and|&)\s*\(?{_REFNUM}\)?)*")
 _EQREF = re.compile(r"\((?:[2-8A]\.\d{1,2})(?:\s*[–-]\s*(?:[2-8A]\.)?\d{1,2})?\)(?:\s*[–-]\s*\([2-8A]\.\d{1,2}\))?")
+#: a table cell that starts with thesis section numbers ("| 3.5.1 IK", "| 5.1–5.3, 5.4, Figs. ...")
+_CELL_SECTION = re.compile(r"(?m)(^\|\s*)[2-8](?:\.\d+)+(?:\s*[–,]\s*[2-8]?(?:\.\d+)+)*")
 _NUMBER = re.compile(r"(?<![\w.])[-−]?\d+(?:[.,]\d+)?(?:e[-−+]?\d+)?(?![\w])")
 _MACRO = re.compile(r"\{\{.*?\}\}", re.S)
 _CITE = re.compile(r"(?:docs/)?results/([A-Za-z0-9_]+)(?:\.\{?json|\.\{json,png\})")
@@ -113,6 +116,7 @@ def strip(text: str) -> str:
     text = re.sub(r"``.*?``|`[^`\n]*`", " ", text)
     text = re.sub(r"!\[[^\]]*\]\([^)]*\)", " ", text)
     text = re.sub(r"\]\([^)]*\)", "] ", text)
+    text = _CELL_SECTION.sub(r"\1 ", text)
     text = _REF.sub(" ", text)
     text = _EQREF.sub(" ", text)
     for w in WORDS:
