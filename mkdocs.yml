@@ -2,7 +2,7 @@
 site_name: anticipatory
 site_description: Learning and optimization of anticipatory feedback controllers for robot manipulation
 docs_dir: docs
-site_dir: site
+site_dir: build/site  # build/ is git-ignored
 strict: true
 theme:
   name: mkdocs

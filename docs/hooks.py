@@ -71,8 +71,7 @@ def modules(name: str) -> list[str]:
         elif parts[-1].startswith("_"):
             continue
         out.append(".".join(["anticipatory", name, *parts]))
-    return sorted(out, key=lambda m: (m.count(".") > 2 and not (ROOT / PACKAGES[name] / Path(*m.split(".")[2:]) /
-                                                               "__init__.py").exists(), m))
+    return sorted(out)  # a package sorts before its modules
 
 
 def api_page(name: str) -> str:

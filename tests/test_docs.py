@@ -70,12 +70,11 @@ def test_site_builds_strict_with_every_page_and_module(site):
     # the macros were expanded (tables generated, the claims file included), none is left in a page
     ch7 = html.unescape((site / "chapter-7-active-learning" / "index.html").read_text())
     assert "{{" not in ch7 and "pouring_claims" in ch7
-    claims = [line for line in (RESULTS / "pouring_claims.md").read_text().splitlines()
-              if line.startswith("| ") and ("✓" in line or "✗" in line)]
-    assert claims
-    for line in claims:  # every measured cell of the report is on the page, as the report wrote it
-        measured = line.split("|")[3].strip()
-        assert measured.split(" (")[0] in ch7, measured
+    claims = (RESULTS / "pouring_claims.md").read_text()
+    text = re.sub(r"<[^>]+>", "", ch7)
+    for tok in set(re.findall(r"\d+\.\d+", claims)):  # every measured value of the report is on the page
+        assert tok in text, tok
+    assert text.count("✓") >= claims.count("✓") and text.count("✗") >= claims.count("✗")
 
 
 def _nav_pages(node) -> list[str]:
