@@ -14,8 +14,7 @@ This module is the public face; the code lives in modules named for what they ho
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from anticipatory.control.lazy_exports import lazy_exports
 
 # Public names and the submodule that defines each (the one table; imported on first use, PEP 562,
 # so that `import anticipatory.control.robots` does not load MuJoCo).
@@ -33,16 +32,4 @@ _EXPORTS: dict[str, str] = {
     "forward_kinematics": ".compiled_kinematics",
 }
 
-__all__ = list(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
