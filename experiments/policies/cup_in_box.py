@@ -34,9 +34,11 @@ Run: ``python -m anticipatory.experiments.policies.cup_in_box [--quick] [--out D
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pybullet as p
@@ -45,9 +47,10 @@ from tqdm import tqdm
 
 from anticipatory.control.options import Option
 from anticipatory.control.robots.panda import EEFrame, Panda
-from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
+from anticipatory.experiments.common import atomic_write_json, experiment_parser, save_results, single_threaded, use_agg
 from anticipatory.experiments.panda_scene import PandaScene
 from anticipatory.experiments.policies.reaching_scene import BGMM_KWARGS as _REACHING_BGMM_KWARGS
+from anticipatory.experiments.policies.stats import ALPHA, claims_markdown, finish_claims, paired_over_starts
 from anticipatory.lfd.active import (
     InformationDensity,
     VariationalGMM,
@@ -61,8 +64,8 @@ from anticipatory.lfd.active import (
 from anticipatory.lfd.poe import LQTExpert, PoEPolicy
 from anticipatory.lfd.policies import ActionMode, BGMMPolicy
 
-__all__ = ["QueryTarget", "BGMM_KWARGS", "CupBoxScene", "demonstrate", "rollout", "tilt_angle",
-           "cup_clearance_log_density", "main"]
+__all__ = ["QueryTarget", "BGMM_KWARGS", "VARIANTS", "CupBoxScene", "demonstrate", "rollout", "tilt_angle",
+           "cup_clearance_log_density", "start_claims", "main"]
 
 NAME = "cup_in_box"
 f64 = torch.float64
@@ -297,15 +300,28 @@ def rollout(policy: BGMMPolicy, model: Panda, cb: CupBoxScene, q0: np.ndarray, n
             "final_dist": dist, "traj": np.asarray(traj)}
 
 
+#: The evaluated policies × action modes: BGMM and PoE, sampled actions (as in Figs. 7.1/7.4) and the
+#: conditional mean.
+VARIANTS = ("bgmm_sample", "poe_sample", "bgmm_mean", "poe_mean")
+
+
 def _evaluate(policy, model, cb, starts, n_steps, seed, mode=ActionMode.SAMPLE):
+    """Rollouts from every start (start i with the rollout seed ``seed + i``, the same for every
+    arm): per-start raw outcomes ``{"success": [bool]*M, "collided", "reached", "max_tilt_deg",
+    "final_dist"}`` and the rollouts."""
     res = [rollout(policy, model, cb, q0, n_steps, torch.Generator().manual_seed(seed + i), mode)
            for i, q0 in enumerate(starts)]
-    return {
-        "success_rate": float(np.mean([r["success"] for r in res])),
-        "collision_rate": float(np.mean([r["collided"] for r in res])),
-        "reach_rate": float(np.mean([r["reached"] for r in res])),
-        "mean_max_tilt_deg": float(np.degrees(np.mean([r["max_tilt"] for r in res]))),
-    }, res
+    raw = {"success": [bool(r["success"]) for r in res], "collided": [bool(r["collided"]) for r in res],
+           "reached": [bool(r["reached"]) for r in res],
+           "max_tilt_deg": [float(np.degrees(r["max_tilt"])) for r in res],
+           "final_dist": [float(r["final_dist"]) for r in res]}
+    return raw, res
+
+
+def _rates(raw: dict) -> dict:
+    """Success, collision and reach rates and the mean max tilt of per-start outcomes."""
+    return {"success_rate": float(np.mean(raw["success"])), "collision_rate": float(np.mean(raw["collided"])),
+            "reach_rate": float(np.mean(raw["reached"])), "mean_max_tilt_deg": float(np.mean(raw["max_tilt_deg"]))}
 
 
 def _collision_free(cb: CupBoxScene, qd: np.ndarray) -> bool:
@@ -326,6 +342,179 @@ def _poe(policy: BGMMPolicy, qs: list[np.ndarray], temperature: float = 1.0) -> 
     return PoEPolicy(policy, LQTExpert(eye, DT * eye, eye, eye, q_goal, temperature=temperature))
 
 
+def _evaluate_all(policy, demos_q, model, cb, test, n_steps, seed) -> tuple[dict, list]:
+    """Every variant of :data:`VARIANTS` from the same starts and rollout seeds: ``{variant: raw}``
+    and the BGMM sampled-action rollouts."""
+    out, res = {}, None
+    for v in VARIANTS:
+        name, mode = v.split("_")
+        pol = policy if name == "bgmm" else _poe(policy, demos_q)
+        out[v], r = _evaluate(pol, model, cb, test, n_steps, seed, mode)
+        if v == "bgmm_sample":
+            res = r
+    return out, res
+
+
+def _initial_demos(cb: CupBoxScene, seed: int, n_init: int):
+    """The initial demonstrations: a start whose scripted demonstration collides is replaced (a
+    teacher would not demonstrate a collision). → (qs, dqs, starts (n_init, 7), rejected)."""
+    model, rng = cb.model, np.random.default_rng(seed)
+    qs, dqs, start_list, rejected = [], [], [], 0
+    while len(qs) < n_init:
+        for q0 in _start_configs(n_init, rng, model, cb):
+            qd, dqd = demonstrate(model, q0)
+            if len(qs) < n_init and _collision_free(cb, qd):
+                qs.append(qd)
+                dqs.append(dqd)
+                start_list.append(q0)
+            else:
+                rejected += 1
+    return qs, dqs, np.asarray(start_list), rejected
+
+
+def _active_unit(cb, cfg: dict, test: np.ndarray, qs, dqs, starts, quick: bool) -> dict:
+    """Before and after the queried demonstrations (Section 7.3.4): the per-start outcomes of every
+    variant, the queries and their statistics, and the positions the figure draws."""
+    model = cb.model
+    seed, n_steps, eval_seed = cfg["seed"], cfg["rollout_steps"], cfg["seed"] + 7
+    qs, dqs = list(qs), list(dqs)
+    policy = _fit(qs, dqs, seed, cfg["n_components"])
+    before, _ = _evaluate_all(policy, qs, model, cb, test, n_steps, eval_seed)
+    # q(x) in joint space: Eq. (7.17) + joint limits + upright orientation (Section 7.3.4)
+    lo, hi = model.q_min, model.q_max
+    q_ref = model.fk(model.q_neutral).quaternion
+    std_up = torch.tensor([0.15, 0.15, 10.0], dtype=f64)  # tilt penalised, yaw about vertical free
+
+    def f_limits(x):
+        return cfg["beta_limits"] * joint_limit_log_density(x, lo, hi, margin=0.1, sigma=0.5)
+
+    def f_upright(x):
+        return cfg["alpha"] * upright_log_density(model.fk(x).quaternion, q_ref, std_up)
+
+    extra = [f_limits, f_upright]
+    if QueryTarget.parse(cfg["target"]) is QueryTarget.FEASIBLE:
+        extra.append(lambda x: cup_clearance_log_density(model, x))
+    target = InformationDensity(policy.bgmm, list(range(7)), box_gaussian(lo, hi), beta=cfg["beta"], extra=extra)
+    gen = torch.Generator().manual_seed(seed)
+    nq = cfg["q_components"]
+    init = torch.from_numpy(np.concatenate(qs))[torch.randperm(sum(len(a) for a in qs), generator=gen)]
+    qgmm = VariationalGMM(init[:nq] + 0.3 * torch.randn(nq, 7, generator=gen, dtype=f64), std=0.3)
+    kl = fit_reverse_kl(qgmm, target, n_steps=cfg["q_steps"], n_samples=8, lr=0.03, generator=gen)
+    with torch.no_grad():
+        dist = qgmm.distribution()
+        order = dist.log_weights.argsort(descending=True)
+        queries = dist.means[order[: cfg["n_queries"]]].clone()
+        samples = dist.sample(200, generator=gen)
+
+    def stats(Q):
+        Q = Q.detach()
+        within = ((Q >= lo) & (Q <= hi)).all(-1).double().mean().item()
+        tilt = torch.rad2deg(tilt_angle(model.fk(Q).rotation))
+        return within, tilt.mean().item(), tilt.max().item()
+
+    qw, qt_mean, qt_max = stats(queries)
+    sw, st_mean, st_max = stats(samples)
+    query_np = queries.numpy()
+    # a query whose configuration (or demonstration) is not feasible moves to the closest feasible
+    # configuration (Section 7.3.4): the nearest sample of q, in joint space, that is collision
+    # free, within the limits, upright (< 15°), with the cup outside the box, and whose
+    # demonstration is collision free
+    cand = samples.numpy()
+    cand_pos = model.fk(samples).position.numpy()
+    cand_tilt = np.degrees(tilt_angle(model.fk(samples).rotation).numpy())
+    outside = ~np.all((cand_pos > BOX_LO - 0.05) & (cand_pos < BOX_HI + 0.05), axis=1)
+    cand_ok = outside & (cand_tilt < 15) & np.all((cand > lo.numpy() + 0.02) & (cand < hi.numpy() - 0.02), axis=1)
+    added, moved, skipped, used = 0, 0, 0, set()
+    executed = []
+    for q0 in tqdm(query_np, desc="queried demonstrations", disable=quick):
+        order_c = np.argsort(np.linalg.norm(cand - q0, axis=1))
+        options = [(-1, q0)] + [(int(j), cand[j]) for j in order_c if cand_ok[j] and int(j) not in used]
+        for j, qc in options[:30]:
+            if np.any(qc < lo.numpy()) or np.any(qc > hi.numpy()) or cb.in_collision(qc):
+                continue
+            qd, dqd = demonstrate(model, qc)
+            if _collision_free(cb, qd):
+                qs.append(qd)
+                dqs.append(dqd)
+                executed.append(qc)
+                added += 1
+                if j >= 0:
+                    moved += 1
+                    used.add(j)
+                break
+        else:
+            skipped += 1
+    after, res_after = _evaluate_all(_fit(qs, dqs, seed, cfg["n_components"]), qs, model, cb, test, n_steps,
+                                     eval_seed)
+    return {
+        "before": before, "after_queries": after,
+        "queries_added": added, "queries_moved_to_closest_feasible": moved, "queries_skipped_collision": skipped,
+        "executed_query_configurations": np.asarray(executed), "query_configurations": query_np,
+        "query_within_joint_limits": qw, "query_tilt_deg_mean": qt_mean, "query_tilt_deg_max": qt_max,
+        "q_samples_within_joint_limits": sw, "q_samples_tilt_deg_mean": st_mean, "q_samples_tilt_deg_max": st_max,
+        "q_entropy": kl.entropy[-1], "q_fit_steps": kl.n_steps,
+        # for the figure: cup positions of the demonstrations, starts, queries, 10 test rollouts
+        "plot": {"start_pos": model.fk(torch.from_numpy(starts)).position.numpy(),
+                 "query_pos": model.fk(queries).position.numpy(),
+                 "demo_pos": [model.fk(torch.from_numpy(a)).position.numpy() for a in qs],
+                 "traj_pos": [model.fk(torch.from_numpy(r["traj"])).position.numpy() for r in res_after[:10]]},
+    }
+
+
+def _random_unit(cb, cfg: dict, test: np.ndarray, qs, dqs, added: int, rep: int) -> dict:
+    """Random-query run ``rep``: as many added demonstrations as the active run, from random start
+    configurations (the distribution of the initial and test starts, rng seed + 100 + rep), with the
+    same collision rule and evaluation."""
+    model = cb.model
+    rqs, rdqs, rstarts = list(qs), list(dqs), []
+    rrng = np.random.default_rng(cfg["seed"] + 100 + rep)
+    while len(rqs) < len(qs) + added:
+        for q0 in _start_configs(max(added, 1), rrng, model, cb):
+            qd, dqd = demonstrate(model, q0)
+            if len(rqs) < len(qs) + added and _collision_free(cb, qd):
+                rqs.append(qd)
+                rdqs.append(dqd)
+                rstarts.append(q0)
+    raw, _ = _evaluate_all(_fit(rqs, rdqs, cfg["seed"], cfg["n_components"]), rqs, model, cb, test,
+                           cfg["rollout_steps"], cfg["seed"] + 7)
+    return {"after_random": raw, "rep": rep, "random_starts": np.asarray(rstarts).reshape(-1, 7)}
+
+
+def _load(path: Path, cfg: dict) -> dict | None:
+    if not path.exists():
+        return None
+    unit = json.loads(path.read_text())
+    if unit.get("config") != cfg:
+        raise ValueError(f"{path} was run with another configuration ({unit.get('config')} != {cfg}): "
+                         "pass another --runs folder or delete it")
+    return unit["result"]
+
+
+def start_claims(active: dict, randoms: list[dict]) -> dict[str, dict]:
+    """The claims of the study as exact one-sided McNemar tests over the shared test starts, Holm-
+    corrected over all of them: per variant, success after the queries > before, and > after as
+    many random demonstrations (against every random run: the largest p, intersection–union)."""
+    cl = {}
+    for v in VARIANTS:
+        after = active["after_queries"][v]["success"]
+        cl[f"{v}_queries_over_before"] = paired_over_starts(
+            after, [active["before"][v]["success"]], f"{v}: success after the queries > before")
+        if randoms:
+            cl[f"{v}_queries_over_random"] = paired_over_starts(
+                after, [r["after_random"][v]["success"] for r in randoms],
+                f"{v}: success after the queries > after as many random demos")
+    return finish_claims(cl)
+
+
+def _clopper_pearson(k: int, n: int) -> tuple[float, float]:
+    """Exact 95 % interval of a binomial proportion k/n."""
+    from scipy.stats import beta
+
+    lo = 0.0 if k == 0 else float(beta.ppf(0.025, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(0.975, k + 1, n - k))
+    return lo, hi
+
+
 @single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
@@ -339,186 +528,124 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         help="log target of q: 'feasible' (default, + cup clearance) or 'thesis' (Section 7.3.4)")
     parser.add_argument("--n-init", type=int, default=None, help="initial demonstrations (11)")
     parser.add_argument("--q-steps", type=int, default=None, help="reverse-KL steps of the q fit (300)")
-    parser.add_argument("--n-test", type=int, default=None, help="fixed test configurations (10)")
+    parser.add_argument("--n-test", type=int, default=None, help="fixed test configurations (50)")
     parser.add_argument("--rollout-steps", type=int, default=None, help="steps per evaluation rollout (200)")
+    parser.add_argument("--random-reps", type=int, default=None, help="random-query runs (5)")
+    parser.add_argument("--runs", type=Path, default=None,
+                        help="folder of the per-unit result files (default OUT/cup_in_box_runs: active.json, "
+                             "random_RR.json); a re-run skips the units already there")
+    parser.add_argument("--finished-only", action="store_true",
+                        help="report over the units already finished in --runs, running none")
     args = parser.parse_args(argv)
-    target_kind = QueryTarget.parse(args.target)
     quick = args.quick
-    n_init = args.n_init if args.n_init is not None else (4 if quick else 11)
-    n_queries = args.n_queries if args.n_queries is not None else (2 if quick else 5)
-    n_test = args.n_test if args.n_test is not None else (2 if quick else 10)
-    n_steps = args.rollout_steps if args.rollout_steps is not None else (80 if quick else 200)
-    q_steps = args.q_steps if args.q_steps is not None else (20 if quick else 300)
+    cfg = {
+        "seed": args.seed, "target": QueryTarget.parse(args.target).value,
+        "n_init": args.n_init if args.n_init is not None else (4 if quick else 11),
+        "n_queries": args.n_queries if args.n_queries is not None else (2 if quick else 5),
+        "n_test": args.n_test if args.n_test is not None else (2 if quick else 50),
+        "rollout_steps": args.rollout_steps if args.rollout_steps is not None else (80 if quick else 200),
+        "q_steps": args.q_steps if args.q_steps is not None else (20 if quick else 300),
+        "n_components": args.n_components, "q_components": args.q_components, "beta": args.beta,
+        "beta_limits": args.beta_limits, "alpha": args.alpha,
+    }
+    n_reps = args.random_reps if args.random_reps is not None else (1 if quick else 5)
+    runs = Path(args.runs) if args.runs is not None else Path(args.out) / f"{NAME}_runs"
+    runs.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    cb = CupBoxScene(gui=args.gui, seed=args.seed)
-    try:
-        model = cb.model
-        rng = np.random.default_rng(args.seed)
-        test = _start_configs(n_test, np.random.default_rng(args.seed + 1000), model, cb)
-        # initial demonstrations: a start whose scripted demonstration collides is replaced (a
-        # teacher would not demonstrate a collision)
-        qs, dqs, start_list, rejected = [], [], [], 0
-        while len(qs) < n_init:
-            for q0 in _start_configs(n_init, rng, model, cb):
-                qd, dqd = demonstrate(model, q0)
-                if len(qs) < n_init and _collision_free(cb, qd):
-                    qs.append(qd)
-                    dqs.append(dqd)
-                    start_list.append(q0)
-                else:
-                    rejected += 1
-        starts = np.asarray(start_list)
-        policy = _fit(qs, dqs, args.seed, args.n_components)
-
-        def evaluate_all(pol, demos_q):
-            """BGMM and PoE policies, sampled and mean actions, same starts and rollout seeds."""
-            out, res = {}, None
-            for mode in ("sample", "mean"):
-                for name, pp in (("bgmm", pol), ("poe", _poe(pol, demos_q))):
-                    ev, r = _evaluate(pp, model, cb, test, n_steps, args.seed + 7, mode)
-                    out[f"{name}_{mode}"] = ev
-                    if name == "bgmm" and mode == "sample":
-                        res = r
-            return out, res
-
-        ev_before, res_before = evaluate_all(policy, qs)
-
-        # q(x) in joint space: Eq. (7.17) + joint limits + upright orientation (Section 7.3.4)
-        lo, hi = model.q_min, model.q_max
-        q_ref = model.fk(model.q_neutral).quaternion
-        std_up = torch.tensor([0.15, 0.15, 10.0], dtype=f64)  # tilt penalised, yaw about vertical free
-
-        def f_limits(x):
-            return args.beta_limits * joint_limit_log_density(x, lo, hi, margin=0.1, sigma=0.5)
-
-        def f_upright(x):
-            return args.alpha * upright_log_density(model.fk(x).quaternion, q_ref, std_up)
-
-        extra = [f_limits, f_upright]
-        if target_kind is QueryTarget.FEASIBLE:
-            extra.append(lambda x: cup_clearance_log_density(model, x))
-        target = InformationDensity(policy.bgmm, list(range(7)), box_gaussian(lo, hi), beta=args.beta,
-                                    extra=extra)
-        gen = torch.Generator().manual_seed(args.seed)
-        init = torch.from_numpy(np.concatenate(qs))[torch.randperm(sum(len(a) for a in qs), generator=gen)]
-        qgmm = VariationalGMM(init[: args.q_components] + 0.3 * torch.randn(args.q_components, 7, generator=gen,
-                                                                             dtype=f64), std=0.3)
-        kl = fit_reverse_kl(qgmm, target, n_steps=q_steps, n_samples=8, lr=0.03, generator=gen)
-        with torch.no_grad():
-            dist = qgmm.distribution()
-            order = dist.log_weights.argsort(descending=True)
-            queries = dist.means[order[:n_queries]].clone()
-            samples = dist.sample(200, generator=gen)
-
-        def stats(Q):
-            Q = Q.detach()
-            within = ((Q >= lo) & (Q <= hi)).all(-1).double().mean().item()
-            tilt = torch.rad2deg(tilt_angle(model.fk(Q).rotation))
-            return within, tilt.mean().item(), tilt.max().item()
-
-        qw, qt_mean, qt_max = stats(queries)
-        sw, st_mean, st_max = stats(samples)
-        query_np = queries.numpy()
-        # a query whose configuration (or demonstration) is not feasible moves to the closest
-        # feasible configuration (Section 7.3.4): the nearest sample of q, in joint space, that is
-        # collision free, within the limits, upright (< 15°), with the cup outside the box, and
-        # whose demonstration is collision free
-        cand = samples.numpy()
-        cand_pos = model.fk(samples).position.numpy()
-        cand_tilt = np.degrees(tilt_angle(model.fk(samples).rotation).numpy())
-        outside = ~np.all((cand_pos > BOX_LO - 0.05) & (cand_pos < BOX_HI + 0.05), axis=1)
-        cand_ok = (
-            outside
-            & (cand_tilt < 15)
-            & np.all((cand > lo.numpy() + 0.02) & (cand < hi.numpy() - 0.02), axis=1)
-        )
-        added, moved, skipped, used = 0, 0, 0, set()
-        executed = []
-        for q0 in tqdm(query_np, desc="queried demonstrations", disable=quick):
-            order_c = np.argsort(np.linalg.norm(cand - q0, axis=1))
-            options = [(-1, q0)] + [(int(j), cand[j]) for j in order_c if cand_ok[j] and int(j) not in used]
-            for j, qc in options[:30]:
-                if np.any(qc < lo.numpy()) or np.any(qc > hi.numpy()) or cb.in_collision(qc):
-                    continue
-                qd, dqd = demonstrate(model, qc)
-                if _collision_free(cb, qd):
-                    qs.append(qd)
-                    dqs.append(dqd)
-                    executed.append(qc)
-                    added += 1
-                    if j >= 0:
-                        moved += 1
-                        used.add(j)
-                    break
-            else:
-                skipped += 1
-        policy_after = _fit(qs, dqs, args.seed, args.n_components)
-        ev_after, res_after = evaluate_all(policy_after, qs)
-        # random-query baseline: as many added demonstrations, from random start configurations (the
-        # distribution of the initial and test starts), with the same collision rule and evaluation
-        rqs, rdqs = list(qs[:n_init]), list(dqs[:n_init])
-        rrng = np.random.default_rng(args.seed + 100)
-        while len(rqs) < n_init + added:
-            for q0 in _start_configs(max(added, 1), rrng, model, cb):
-                qd, dqd = demonstrate(model, q0)
-                if len(rqs) < n_init + added and _collision_free(cb, qd):
-                    rqs.append(qd)
-                    rdqs.append(dqd)
-        ev_random, _ = evaluate_all(_fit(rqs, rdqs, args.seed, args.n_components), rqs) if added else (ev_before, None)
-        start_pos = model.fk(torch.from_numpy(starts)).position.numpy()
-        query_pos = model.fk(queries).position.numpy()
-        test_trajs = [r["traj"] for r in res_after]
-        traj_pos = [model.fk(torch.from_numpy(t)).position.numpy() for t in test_trajs]
-        demo_pos = [model.fk(torch.from_numpy(a)).position.numpy() for a in qs]
-    finally:
-        cb.close()
-
+    active = _load(runs / "active.json", cfg)
+    randoms = {r: _load(runs / f"random_{r:02d}.json", cfg) for r in range(n_reps)}
+    ran = []
+    if args.finished_only:
+        if active is None:
+            raise ValueError(f"--finished-only: the active run has not finished in {runs}")
+    elif active is None or any(v is None for v in randoms.values()):
+        cb = CupBoxScene(gui=args.gui, seed=args.seed)
+        try:
+            test = _start_configs(cfg["n_test"], np.random.default_rng(args.seed + 1000), cb.model, cb)
+            qs, dqs, starts, rejected = _initial_demos(cb, args.seed, cfg["n_init"])
+            if active is None:
+                active = _active_unit(cb, cfg, test, qs, dqs, starts, quick)
+                active.update(initial_starts_rejected=rejected, test_configurations=test)
+                atomic_write_json(runs / "active.json", {"config": cfg, "result": active})
+                active = _load(runs / "active.json", cfg)
+                ran.append("active")
+            for r in tqdm(range(n_reps), desc="random-query runs", disable=quick):
+                if randoms[r] is None:
+                    unit = _random_unit(cb, cfg, test, qs, dqs, active["queries_added"], r)
+                    atomic_write_json(runs / f"random_{r:02d}.json", {"config": cfg, "result": unit})
+                    randoms[r] = _load(runs / f"random_{r:02d}.json", cfg)
+                    ran.append(f"random_{r:02d}")
+        finally:
+            cb.close()
+    finished = [randoms[r] for r in range(n_reps) if randoms[r] is not None]
+    claims = start_claims(active, finished)
+    ev_before = {v: _rates(active["before"][v]) for v in VARIANTS}
+    ev_after = {v: _rates(active["after_queries"][v]) for v in VARIANTS}
+    ev_random = [{v: _rates(r["after_random"][v]) for v in VARIANTS} for r in finished]
+    rand_mean = {v: float(np.mean([e[v]["success_rate"] for e in ev_random])) if ev_random else float("nan")
+                 for v in VARIANTS}
     metrics = {
         "quick": quick,
         "seed": args.seed,
-        "n_initial_demos": n_init,
-        "initial_starts_rejected": rejected,
-        "n_queries": n_queries,
-        "queries_added": added,
-        "queries_moved_to_closest_feasible": moved,
-        "queries_skipped_collision": skipped,
-        "executed_query_configurations": np.asarray(executed),
-        "query_configurations": query_np,
-        "query_within_joint_limits": qw,
-        "query_tilt_deg_mean": qt_mean,
-        "query_tilt_deg_max": qt_max,
-        "q_samples_within_joint_limits": sw,
-        "q_samples_tilt_deg_mean": st_mean,
-        "q_samples_tilt_deg_max": st_max,
-        "q_entropy": kl.entropy[-1],
-        "q_fit_steps": kl.n_steps,
-        "target": target_kind.value,
+        "config": cfg,
+        "n_initial_demos": cfg["n_init"],
+        "initial_starts_rejected": active["initial_starts_rejected"],
+        "n_queries": cfg["n_queries"],
+        **{k: active[k] for k in ("queries_added", "queries_moved_to_closest_feasible", "queries_skipped_collision",
+                                  "executed_query_configurations", "query_configurations",
+                                  "query_within_joint_limits", "query_tilt_deg_mean", "query_tilt_deg_max",
+                                  "q_samples_within_joint_limits", "q_samples_tilt_deg_mean",
+                                  "q_samples_tilt_deg_max", "q_entropy", "q_fit_steps")},
+        "target": cfg["target"],
         "bgmm_kwargs": BGMM_KWARGS,
-        # sampled actions (as in Figs. 7.1/7.4) — the historical keys
+        # sampled actions (as in Figs. 7.1/7.4) — the historical keys; random: the first run
         "before": ev_before["bgmm_sample"],
         "after": ev_after["bgmm_sample"],
         "before_poe": ev_before["poe_sample"],
         "after_poe": ev_after["poe_sample"],
-        # every policy × action mode: before, after the queried demonstrations, and after as many
-        # random ones
+        # every policy × action mode: rates before, after the queried demonstrations, after as many
+        # random ones (per random run)
         "evaluation": {"before": ev_before, "after_queries": ev_after, "after_random": ev_random},
         "success_change": {
-            k: {"before": ev_before[k]["success_rate"], "after_queries": ev_after[k]["success_rate"],
-                "after_random": ev_random[k]["success_rate"],
-                "change_queries": ev_after[k]["success_rate"] - ev_before[k]["success_rate"],
-                "change_random": ev_random[k]["success_rate"] - ev_before[k]["success_rate"]}
-            for k in ev_before
+            v: {"before": ev_before[v]["success_rate"], "after_queries": ev_after[v]["success_rate"],
+                "after_random": rand_mean[v],
+                "after_random_per_run": [e[v]["success_rate"] for e in ev_random],
+                "change_queries": ev_after[v]["success_rate"] - ev_before[v]["success_rate"],
+                "change_random": rand_mean[v] - ev_before[v]["success_rate"]}
+            for v in VARIANTS
         },
-        "n_test": n_test,
-        "rollout_steps": n_steps,
+        # raw per-test-start success flags of every arm (the claims are computed from these)
+        "per_start_success": {
+            "before": {v: active["before"][v]["success"] for v in VARIANTS},
+            "after_queries": {v: active["after_queries"][v]["success"] for v in VARIANTS},
+            "after_random": [{v: r["after_random"][v]["success"] for v in VARIANTS} for r in finished],
+        },
+        "claims": claims,
+        "alpha": ALPHA,
+        "n_test": cfg["n_test"],
+        "rollout_steps": cfg["rollout_steps"],
+        "random_reps_requested": n_reps,
+        "random_reps_finished": len(finished),
+        "units_run_now": ran,
         "wall_time_s": time.time() - t0,
     }
     save_results(args.out, NAME, metrics)  # the metrics first: a long run is not lost to a plotting error
+    note = (f"`python -m anticipatory.experiments.policies.cup_in_box` — {cfg['n_test']} fixed test starts (the same "
+            f"for every arm and the same rollout seed per start), {len(finished)} of {n_reps} random-query runs "
+            f"finished, {active['queries_added']} demonstrations added per arm. a, b: success rates (b: mean over "
+            f"the random runs); exact one-sided McNemar per pair of arms; Holm over the {len(claims)} claims; "
+            f"holds = Holm-adjusted p < {ALPHA}.")
+    (Path(args.out) / f"{NAME}_claims.md").write_text(claims_markdown("cup_in_box: claims over test starts", claims,
+                                                                      note))
     use_agg()
     import matplotlib.pyplot as plt
 
-    fig = plt.figure(figsize=(13, 5))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    pl = active["plot"]
+    start_pos, query_pos = np.asarray(pl["start_pos"]), np.asarray(pl["query_pos"])
+    demo_pos = [np.asarray(a) for a in pl["demo_pos"]]
+    fig = plt.figure(figsize=(19, 5.5))
+    ax = fig.add_subplot(1, 3, 1, projection="3d")
+    n_init = cfg["n_init"]
     for dp in demo_pos[:n_init]:
         ax.plot(dp[:, 0], dp[:, 1], dp[:, 2], "r-", lw=1)
     for dp in demo_pos[n_init:]:
@@ -534,18 +661,46 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.legend(fontsize=7)
-    ax = fig.add_subplot(1, 2, 2, projection="3d")
-    for tp in traj_pos:
+    ax = fig.add_subplot(1, 3, 2, projection="3d")
+    for tp in pl["traj_pos"]:
+        tp = np.asarray(tp)
         ax.plot(tp[:, 0], tp[:, 1], tp[:, 2], "-", lw=1)
     for z in (BOX_LO[2], BOX_HI[2]):
         ax.plot(xs, ys, [z] * 5, "k-")
-    sc = metrics["success_change"]
-    ax.set_title("BGMM policy (sampled actions) after queries; success before → after queries (random):\n"
-                 + "\n".join(f"{k}: {v['before']:.2f} → {v['after_queries']:.2f} ({v['after_random']:.2f})"
-                              for k, v in sc.items()), fontsize=8)
+    ax.set_title(f"BGMM policy (sampled actions) after the queries: cup paths from the first {len(pl['traj_pos'])} "
+                 f"of the {cfg['n_test']} test starts", fontsize=8)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
+    ax = fig.add_subplot(1, 3, 3)
+    n = cfg["n_test"]
+    width = 0.27
+    for j, (arm, color) in enumerate((("before", "0.6"), ("after_queries", "C3"), ("after_random", "C0"))):
+        for i, v in enumerate(VARIANTS):
+            if arm == "after_random":
+                if not finished:
+                    continue
+                runs_k = [int(np.sum(r["after_random"][v]["success"])) for r in finished]
+                k_tot, n_tot = sum(runs_k), n * len(runs_k)
+                ax.scatter(np.full(len(runs_k), i + (j - 1) * width), np.asarray(runs_k) / n, s=10, c="k", zorder=3)
+            else:
+                k_tot, n_tot = int(np.sum(active[arm][v]["success"])), n
+            lo, hi = _clopper_pearson(k_tot, n_tot)
+            rate = k_tot / n_tot
+            ax.bar(i + (j - 1) * width, rate, width, color=color, label=arm.replace("_", " ") if i == 0 else None)
+            ax.errorbar(i + (j - 1) * width, rate, [[rate - lo], [hi - rate]], color="k", capsize=3)
+    for i, v in enumerate(VARIANTS):
+        c = claims[f"{v}_queries_over_random"] if finished else claims[f"{v}_queries_over_before"]
+        ax.text(i, 1.02, f"p_Holm={c['p_holm']:.2g}", ha="center", fontsize=7)
+    ax.set_xticks(range(len(VARIANTS)), [v.replace("_", "\n") for v in VARIANTS])
+    ax.set_ylim(0, 1.1)
+    ax.set_ylabel("success rate")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, 0.92))
+    ax.set_title(f"success from {n} fixed test starts; bars: 95 % Clopper-Pearson interval over the starts\n"
+                 f"(random: {len(finished)} runs pooled, dots = each run); text: McNemar p (Holm), queries > random",
+                 fontsize=8)
+    fig.suptitle(f"cup_in_box: one active run (seed {args.seed}) and {len(finished)} random-query runs of "
+                 f"{active['queries_added']} added demonstrations each, {n} test starts", fontsize=10)
     save_results(args.out, NAME, metrics, fig)
     return metrics
 

@@ -43,16 +43,26 @@ Run: ``python -m anticipatory.experiments.policies.reaching_2d [--quick] [--out 
 
 from __future__ import annotations
 
+import json
 import math
+import pickle
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from anticipatory.control.options import Option
-from anticipatory.experiments.common import experiment_parser, save_results, single_threaded, use_agg
+from anticipatory.experiments.common import (
+    atomic_write_bytes,
+    atomic_write_json,
+    experiment_parser,
+    save_results,
+    single_threaded,
+    use_agg,
+)
 from anticipatory.experiments.policies.reaching_scene import (
     BGMM_KWARGS,
     SCENE,
@@ -61,6 +71,7 @@ from anticipatory.experiments.policies.reaching_scene import (
     feasibility_log_density,
     segments_hit_rects,
 )
+from anticipatory.experiments.policies.stats import ALPHA, claims_markdown, finish_claims, paired_over_seeds
 from anticipatory.lfd.active import (
     InformationDensity,
     VariationalGMM,
@@ -75,7 +86,7 @@ from anticipatory.lfd.entropy import renyi2_entropy
 from anticipatory.lfd.poe import LQTExpert, PoEPolicy
 from anticipatory.lfd.policies import BGMMPolicy
 
-__all__ = ["QueryTarget", "rollout", "main"]
+__all__ = ["QueryTarget", "rollout", "seed_claims", "main"]
 
 NAME = "reaching_2d"
 f64 = torch.float64
@@ -294,7 +305,7 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
     from matplotlib.lines import Line2D
     from matplotlib.patches import Ellipse, Rectangle
 
-    learner, rollouts0, rollouts1 = fig_seed["learner"], fig_seed["rollouts0"], fig_seed["rollouts1"]
+    demos_final, rollouts0, rollouts1 = fig_seed["X_final"], fig_seed["rollouts0"], fig_seed["rollouts1"]
     hist, rand = seeds_out[0]["active"], seeds_out[0]["random"]
     queries = hist["query"]
     fig, axs = plt.subplots(4, 3, figsize=(14, 17.5))
@@ -343,9 +354,8 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
     dens = maps["density"]  # colour range: the top 8 nats, where the epistemic part varies
     im = ax.imshow(dens, origin="lower", extent=ext, cmap="viridis", vmin=max(np.percentile(dens, 5), dens.max() - 8))
     frame(ax, f"Fig. 7.2d: log target ({target_kind}) + q(x) (1σ ellipses)")
-    w = q_gmm.weights.detach().numpy()
-    q_means, q_covs = q_gmm.means.detach().numpy(), q_gmm.covs.detach().numpy()
-    for k in range(q_gmm.n_components):
+    w, q_means, q_covs = (np.asarray(q_gmm[k]) for k in ("weights", "means", "covs"))
+    for k in range(len(w)):
         vals, vecs = np.linalg.eigh(q_covs[k])
         ang = math.degrees(math.atan2(vecs[1, 1], vecs[0, 1]))
         ax.add_patch(Ellipse(q_means[k], 2 * math.sqrt(vals[1]), 2 * math.sqrt(vals[0]), angle=ang,
@@ -363,19 +373,19 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
     if rand.get("entropy_q"):
         ri = np.arange(len(rand["entropy_q_mean"]))
         ax.errorbar(ri + 0.1, rand["entropy_q_mean"], rand["entropy_q_std"], color="orange",
-                    label="random: H₂(q) mean ± std")
+                    label=f"random (seed {seeds_out[0]['seed']}): H₂(q) mean ± std of {len(rand['entropy_q'])} runs")
         ax2.errorbar(ri + 0.2, rand["entropy_px_mean"], rand["entropy_px_std"], color="c",
-                     label="random: H₂(p(x)) mean ± std")
+                     label=f"random: H₂(p(x)) mean ± std of {len(rand['entropy_px'])} runs")
     ax.set_xlabel("iteration (added demonstrations)")
     ax.set_ylabel("H₂(q) (nats)")
     ax2.set_ylabel("H₂(p(x)) (nats)")
-    ax.set_title("Fig. 7.3: H₂(q) (left axis), H₂(p(x)) (right axis)", fontsize=9)
+    ax.set_title(f"Fig. 7.3, seed {seeds_out[0]['seed']}: H₂(q) (left axis), H₂(p(x)) (right axis)", fontsize=9)
     ax.legend(loc="upper left", fontsize=7)
     ax2.legend(loc="upper right", fontsize=7)
     panels = ((axs[2, 1], "bgmm", "Fig. 7.4a: BGMM after AL"), (axs[2, 2], "poe", "Fig. 7.4b: PoE after AL"))
     for ax, key, title in panels:
         frame(ax, title)
-        for x in learner.X:
+        for x in demos_final:
             ax.plot(x[:, 0], x[:, 1], "r-", alpha=0.3)
         for t in rollouts1[key]:
             ax.plot(t[:, 0], t[:, 1], "-", lw=1)
@@ -394,7 +404,9 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
         ax.set_xlabel("added demonstrations")
         ax.set_ylabel("success rate (fixed test starts)")
         ax.set_ylim(-0.05, 1.05)
-        ax.set_title(f"{key.upper()} policy success: mean ± std", fontsize=9)
+        ax.set_title(f"{key.upper()} policy success, {len(act)} seeds: band = mean ± 1 std over\n"
+                     f"seeds (active) / over the {len(rnd)} random-query runs ({len(rnd) // len(act)} per seed)",
+                     fontsize=9)
         ax.legend(fontsize=7)
     ax = axs[3, 2]
     for n, o in enumerate(seeds_out):
@@ -403,8 +415,10 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
         ax.plot(np.arange(len(et)), et, "s--", ms=3, color=f"C{n}", label=f"H₂(target/Z), seed {o['seed']}")
     ax.set_xlabel("iteration (added demonstrations)")
     ax.set_ylabel("H₂ (nats)")
-    ax.set_title("active: H₂ of q and of the normalised target it fits", fontsize=9)
+    ax.set_title(f"active: H₂ of q and of the normalised target it fits ({len(seeds_out)} seeds)", fontsize=9)
     ax.legend(fontsize=7)
+    fig.suptitle(f"reaching_2d: {len(seeds_out)} seeds ({', '.join(str(o['seed']) for o in seeds_out)}); "
+                 f"panels of rows 1–3 show seed {seeds_out[0]['seed']}", fontsize=11)
     fig.tight_layout()
     return fig
 
@@ -412,7 +426,6 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
 def _run_seed(seed: int, demos0_starts: np.ndarray, test_starts: torch.Tensor, args, n_iter: int,
               checkpoints: list[int], n_rand_reps: int, n_monitor: int, n_steps: int, q_steps: int,
               figure: bool, quick: bool) -> tuple[dict, dict]:
-    torch.set_num_threads(1)
     """Active learning and ``n_rand_reps`` random-query runs from the same initial demonstrations.
 
     Every run adds ``n_iter`` demonstrations; success is evaluated at the same ``checkpoints``
@@ -469,7 +482,9 @@ def _run_seed(seed: int, demos0_starts: np.ndarray, test_starts: torch.Tensor, a
                 m = uncertainty_maps(learner.bgmm, grid, [0, 1])
                 fig_data["maps"] = {"total": m.total.numpy(), "aleatoric": m.aleatoric.numpy(),
                                     "epistemic": m.epistemic.numpy(), "density": learner.target()(grid).numpy()}
-                fig_data["q_gmm0"] = learner.q.copy().distribution()
+                qd = learner.q.copy().distribution()
+                fig_data["q_gmm0"] = {"weights": qd.weights.detach().numpy(), "means": qd.means.detach().numpy(),
+                                      "covs": qd.covs.detach().numpy()}
         if it == n_iter:
             break
         with torch.no_grad():
@@ -481,7 +496,7 @@ def _run_seed(seed: int, demos0_starts: np.ndarray, test_starts: torch.Tensor, a
         hist["query_moved"].append(bool(np.linalg.norm(qpt - mean) > 1e-9))
         learner.add(*demonstrate(qpt, rng, scene))
     if figure:
-        fig_data["learner"] = learner
+        fig_data["X_final"] = [x.copy() for x in learner.X]
         fig_data["rollouts1"] = {
             k: rollout(p, fig_starts, n_steps, torch.Generator().manual_seed(seed), scene)["traj"]
             for k, p in (("bgmm", learner.policy), ("poe", learner.poe))
@@ -524,11 +539,95 @@ def _mean_std(v) -> list[float]:
     return [float(v.mean()), float(v.std())]
 
 
+def _unit_path(runs: Path, seed: int) -> Path:
+    return runs / f"seed_{seed:03d}.json"
+
+
+def _figure_path(runs: Path, seed: int) -> Path:
+    return runs / f"seed_{seed:03d}_figure.pkl"
+
+
+def _load_unit(runs: Path, seed: int, config: dict, figure: bool) -> tuple[dict, dict | None] | None:
+    """A finished seed of this configuration (and, for the figure seed, its figure data), else None."""
+    path = _unit_path(runs, seed)
+    if not path.exists():
+        return None
+    unit = json.loads(path.read_text())
+    if unit.get("config") != config:
+        raise ValueError(f"{path} was run with another configuration ({unit.get('config')} != {config}): "
+                         "pass another --runs folder or delete it")
+    fig_data = None
+    if figure:
+        try:
+            with open(_figure_path(runs, seed), "rb") as f:
+                fig_data = pickle.load(f)
+        except (OSError, pickle.UnpicklingError, EOFError):
+            return None  # the figure seed is re-run for its figure data
+    return unit["result"], fig_data
+
+
+def _run_unit(runs: Path, config: dict, job: tuple) -> tuple[dict, dict]:
+    """Run one seed (:func:`_run_seed`) and write its result file (the figure data first)."""
+    out, fig_data = _run_seed(*job)
+    seed, figure = job[0], job[10]
+    if figure:
+        buf = pickle.dumps(fig_data)
+        atomic_write_bytes(_figure_path(runs, seed), buf)
+    atomic_write_json(_unit_path(runs, seed), {"config": config, "result": out})
+    return out, fig_data
+
+
+def seed_claims(seeds_out: list[dict], checkpoints: list[int]) -> dict[str, dict]:
+    """Every claim of the study as a paired test over the seeds of ``seeds_out``, Holm-corrected.
+
+    Per seed: the active run and the mean of its random-query runs (same initial demonstrations,
+    the same number of added ones, the same test starts and rollout seed). Claims (a > b):
+    success of the active run after all its queries vs at the start (Fig. 7.4), vs the random runs
+    after as many demonstrations, and averaged over the checkpoints after the start (the learning
+    curve); PoE less often unstable (diverged or timed out) and more often successful than BGMM
+    (mean over the active iterations, Fig. 7.1 b–c); H₂(q) at iteration 0 above its mean over
+    iterations 1–5 (Fig. 7.3a top: it falls during the first iterations); H₂(p(x)) at iteration 0
+    above its last value (Fig. 7.3b).
+    """
+    n_mon = 5
+    cl: dict[str, dict] = {}
+    act = {k: np.array([[o["active"][f"success_{k}"][c] for c in checkpoints] for o in seeds_out])
+           for k in ("bgmm", "poe")}  # (S, C)
+    rnd = {k: np.array([np.asarray(o["random"][f"success_{k}"], dtype=np.float64).mean(0) for o in seeds_out])
+           for k in ("bgmm", "poe")}  # (S, C): mean over the random runs of each seed
+    n = checkpoints[-1]
+    for k, name in (("bgmm", "BGMM"), ("poe", "PoE")):
+        cl[f"{k}_final_over_initial"] = paired_over_seeds(
+            act[k][:, -1], act[k][:, 0], f"{name} success after {n} queries > before (active)")
+        cl[f"{k}_active_over_random_final"] = paired_over_seeds(
+            act[k][:, -1], rnd[k][:, -1], f"{name} success after {n} demos: active > random queries")
+        if len(checkpoints) > 1:
+            cl[f"{k}_active_over_random_curve"] = paired_over_seeds(
+                act[k][:, 1:].mean(1), rnd[k][:, 1:].mean(1),
+                f"{name} success averaged over checkpoints {checkpoints[1:]}: active > random")
+    h = [o["active"] for o in seeds_out]
+    cl["poe_less_unstable"] = paired_over_seeds(
+        [np.mean(a["unstable_bgmm"]) for a in h], [np.mean(a["unstable_poe"]) for a in h],
+        "unstable (diverged or timed out) rate, mean over active iterations: BGMM > PoE")
+    cl["poe_success_over_bgmm"] = paired_over_seeds(
+        [np.mean(a["success_poe"]) for a in h], [np.mean(a["success_bgmm"]) for a in h],
+        "success, mean over active iterations: PoE > BGMM")
+    if n:
+        m = min(n_mon, n)
+        cl["entropy_q_falls_first_iters"] = paired_over_seeds(
+            [a["entropy_q"][0] for a in h], [np.mean(a["entropy_q"][1 : m + 1]) for a in h],
+            f"H2(q): iteration 0 > mean of iterations 1-{m} (active)")
+        cl["entropy_px_falls"] = paired_over_seeds(
+            [a["entropy_px"][0] for a in h], [a["entropy_px"][-1] for a in h],
+            f"H2(p(x)): iteration 0 > iteration {n} (active)")
+    return finish_claims(cl)
+
+
 @single_threaded
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = experiment_parser(NAME, __doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=None, help="added demonstrations per run (10)")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds args.seed, args.seed+1, … (3)")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds args.seed, args.seed+1, … (10)")
     parser.add_argument("--random-reps", type=int, default=None, help="random-query runs per seed (3)")
     parser.add_argument("--workers", type=int, default=1, help="processes, one seed each (1)")
     parser.add_argument("--n-test", type=int, default=None, help="fixed test starts (20)")
@@ -542,35 +641,55 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--beta", type=float, default=1.0, help="weight β of log p_sim in Eq. (7.17)")
     parser.add_argument("--target", default=QueryTarget.FEASIBLE.value, choices=[t.value for t in QueryTarget],
                         help="log target of q: 'feasible' (default, with feasibility terms) or 'thesis' (Eq. 7.17)")
+    parser.add_argument("--runs", type=Path, default=None,
+                        help="folder of the per-seed result files (default OUT/reaching_2d_runs); "
+                             "a re-run skips the seeds already there")
+    parser.add_argument("--finished-only", action="store_true",
+                        help="report over the seeds already finished in --runs, running none")
     args = parser.parse_args(argv)
     quick = args.quick
     n_iter = args.iterations if args.iterations is not None else (2 if quick else 10)
-    n_seeds = args.seeds if args.seeds is not None else (1 if quick else 3)
+    n_seeds = args.seeds if args.seeds is not None else (1 if quick else 10)
     n_rand_reps = args.random_reps if args.random_reps is not None else (1 if quick else 3)
     n_monitor = min(n_iter, 1 if quick else 5)  # thesis: random exploration for 5 iterations (Fig. 7.3)
     n_test = args.n_test if args.n_test is not None else (5 if quick else 20)
     n_steps = args.rollout_steps if args.rollout_steps is not None else (80 if quick else 250)
     q_steps = args.q_steps if args.q_steps is not None else (15 if quick else 200)
     checkpoints = sorted({0, n_iter, *(() if quick else range(0, n_iter + 1, 2))})
+    runs = Path(args.runs) if args.runs is not None else Path(args.out) / f"{NAME}_runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    # everything a seed's result depends on besides the seed: a result file of another one is refused
+    config = {"base_seed": args.seed, "target": args.target, "iterations": n_iter, "random_reps": n_rand_reps,
+              "n_monitor": n_monitor, "monitor_reps": args.monitor_reps, "n_test": n_test, "rollout_steps": n_steps,
+              "q_steps": q_steps, "checkpoints": checkpoints, "n_components": args.n_components,
+              "q_components": args.q_components, "q_samples": args.q_samples, "q_lr": args.q_lr, "beta": args.beta}
     t0 = time.time()
     init_starts = np.array([[1.0, 2.0], [1.0, 8.5], [5.2, 1.0], [9.0, 1.5]])
     # fixed test starts: the same for every seed and strategy
     test_starts = torch.from_numpy(_random_feasible(n_test, np.random.default_rng(args.seed + 1000)))
     jobs = [(args.seed + n, init_starts, test_starts, args, n_iter, checkpoints, n_rand_reps,
              n_monitor if n == 0 else 0, n_steps, q_steps, n == 0, quick) for n in range(n_seeds)]
-    if args.workers > 1 and n_seeds > 1:  # one process per seed (each single-threaded)
+    done = {job[0]: _load_unit(runs, job[0], config, job[10]) for job in jobs}
+    pending = [job for job in jobs if done[job[0]] is None]
+    if args.finished_only:
+        if done[args.seed] is None:
+            raise ValueError(f"--finished-only: the figure seed {args.seed} has not finished in {runs}")
+    elif args.workers > 1 and len(pending) > 1:  # one process per seed (each single-threaded)
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(min(args.workers, n_seeds), mp_context=mp.get_context("fork")) as pool:
-            results = list(pool.map(_run_seed, *zip(*jobs)))
+        with ProcessPoolExecutor(min(args.workers, len(pending)), mp_context=mp.get_context("fork")) as pool:
+            for job, res in zip(pending, pool.map(_run_unit, [runs] * len(pending), [config] * len(pending), pending)):
+                done[job[0]] = res
     else:
-        results = [_run_seed(*job) for job in jobs]
+        for job in pending:
+            done[job[0]] = _run_unit(runs, config, job)
+    results = [done[job[0]] for job in jobs if done[job[0]] is not None]
     seeds_out = [r[0] for r in results]
     fig_data = results[0][1]
     for o in seeds_out[1:]:  # the entropy monitor of random runs is only run for the figure seed
         for k in ("entropy_q", "entropy_px", "entropy_q_mean", "entropy_q_std", "entropy_px_mean", "entropy_px_std"):
-            o["random"].pop(k)
+            o["random"].pop(k, None)
     hist, rand = seeds_out[0]["active"], seeds_out[0]["random"]
     eq = np.asarray(hist["entropy_q"])
     k_drop = min(3, n_iter)
@@ -589,7 +708,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             row[f"{key}_random_mean_over_checkpoints"] = float(rnd[:, 1:].mean()) if rnd.shape[1] > 1 else 0.0
             row[f"{key}_active_beats_random_final"] = bool(act[-1] > rnd[:, -1].mean())
         per_seed.append(row)
-    summary = {}
+    summary = {"n_seeds_finished": len(seeds_out), "n_seeds_requested": n_seeds}
     for key in ("bgmm", "poe"):
         summary[f"{key}_initial"] = _mean_std([o["active"][f"success_{key}"][0] for o in seeds_out])
         summary[f"{key}_random_final"] = _mean_std(
@@ -601,29 +720,31 @@ def main(argv: Sequence[str] | None = None) -> dict:
     summary["entropy_q_drop_first_iters"] = _mean_std([r["entropy_q_drop_first_iters"] for r in per_seed])
     summary["entropy_q_falls_first_iters_seeds"] = int(sum(r["entropy_q_drop_first_iters"] > 0 for r in per_seed))
     summary["entropy_target_drop_first_iters"] = _mean_std([r["entropy_target_drop_first_iters"] for r in per_seed])
-    claims = {
-        # Fig. 7.1 / 7.4: PoE is more stable than BGMM (fewer diverging samples, averaged over iterations)
+    # the figure seed alone (descriptive; the tested claims over all seeds are in "claims")
+    figure_seed = {
+        "seed": seeds_out[0]["seed"],
         "poe_diverges_less": float(np.mean(hist["diverged_poe"])) <= float(np.mean(hist["diverged_bgmm"])),
         "unstable_bgmm_mean": float(np.mean(hist["unstable_bgmm"])),
         "unstable_poe_mean": float(np.mean(hist["unstable_poe"])),
         "poe_success_ge_bgmm_mean": float(np.mean(hist["success_poe"])) >= float(np.mean(hist["success_bgmm"])),
-        # Fig. 7.4: after active learning both policies avoid the obstacles on average
         "final_success_bgmm": hist["success_bgmm"][-1],
         "final_success_poe": hist["success_poe"][-1],
         "initial_success_bgmm": hist["success_bgmm"][0],
         "initial_success_poe": hist["success_poe"][0],
-        # Fig. 7.3: H₂(q) falls over the first iterations; random exploration gives no such reduction
         "entropy_q_drop_first_iters": float(eq[0] - eq[1 : k_drop + 1].min()) if n_iter else 0.0,
         "entropy_q_argmin_iteration": int(eq.argmin()),
         "random_entropy_q_drop": float(rand["entropy_q_mean"][0] - min(rand["entropy_q_mean"][1:]))
         if n_monitor else 0.0,
         "entropy_px_active_decreasing": bool(hist["entropy_px"][-1] < hist["entropy_px"][0]),
     }
+    claims = seed_claims(seeds_out, checkpoints)
     maps = fig_data["maps"]
     metrics = {
         "quick": quick,
         "seed": args.seed,
         "seeds": [o["seed"] for o in seeds_out],
+        "n_seeds_finished": len(seeds_out),
+        "n_seeds_requested": n_seeds,
         "target": args.target,
         "iterations": n_iter,
         "checkpoints": checkpoints,
@@ -634,16 +755,26 @@ def main(argv: Sequence[str] | None = None) -> dict:
         "test_starts": test_starts.numpy(),
         "n_initial_demos": len(init_starts),
         "bgmm_kwargs": BGMM_KWARGS,
+        "config": config,
         "active": hist,
         "random": rand,
         "per_seed": per_seed,
         "runs": seeds_out,
         "summary": summary,
         "claims": claims,
+        "alpha": ALPHA,
+        "figure_seed": figure_seed,
         "uncertainty_map_ranges": {k: [float(v.min()), float(v.max())] for k, v in maps.items()},
         "wall_time_s": time.time() - t0,
+        "seeds_run_now": [job[0] for job in pending] if not args.finished_only else [],
     }
     save_results(args.out, NAME, metrics)  # the metrics first: a long run is not lost to a plotting error
+    note = (f"`python -m anticipatory.experiments.policies.reaching_2d` — {len(seeds_out)} of {n_seeds} seeds "
+            f"finished, {n_rand_reps} random-query runs per seed, {n_test} fixed test starts, success at "
+            f"checkpoints {checkpoints}. Paired over seeds; Holm over the {len(claims)} claims; "
+            f"holds = Holm-adjusted p < {ALPHA}. a ± b: mean ± std over seeds; d = a − b per seed, "
+            "[95 % bootstrap interval of its mean], r = matched-pairs rank-biserial correlation.")
+    (Path(args.out) / f"{NAME}_claims.md").write_text(claims_markdown("reaching_2d: claims over seeds", claims, note))
     fig = _plot(SCENE, fig_data["demos"], fig_data, seeds_out, checkpoints, maps, fig_data["q_gmm0"], args.target)
     save_results(args.out, NAME, metrics, fig)
     return metrics
