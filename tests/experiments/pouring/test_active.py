@@ -37,6 +37,24 @@ def test_quick_proxy_and_collect(tmp_path):
     b = main(["--dims", "1", "--proxy", "--quick", "--out", str(tmp_path / "c"), "--checkpoint", str(ck),
               "--strategies", "ours", "random", "--collect"])
     assert b["cost"] == a["cost"] and b["runs_complete"] == 4
+    # the raw per-repetition data: every run's per-context costs reproduce the aggregated curve
+    raw = json.loads((tmp_path / "pouring_active_1d_proxy_raw.json").read_text())
+    assert raw["readout"] == "mode" and raw["n_reps_complete"] == 2 and raw["cost_unit"] == "deg"
+    assert len(raw["test_contexts"]) == 3
+    for st in ("ours", "random"):
+        runs = raw["runs"][st]
+        assert len(runs) == 2 and all(r["complete"] and r["n"] == [0, 1, 2, 3] for r in runs.values())
+        per_n = np.array([[np.mean(c) for c in r["costs"]] for r in runs.values()])  # (reps, n)
+        np.testing.assert_allclose(per_n.mean(0), a["cost"][st]["mean"], rtol=1e-12)
+        assert all(len(r["contexts"]) == 5 and len(r["queries"]) == 3 for r in runs.values())
+    firsts = {tuple(map(tuple, r["contexts"][:2])) for st in raw["runs"] for r in [raw["runs"][st]["0" if "0" in
+              raw["runs"][st] else sorted(raw["runs"][st])[0]]]}
+    assert len(firsts) == 1  # the strategies of a repetition share its initial demonstrations
+    # the report reads the raw file alone
+    from anticipatory.experiments.pouring.report import claim_rows
+
+    rows = claim_rows(tmp_path)
+    assert rows and all(r["n_pairs"] == 2 for r in rows)
 
 
 def test_aggregate_and_claims():
