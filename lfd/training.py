@@ -197,8 +197,8 @@ def track_reference(
         Q = torch.diag(qd.repeat(T))
         R = r * torch.eye(T * Dm, dtype=dtp, device=dev)
         res = esls(A, B, Q, R, x_d=xd, horizon=T)
-        # The controller u = K x + k (with memory) run in closed loop from x0.
-        x_closed = _esls_rollout(res, A, B, x0, T, Dm)
+        # The controller u = K x + k (with memory) run in closed loop from x0 (control.feedback.FeedbackLaw).
+        x_closed, _ = res.rollout(A, B, x0, horizon=T)  # (T, 2D)
         return x_closed[:, :Dm]
     from anticipatory.control.implicit import ilqr_differentiable
 
@@ -221,17 +221,6 @@ def track_reference(
     sol = ilqr_differentiable(f, lt, lT, x0, torch.zeros(T - 1, Dm, dtype=dtp, device=dev), params=(xd,),
                               tol=1e-10, mu_init=0.0, mu_min=0.0)  # fmt: skip
     return sol.x[:, :Dm]
-
-
-def _esls_rollout(res, A, B, x0, T, Dm):
-    """Closed loop ``u = K x + k`` (stacked, with memory) of an eSLS controller from ``x0``: (T, 2D)."""
-    nx = 2 * Dm
-    xs = [x0]
-    for t in range(T - 1):
-        hist = torch.cat(xs)  # (t+1)·nx
-        u = res.K[t * Dm : (t + 1) * Dm, : (t + 1) * nx] @ hist + res.k[t * Dm : (t + 1) * Dm]
-        xs.append(A @ xs[-1] + B @ u)
-    return torch.stack(xs)
 
 
 def viapoint_loss(traj: Tensor, phase: float, point: Tensor) -> Tensor:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from anticipatory.control.feedback import FeedbackLaw
 from anticipatory.control.options import Option
 from anticipatory.control.sls.common import check_stack, mv, stacked_dynamics
 from anticipatory.control.sls.core import sls_feedback, stacked_transfer_matrices, trailing_solve
@@ -146,6 +147,11 @@ class ESLSResult:
             rhs = rhs + r
         return mv(self.F_r, rhs)
 
+    def feedback(self, k: torch.Tensor | None = None) -> FeedbackLaw:
+        """The controller ``u = K x + k`` as a :class:`~anticipatory.control.feedback.FeedbackLaw`
+        (``k`` overrides the feedforward, e.g. from :meth:`adapt`)."""
+        return FeedbackLaw(self.K, self.k if k is None else k, self.nx, self.nu)
+
     def rollout(
         self,
         A: torch.Tensor,
@@ -163,23 +169,11 @@ class ESLSResult:
             :meth:`adapt`), ``(*B, N*nu)``.
 
         Returns:
-            x: ``(*B, N, nx)``; u: ``(*B, N, nu)``.
+            x: ``(*B, N, nx)``; u: ``(*B, N, nu)`` (:meth:`FeedbackLaw.rollout
+            <anticipatory.control.feedback.FeedbackLaw.rollout>`).
         """
-        At, Bt, N = stacked_dynamics(A, B, horizon)
-        k = self.k if k is None else k
-        nx, nu = self.nx, self.nu
-        xs = [x0]
-        us = []
-        for t in range(N):
-            hist = torch.cat(xs, dim=-1)  # (*B, (t+1)*nx)
-            u = mv(self.K[..., t * nu : (t + 1) * nu, : (t + 1) * nx], hist) + k[..., t * nu : (t + 1) * nu]
-            us.append(u)
-            if t < N - 1:
-                xn = mv(At[..., t, :, :], xs[-1]) + mv(Bt[..., t, :, :], u)
-                if w is not None:
-                    xn = xn + w[..., t, :]
-                xs.append(xn)
-        return torch.stack(xs, dim=-2), torch.stack(us, dim=-2)
+        At, Bt, _ = stacked_dynamics(A, B, horizon)
+        return self.feedback(k).rollout(At, Bt, x0, w=w)
 
 
 def _references(

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from anticipatory.control.feedback import FeedbackLaw
 from anticipatory.control.sls.common import check_stack, mv
 from anticipatory.control.sls.esls import ESLSResult, SLSMethod, esls
 from anticipatory.control.sls.precision import BlockPrecision, Precision, precision_matmul
@@ -167,25 +168,13 @@ class ISLSResult:
 
         ``w`` ``(N-1, nx)``: additive disturbances. Returns ``x (N, nx)``, ``u (N, nu)``.
         """
-        k = self.k if k is None else k
-        return _closed_loop(f, x0, self.x, self.u, self.controller.K, k, w)
+        return self.feedback(k).rollout_nonlinear(f, x0, w=w)
 
-
-def _closed_loop(f, x0, x_hat, u_hat, K, k, w=None):
-    N, nx = x_hat.shape
-    nu = u_hat.shape[-1]
-    xs, us, dxs = [x0], [], [x0 - x_hat[0]]
-    for t in range(N):
-        du = mv(K[t * nu : (t + 1) * nu, : (t + 1) * nx], torch.cat(dxs)) + k[t * nu : (t + 1) * nu]
-        u = u_hat[t] + du
-        us.append(u)
-        if t < N - 1:
-            xn = f(xs[-1], u)
-            if w is not None:
-                xn = xn + w[t]
-            xs.append(xn)
-            dxs.append(xn - x_hat[t + 1])
-    return torch.stack(xs), torch.stack(us)
+    def feedback(self, k: torch.Tensor | None = None) -> FeedbackLaw:
+        """The controller ``u = u_hat + K (x - x_hat) + k`` as a
+        :class:`~anticipatory.control.feedback.FeedbackLaw` (``k`` overrides the feedforward)."""
+        c = self.controller
+        return FeedbackLaw(c.K, self.k if k is None else k, c.nx, c.nu, x_ref=self.x, u_ref=self.u)
 
 
 def _rollout_open(f, x0, u):
@@ -342,7 +331,8 @@ def isls(
         accepted = False
         with torch.no_grad():
             for a in alphas:
-                xn, un = _closed_loop(f, x0, x, u, ctrl.K, a * ctrl.k)
+                law = FeedbackLaw(ctrl.K, a * ctrl.k, ctrl.nx, ctrl.nu, x_ref=x, u_ref=u, validate=False)
+                xn, un = law.rollout_nonlinear(f, x0)
                 n_roll += 1
                 if not torch.isfinite(xn).all():
                     continue

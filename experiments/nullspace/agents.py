@@ -29,6 +29,7 @@ from collections.abc import Sequence
 import torch
 
 from anticipatory.control.dynamics import double_integrator, planar_arm_fk
+from anticipatory.control.feedback import FeedbackLaw
 from anticipatory.control.lqt import transfer_matrices
 from anticipatory.control.nullspace import bilevel_hierarchical_ilqr, hierarchical_ik, nullspace_lqt, nullspace_sls
 from anticipatory.control.sls import feedback_from_responses, stacked_transfer_matrices
@@ -49,16 +50,18 @@ def _rollout_obstacles(A, B, K, k, x0, obstacles, n_steps):
     """Closed loop ``u_t = Σ_{s≤t} K_{ts} x_s + k_t`` (SLS controller with memory) for two agents.
 
     After each step an agent inside an obstacle disc is pushed back to its boundary and its
-    inward velocity is removed; the push is the disturbance ``w_{t+1}`` of (4.1).
+    inward velocity is removed; the push is the disturbance ``w_{t+1}`` of (4.1) (the ``project``
+    hook of :meth:`~anticipatory.control.feedback.FeedbackLaw.rollout`).
     Returns the states ``(N, 8)`` and the number of pushes.
     """
     nx, nu = B.shape
-    xs = x0.new_zeros(n_steps * nx)
-    xs[:nx] = x0
+    if K.shape[-2] != n_steps * nu:
+        raise ValueError(f"K must have {n_steps} time steps, got shape {tuple(K.shape)}")
     pushes = 0
-    for t in range(n_steps - 1):
-        u = K[t * nu : (t + 1) * nu] @ xs + k[t * nu : (t + 1) * nu]
-        x = A @ xs[t * nx : (t + 1) * nx] + B @ u
+
+    def push_out(t, x):
+        nonlocal pushes
+        x = x.clone()
         for agent in range(2):
             p, v = x[2 * agent : 2 * agent + 2], x[4 + 2 * agent : 4 + 2 * agent + 2]
             for c, rad in obstacles:
@@ -71,8 +74,10 @@ def _rollout_obstacles(A, B, K, k, x0, obstacles, n_steps):
                     if vn < 0:
                         x[4 + 2 * agent : 4 + 2 * agent + 2] = v - vn * n
                     pushes += 1
-        xs[(t + 1) * nx : (t + 2) * nx] = x
-    return xs.reshape(n_steps, nx), pushes
+        return x
+
+    xs, _ = FeedbackLaw(K, k, nx, nu).rollout(A, B, x0, project=push_out)
+    return xs, pushes
 
 
 def two_agents(T: int = 50, dt: float = 0.1, r: float = 1e-2, prec: float = 1e3) -> dict:

@@ -27,6 +27,7 @@ from collections.abc import Sequence
 import torch
 
 from anticipatory.control.dynamics import double_integrator
+from anticipatory.control.feedback import FeedbackLaw
 from anticipatory.control.lqt import transfer_matrices
 from anticipatory.control.nullspace import nullspace_lqt, nullspace_sls
 from anticipatory.control.sls import (
@@ -172,22 +173,14 @@ def fig53(T: int = 50, k: int = 5, dt: float = 0.1, r: float = 1.0,
 
 
 def _closed_loop(A, B, K, k, x0, w):
-    """Roll out ``u = K x + k`` on ``x_{t+1} = A x_t + B u_t + w_{t+1}``.
+    """Roll out ``u = K x + k`` on ``x_{t+1} = A x_t + B u_t + w_{t+1}``
+    (:class:`~anticipatory.control.feedback.FeedbackLaw`).
 
     Args: K ``(N nu, N nx)`` lower block triangular, k ``(N nu,)``, x0 ``(S, nx)``, w ``(S, N, nx)``
     (``w[:, 0]`` unused). Returns x ``(S, N, nx)``, u ``(S, N, nu)``.
     """
     nx, nu = B.shape
-    S, N = w.shape[0], w.shape[1]
-    xs = x0.new_zeros(S, N * nx)
-    xs[:, :nx] = x0
-    us = x0.new_zeros(S, N * nu)
-    for t in range(N):
-        u = xs @ K[t * nu : (t + 1) * nu].T + k[t * nu : (t + 1) * nu]  # only x_0..x_t are non-zero yet
-        us[:, t * nu : (t + 1) * nu] = u
-        if t + 1 < N:
-            xs[:, (t + 1) * nx : (t + 2) * nx] = xs[:, t * nx : (t + 1) * nx] @ A.T + u @ B.T + w[:, t + 1]
-    return xs.reshape(S, N, nx), us.reshape(S, N, nu)
+    return FeedbackLaw(K, k, nx, nu).rollout(A, B, x0, w=w[:, 1:])
 
 
 def fig56(T: int = 100, dt: float = 0.1, n_runs: int = 10, noise: float = 0.01, init_std: float = 0.3,
