@@ -1,7 +1,10 @@
 """Shared plumbing for the runnable experiments: CLI flags, atomic result files, plotting backend.
 
-Every experiment module ``experiments/NAME.py`` exposes ``main(argv=None) -> dict`` and is run as
-``python -m experiments.NAME [--quick] [--out DIR] [--seed N] [--gui]``. It writes
+The file writers are :mod:`anticipatory.lfd.io`'s (``atomic_write_bytes``, ``atomic_write_json``,
+``to_jsonable``; re-exported here): one atomic writer for sessions and experiments.
+
+Every experiment module ``experiments/FAMILY/NAME.py`` exposes ``main(argv=None) -> dict`` and is run as
+``python -m anticipatory.experiments.FAMILY.NAME [--quick] [--out DIR] [--seed N] [--gui]``. It writes
 ``DIR/NAME.json`` (metrics) and ``DIR/NAME.png`` (the thesis-style plot) through
 :func:`save_results`.
 """
@@ -10,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from anticipatory.lfd.io import atomic_write_bytes, to_jsonable
+from anticipatory.lfd.io import atomic_write_bytes, atomic_write_json, to_jsonable
 
 __all__ = [
     "experiment_parser",
@@ -47,13 +49,11 @@ def experiment_parser(name: str, description: str) -> argparse.ArgumentParser:
     return parser
 
 
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Atomically write ``obj`` (converted by :func:`to_jsonable`) as indented JSON."""
-    atomic_write_bytes(path, json.dumps(to_jsonable(obj), indent=2, sort_keys=True).encode())
-
-
-def save_results(out: str | os.PathLike, name: str, metrics: dict, fig: Any | None = None) -> dict[str, Path]:
-    """Write ``out/name.json`` and, when ``fig`` (a matplotlib Figure) is given, ``out/name.png``.
+def save_results(out: str | os.PathLike, name: str, metrics: dict, fig: Any | None = None,
+                 quiet: bool = False) -> dict[str, Path]:  # fmt: skip
+    """Write ``out/name.json`` and, when ``fig`` (a matplotlib Figure) is given, ``out/name.png``,
+    with the one atomic writer of :mod:`anticipatory.lfd.io`, and print one line naming what was
+    written (unless ``quiet``).
 
     Returns the written paths, ``{"json": ..., "png": ...}``.
     """
@@ -71,6 +71,8 @@ def save_results(out: str | os.PathLike, name: str, metrics: dict, fig: Any | No
         import matplotlib.pyplot as plt
 
         plt.close(fig)
+    if not quiet:
+        print(f"{name}: wrote " + " and ".join(str(p) for p in paths.values()), flush=True)
     return paths
 
 
