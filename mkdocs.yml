@@ -78,4 +78,4 @@ nav:
   - Reference:
       - Data formats: data.md
       - Differentiability of the controllers: differentiability.md
-      - Experiments and benchmarks: experiments.md
+      - Experiments: experiments.md

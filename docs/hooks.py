@@ -97,6 +97,27 @@ def on_files(files, config, **kwargs):
     return files
 
 
+_LINK = re.compile(r"\[([^\]]+)\]\(([^)\s]+)\)")
+
+
+def _relink(text: str, path: Path) -> str:
+    """Links of an included file, relative to its own folder, made valid on a top-level docs page: a target
+    inside ``docs/`` relative to ``docs/``, anything else in the repository named as a path in code."""
+    if path.parent == DOCS:
+        return text
+
+    def repl(m: re.Match) -> str:
+        label, target = m.groups()
+        if re.match(r"[a-z]+:|#|/", target):
+            return m.group()
+        resolved = (path.parent / target.split("#")[0]).resolve()
+        if DOCS in resolved.parents:
+            return f"[{label}]({resolved.relative_to(DOCS).as_posix()})"
+        return f"{label} (`{resolved.relative_to(ROOT).as_posix()}`)" if ROOT in resolved.parents else label
+
+    return _LINK.sub(repl, text)
+
+
 def expand(markdown: str) -> str:
     """Expand the page macros (``include``, ``table``) of one page's Markdown."""
     tables = None
@@ -109,7 +130,7 @@ def expand(markdown: str) -> str:
             path = (ROOT / args[0]).resolve()
             if ROOT not in path.parents:
                 raise ValueError(f"include({args[0]!r}): outside the repository")
-            return path.read_text()
+            return _relink(path.read_text(), path)
         tables = tables or _load_tables()
         return tables.render(*args) if kind == "table" else getattr(tables, kind)(*args)
 

@@ -67,6 +67,10 @@ def test_site_builds_strict_with_every_page_and_module(site):
         page = (site / "api" / pkg / "index.html").read_text()
         for mod in hooks.modules(pkg):
             assert f'id="{mod}"' in page, f"{mod} missing from the API page of anticipatory.{pkg}"
+    # every link between pages was resolved by MkDocs (an included file's links too): none is left to a .md file
+    for html_file in site.rglob("*.html"):
+        left = re.findall(r'href="([^"#]+\.md)"', html_file.read_text())
+        assert not left, (html_file.relative_to(site), left)
     # the macros were expanded (tables generated, the claims file included), none is left in a page
     ch7 = html.unescape((site / "chapter-7-active-learning" / "index.html").read_text())
     assert "{{" not in ch7 and "pouring_claims" in ch7
