@@ -1,7 +1,7 @@
 """Every number of a results page comes from a committed file (tests/test_docs.py runs this check).
 
-A page is split into sections at its headings, and a table row that cites a file is a unit of its own.
-Each section (row) cites its files: ``docs/results/NAME.json`` (or ``NAME.{json,png}``, ``results/NAME.json``).
+A page is split into sections at its headings; a paragraph or table row that cites a file is a unit of
+its own. Each unit cites its files: ``docs/results/NAME.json`` (or ``NAME.{json,png}``, ``results/NAME.json``).
 Every number written literally in the section's prose and tables must equal a number of a cited file at
 the precision it is printed with (read by the unit printed after it: % as a fraction, m → cm / mm,
 s → ms), a thesis value those files record (their ``thesis`` entries), or one of
@@ -162,18 +162,24 @@ def _check(body: str, files: list[str], heading: str, bad: list) -> None:
 def unbacked(text: str) -> list[tuple[str, str, list[str]]]:
     """(section heading, number, cited files) for every number of the page that no cited file holds.
 
-    A table row that cites files of its own is checked against those only; the rest of a section against
-    every file the section cites."""
+    A paragraph (or table row) that cites files of its own is checked against those only; the rest of a
+    section against every file the section cites."""
     bad: list = []
     for heading, body in sections(text):
         rest = []
-        for line in body.splitlines():
-            own = cited(line) if line.lstrip().startswith("|") else []
-            if own:
-                _check(line, own, heading, bad)
+        for para in re.split(r"\n\s*\n", body):
+            lines = para.splitlines()
+            if lines and all(line.lstrip().startswith("|") for line in lines):  # a table: row by row
+                for line in lines:
+                    if cited(line):
+                        _check(line, cited(line), heading, bad)
+                    else:
+                        rest.append(line)
+            elif cited(para):
+                _check(para, cited(para), heading, bad)
             else:
-                rest.append(line)
-        _check("\n".join(rest), cited(body), heading, bad)
+                rest.append(para)
+        _check("\n\n".join(rest), cited(body), heading, bad)
     return bad
 
 

@@ -191,9 +191,85 @@ def spg_vs_ilqr_horizon() -> str:
                 "iLQR time, s", "SPG time, s"], rows)
 
 
+def push_tracking_runs() -> str:
+    """Fig. 6.5-like runs in PyBullet per planning variant (``push_tracking.json`` → ``variants.*.runs``):
+    final error (x, y) in cm and θ in rad, ✓ within the tolerance."""
+    d = load("push_tracking.json")
+    names = list(d["variants"])
+    laws = {"open_loop": "open loop", "feedback": "feedback (Eq. 6.3)", "trust_region": "trust region"}
+    rows = []
+    for key in d["variants"][names[0]]["runs"]:
+        mu, law = key.split("_", 1)
+        label = f"{laws.get(law, law)}, scene μ_p = {mu[2:]}"
+        cells = [label]
+        for name in names:
+            r = d["variants"][name]["runs"][key]
+            e = r["error"]
+            ok = "✓" if r["within_tolerance"] else "✗"
+            cells.append(f"({100 * e[0]:.1f}, {100 * e[1]:.1f}) cm, {abs(e[2]):.3f} rad {ok}".replace("-", "−"))
+        rows.append(cells)
+    t = d["config"]["target"]
+    head = f"run to [{100 * t[0]:.0f} cm, {100 * t[1]:.0f} cm, {t[2]:.2f} rad]"
+    head += f", trust region r = {1000 * d['config']['radius']:.0f} mm"
+    return _md([head.replace("-", "−")] + [f"{n} variant" for n in names], rows)
+
+
+def push_tracking_resisted() -> str:
+    """Fig. 6.3 per trust-region radius (``push_tracking.json`` → ``variants.*.resisted``): the largest
+    disturbance amplitude x_M = y_M (cm) up to which every seed ends within the tolerance."""
+    d = load("push_tracking.json")
+    names = list(d["variants"])
+    radii = list(d["variants"][names[0]]["resisted"]["model"])
+    rows = []
+    for r in radii:
+        cells = [f"{1000 * float(r):.0f} mm"]
+        for name in names:
+            v = d["variants"][name]
+            for where in ("model", "pybullet"):
+                amp = v["resisted"][where][r]
+                first = v["sweeps"][where][r][0]
+                note = " (fails at 0)" if amp == 0 and first["within_tolerance"] < 1 else ""
+                cells.append(f"{100 * amp:.0f} cm{note}")
+        rows.append(cells)
+    header = ["r"] + [f"{n} variant, {w}" for n in names for w in ("model as plant", "PyBullet")]
+    return _md(header, rows)
+
+
+def reaching_2d() -> str:
+    """Section 7.3 (``reaching_2d.json`` → ``summary``, ``per_seed``): success from the fixed test starts,
+    active queries vs the same number of random ones; mean ± std over the seeds."""
+    d = load("reaching_2d.json")
+    s, seeds = d["summary"], d["per_seed"]
+    rows = []
+    for key, label in (("bgmm", "BGMM policy"), ("poe", "PoE with LQT expert")):
+        beats_mean = sum(p[f"{key}_active_mean_over_checkpoints"] > p[f"{key}_random_mean_over_checkpoints"][0]
+                         if isinstance(p[f"{key}_random_mean_over_checkpoints"], list)
+                         else p[f"{key}_active_mean_over_checkpoints"] > p[f"{key}_random_mean_over_checkpoints"]
+                         for p in seeds)
+        rows.append([label, _pm(s[f"{key}_initial"]), _pm(s[f"{key}_active_mean_over_checkpoints"]),
+                     _pm(s[f"{key}_random_mean_over_checkpoints"]), f"{beats_mean} of {len(seeds)}",
+                     _pm(s[f"{key}_active_final"]), _pm(s[f"{key}_random_final"]),
+                     f"{s[f'{key}_active_beats_random_seeds']} of {len(seeds)}"])
+    last = d["checkpoints"][-1]
+    return _md(["policy", "success, initial", "active, mean over checkpoints", "random, mean over checkpoints",
+                "seeds: active above random (mean)", f"active after {last}", f"random after {last}",
+                f"seeds: active above random (after {last})"], rows)
+
+
+def cup_in_box() -> str:
+    """Section 7.3.4 (``cup_in_box.json`` → ``success_change``): success rate from the test starts before the
+    queries, after the queried demonstrations and after as many random ones."""
+    d = load("cup_in_box.json")
+    rows = [[k.replace("_", " (") + " action)", f"{v['before']:.1f}", f"{v['after_queries']:.1f}",
+             f"{v['after_random']:.1f}"] for k, v in d["success_change"].items()]
+    return _md(["policy", "before", f"after {d['n_queries']} queried demonstrations",
+                f"after {d['n_queries']} random ones"], rows)
+
+
 TABLES = {"push_ddp": push_ddp, "push_ddp_tests": push_ddp_tests, "push_fddp": push_fddp, "bench_ocp": bench_ocp,
           "bench_push_mpc": bench_push_mpc, "bench_alspg_table33": bench_alspg_table33, "bench_sls": bench_sls,
-          "spg_vs_ilqr_horizon": spg_vs_ilqr_horizon}
+          "spg_vs_ilqr_horizon": spg_vs_ilqr_horizon, "push_tracking_runs": push_tracking_runs,
+          "push_tracking_resisted": push_tracking_resisted, "reaching_2d": reaching_2d, "cup_in_box": cup_in_box}
 
 
 def render(name: str) -> str:
