@@ -161,7 +161,8 @@ def merge(paths: list, out) -> dict:
         results.update(r["results"])
     order = [m for m in ("ds", "dc", "ws", "ddp") if m in results]
     config["methods"] = order
-    sources = [s for f, r in zip(paths, runs) for s in r.get("merged_from", [str(f)])]
+    # Names of the merged run files as their folder/file (never the machine's absolute path, issue 24).
+    sources = [s for f, r in zip(paths, runs) for s in r.get("merged_from", [f"{Path(f).parent.name}/{Path(f).name}"])]
     metrics = {"config": config, "results": results, "thesis": THESIS, "merged_from": sources,
                "wall_s": sum(r["wall_s"] for r in runs)}  # fmt: skip
     metrics["ordering"] = ordering(results)
