@@ -66,6 +66,7 @@ def test_cup_clearance_density(scene):
     assert clear.any() and (f_out.numpy()[clear] > -0.2).all() and f_in.item() < -6.0
 
 
+@pytest.mark.slow  # about 1 min on a loaded 2-core machine (two runs: fresh and resumed)
 def test_quick_run(tmp_path):
     m = exp.main(["--quick", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "cup_in_box.json").read_text())
@@ -85,3 +86,18 @@ def test_quick_run(tmp_path):
     for v in data["success_change"].values():
         assert abs(v["change_queries"] - (v["after_queries"] - v["before"])) < 1e-12
     assert data["target"] == "feasible"
+    # raw per-start outcomes of every arm, and the claims computed from them (McNemar, Holm)
+    ps = data["per_start_success"]
+    assert len(ps["after_random"]) == data["random_reps_finished"] == 1
+    for arm in (ps["before"], ps["after_queries"], ps["after_random"][0]):
+        assert set(arm) == set(exp.VARIANTS) and all(len(v) == data["n_test"] for v in arm.values())
+    assert data["success_change"]["bgmm_sample"]["after_queries"] == np.mean(ps["after_queries"]["bgmm_sample"])
+    assert len(data["claims"]) == 2 * len(exp.VARIANTS)
+    for c in data["claims"].values():
+        assert 0 < c["p"] <= c["p_holm"] <= 1 and c["holds"] == (c["p_holm"] < data["alpha"])
+    # resumable: a re-run loads the finished units and runs none; another configuration is refused
+    assert m["units_run_now"] == ["active", "random_00"]
+    m2 = exp.main(["--quick", "--out", str(tmp_path)])
+    assert m2["units_run_now"] == [] and m2["per_start_success"] == json.loads(json.dumps(m["per_start_success"]))
+    with pytest.raises(ValueError, match="another configuration"):
+        exp.main(["--quick", "--out", str(tmp_path), "--q-steps", "3"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from anticipatory.experiments.policies import reaching_2d as exp
@@ -71,6 +72,7 @@ def test_feasibility_density_matches_the_feasible_set():
         np.testing.assert_allclose(sd[:, r], np.where(inside, -d, d), atol=0.03)
 
 
+@pytest.mark.slow  # about 1 min on a loaded 2-core machine (two runs: fresh and resumed)
 def test_quick_run(tmp_path):
     m = exp.main(["--quick", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "reaching_2d.json").read_text())
@@ -84,7 +86,14 @@ def test_quick_run(tmp_path):
     # queries are feasible states (closest feasible state when the component mean is not)
     assert scene.SCENE.feasible(np.asarray(act["query"])).all()
     assert len(data["random"]["entropy_q_mean"]) >= 2
-    assert set(m["claims"]) >= {"final_success_bgmm", "final_success_poe", "entropy_q_drop_first_iters"}
+    assert set(m["figure_seed"]) >= {"final_success_bgmm", "final_success_poe", "entropy_q_drop_first_iters"}
+    # every claim is a paired test over the seeds with its Holm-adjusted p
+    assert set(m["claims"]) >= {"bgmm_final_over_initial", "poe_active_over_random_final", "poe_less_unstable",
+                                "entropy_q_falls_first_iters", "entropy_px_falls"}
+    for c in data["claims"].values():
+        assert c["n"] == len(data["seeds"]) and 0 < c["p"] <= c["p_holm"] <= 1
+        assert c["holds"] == (c["p_holm"] < data["alpha"])
+    assert (tmp_path / "reaching_2d_claims.md").read_text().count("\n| ") == len(data["claims"]) + 1
     assert data["target"] == "feasible" and len(act["entropy_target"]) == n
     # the random baseline adds as many demonstrations and is evaluated at the same checkpoints
     cps = data["checkpoints"]
@@ -100,3 +109,9 @@ def test_quick_run(tmp_path):
     assert prof["at_demonstrated_states"] < prof["dist_0.5_1.5"] < prof["dist_1.5_inf"]
     lo, hi = data["uncertainty_map_ranges"]["epistemic"]
     assert np.isfinite(lo) and hi > lo
+    # resumable: a re-run finds the seed's result file and runs nothing; another configuration is refused
+    assert (tmp_path / "reaching_2d_runs" / "seed_000.json").exists() and m["seeds_run_now"] == [0]
+    m2 = exp.main(["--quick", "--out", str(tmp_path)])
+    assert m2["seeds_run_now"] == [] and m2["runs"] == json.loads(json.dumps(m["runs"]))
+    with pytest.raises(ValueError, match="another configuration"):
+        exp.main(["--quick", "--out", str(tmp_path), "--q-steps", "3"])
