@@ -21,8 +21,8 @@ Solvers:
 - ours, sequential / scan: the same with ``recursion="sequential"`` (eager-torch per-step loops) and
   ``recursion="scan"`` (parallel-in-time associative scans, the path a GPU takes).
 - Crocoddyl 3.x ``SolverFDDP`` / ``SolverBoxFDDP`` on ``ActionModelLQR`` (its robot-model costs give
-  wrong values with pin 4.1.0, so none is used); a batch as sequential solves (problem
-  construction not timed).
+  wrong values with pin 4.1.0, so none is used), ``ShootingProblem.nthreads = 1`` (ours runs on
+  one thread); a batch as sequential solves (problem construction not timed).
 
 Ratios are ``Crocoddyl time / our time`` (> 1: ours faster), one per repeat in the same process;
 printed as median [min, max] over ``--repeats`` runs. The machine may be shared: absolute times
@@ -103,6 +103,7 @@ def solve_crocoddyl(pb: dict, T: int, goals: np.ndarray, bounded: bool, max_iter
             run.u_lb, run.u_ub = -U_MAX * np.ones(m), U_MAX * np.ones(m)
         x0 = np.zeros(n)
         prob = crocoddyl.ShootingProblem(x0, [run] * T, term)
+        prob.nthreads = 1  # one thread, as ours (issue 26: its OpenMP default made FDDP 5–40× slower on a loaded box)
         solver = (crocoddyl.SolverBoxFDDP if bounded else crocoddyl.SolverFDDP)(prob)
         solver.th_stop = 1e-10  # Crocoddyl default 1e-9; 1e-14 cannot be met at T = 5000 (round-off)
         xs, us = [x0] * (T + 1), [np.zeros(m)] * T

@@ -140,6 +140,7 @@ def solve_one(prob, x0: np.ndarray, target: np.ndarray, demo: int, dc: bool, u0:
     crocoddyl = _crocoddyl()
     running, terminal = make_models(prob, target, demo, dc)
     problem = crocoddyl.ShootingProblem(np.asarray(x0, dtype=float), running, terminal)
+    problem.nthreads = 1  # one thread (issue 26): the OpenMP default oversubscribes a shared machine
     s = (crocoddyl.SolverFDDP if solver == "fddp" else crocoddyl.SolverDDP)(problem)
     us = [np.asarray(u, dtype=float) for u in u0]
     xs = problem.rollout(us)

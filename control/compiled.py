@@ -41,7 +41,7 @@ except ImportError:  # pragma: no cover - exercised on installs without the extr
         return lambda f: f
 
 
-__all__ = ["HAVE_NUMBA", "linear_closed_loop", "linear_rollout", "riccati_backward"]
+__all__ = ["HAVE_NUMBA", "linear_closed_loop", "linear_rollout", "ms_forward", "riccati_backward"]
 
 
 @njit(cache=True)
@@ -208,7 +208,7 @@ def _q_matrices(V, At, Bt, lxx, lux, luu, VA, VB, Qxx, Qux, Quu):  # pragma: no 
 
 
 @njit(cache=True)
-def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use_warm,
+def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use_warm, gaps, use_gaps,
              K, k, dV, ok, side):  # fmt: skip  # pragma: no cover - compiled
     N, T, n, m = B.shape
     dt = B.dtype
@@ -237,6 +237,14 @@ def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use
         dV[b, 1] = 0.0
         for t in range(T - 1, -1, -1):
             At, Bt = A[b, t], B[b, t]
+            if use_gaps:  # δx_{t+1} = A δx + B δu + d_t: the value gradient at δx_{t+1} is v + V d_t
+                for i in range(n):
+                    s = 0.0
+                    for p in range(n):
+                        s += V[i, p] * gaps[b, t, p]
+                    VA[0, i] = s  # scratch (overwritten by _q_matrices)
+                for i in range(n):
+                    v[i] += VA[0, i]
             _q_matrices(V, At, Bt, lxx[b, t], lux[b, t], luu[b, t], VA, VB, Qxx, Qux, Quu)
             for i in range(n):  # Q_x = l_x + Aᵀv
                 s = lx[b, t, i]
@@ -290,6 +298,11 @@ def _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, bounded, lo, hi, warm, use
                     for p in range(m):
                         s += S[p, i] * QK[p, j] - S[p, i] * Qux[p, j] - Qux[p, i] * S[p, j]
                     V[i, j] = s
+            for i in range(n):  # symmetrise: over long horizons the round-off's skew part otherwise grows
+                for j in range(i):
+                    s = 0.5 * (V[i, j] + V[j, i])
+                    V[i, j] = s
+                    V[j, i] = s
             for i in range(m):
                 for j in range(n):
                     K[b, t, i, j] = -S[i, j]
@@ -371,6 +384,11 @@ def _riccati_shared(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, K, k, dV, ok):  # p
                 for p in range(m):
                     s += S[p, i] * QK[p, j] - Qux[p, i] * S[p, j]  # SᵀQ_uu S − SᵀQ_ux − Q_uxᵀS
                 V[i, j] = s
+        for i in range(n):  # symmetrise (as in _riccati)
+            for j in range(i):
+                s = 0.5 * (V[i, j] + V[j, i])
+                V[i, j] = s
+                V[j, i] = s
         # the vector recursion of every problem (rows)
         QU[:, :] = lu[t] + np.dot(v, Bt)
         kt = -np.dot(QU, Hinv)
@@ -394,14 +412,15 @@ def _shared(arrays, mu) -> bool:
     return all(a.shape[0] == 1 or a.strides[0] == 0 for a in arrays) and bool(np.all(mu == mu[0]))
 
 
-def riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, warm=None):
+def riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, warm=None, gaps=None):
     """Backward pass of iLQR / control-bounded DDP (numpy in, numpy out).
 
     Args:
         A ``(N, T, n, n)``, B ``(N, T, n, m)``, lx ``(N, T, n)``, lu ``(N, T, m)``, lxx ``(N, T, n, n)``,
         lux ``(N, T, m, n)``, luu ``(N, T, m, m)``, vT ``(N, n)``, VT ``(N, n, n)``, mu ``(N,)``;
         lo, hi: bounds on ``δu`` ``(N, T, m)`` or None (unbounded); warm: box-QP warm start
-        ``(N, T, m)`` or None.
+        ``(N, T, m)`` or None; gaps: ``(N, T, n)`` defects ``d_t = f(x_t, u_t) − x_{t+1}`` of a
+        multiple-shooting iterate (the linear model ``δx_{t+1} = A δx_t + B δu_t + d_t``), or None.
 
     Returns:
         K ``(N, T, m, n)`` (``(1, T, m, n)`` when the problems share their quadratic terms: the same
@@ -419,7 +438,10 @@ def riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, 
         warm = np.zeros((1, 1, 1), dtype=dt)
     dV = np.empty((N, 2), dtype=dt)
     ok = np.empty(N, dtype=np.bool_)
-    if not bounded and N > 1 and _shared((A, B, lxx, lux, luu, VT), mu):
+    use_gaps = gaps is not None
+    if not use_gaps:
+        gaps = np.zeros((1, 1, 1), dtype=dt)
+    if not bounded and not use_gaps and N > 1 and _shared((A, B, lxx, lux, luu, VT), mu):
         K = np.empty((1, T, m, n), dtype=dt)
         kt = np.empty((T, N, m), dtype=dt)  # time-major for the row products
         _riccati_shared(A, B, np.ascontiguousarray(lx.transpose(1, 0, 2)), np.ascontiguousarray(lu.transpose(1, 0, 2)),
@@ -428,7 +450,7 @@ def riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, 
     K = np.empty((N, T, m, n), dtype=dt)
     k = np.empty((N, T, m), dtype=dt)
     side = np.empty((N, T, m), dtype=np.int8)
-    _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu.astype(dt), bounded, lo, hi, warm, use_warm,
+    _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu.astype(dt), bounded, lo, hi, warm, use_warm, gaps, use_gaps,
              K, k, dV, ok, side)  # fmt: skip
     return K, k, dV[:, 0], dV[:, 1], ok, (side if bounded else None)
 
@@ -508,3 +530,87 @@ def linear_rollout(A, B, x0, u):
     xs = np.empty((N, T + 1, x0.shape[1]), dtype=x0.dtype)
     _rollout(A, B, x0, u, xs)
     return xs
+
+
+@njit(cache=True)
+def _ms_forward(A, B, x, u, K, k, gaps, alpha, bounded, lo, hi, lx, lu, lxx, lux, luu, vT, VT,
+                xs, us, model):  # fmt: skip  # pragma: no cover - compiled
+    S, N = alpha.shape
+    T, m = u.shape[1], u.shape[2]
+    n = x.shape[2]
+    dx = np.empty(n, dtype=x.dtype)
+    dn = np.empty(n, dtype=x.dtype)
+    du = np.empty(m, dtype=x.dtype)
+    for a in range(S):
+        for b in range(N):
+            al = alpha[a, b]
+            for i in range(n):
+                dx[i] = 0.0
+                xs[a, b, 0, i] = x[b, 0, i]
+            q = 0.0
+            for t in range(T):
+                for i in range(m):
+                    s = al * k[b, t, i]
+                    for j in range(n):
+                        s += K[b, t, i, j] * dx[j]
+                    if bounded:
+                        s = min(max(u[b, t, i] + s, lo[b, t, i]), hi[b, t, i]) - u[b, t, i]
+                    du[i] = s
+                    us[a, b, t, i] = u[b, t, i] + s
+                # the LQ model's change: l_xᵀδx + l_uᵀδu + ½δxᵀl_xxδx + δuᵀl_uxδx + ½δuᵀl_uuδu
+                for i in range(n):
+                    s = lx[b, t, i] + 0.5 * _row_dot(lxx[b, t], i, dx, n)
+                    q += s * dx[i]
+                for i in range(m):
+                    s = lu[b, t, i] + 0.5 * _row_dot(luu[b, t], i, du, m) + _row_dot(lux[b, t], i, dx, n)
+                    q += s * du[i]
+                for i in range(n):
+                    s = al * gaps[b, t, i]
+                    for j in range(n):
+                        s += A[b, t, i, j] * dx[j]
+                    for j in range(m):
+                        s += B[b, t, i, j] * du[j]
+                    dn[i] = s
+                for i in range(n):
+                    dx[i] = dn[i]
+                    xs[a, b, t + 1, i] = x[b, t + 1, i] + dn[i]
+            for i in range(n):
+                q += (vT[b, i] + 0.5 * _row_dot(VT[b], i, dx, n)) * dx[i]
+            model[a, b] = q
+
+
+@njit(cache=True, inline="always")
+def _row_dot(M, i, v, n):  # pragma: no cover - compiled
+    """``M[i] · v`` over the first ``n`` entries."""
+    s = 0.0
+    for j in range(n):
+        s += M[i, j] * v[j]
+    return s
+
+
+def ms_forward(A, B, x, u, K, k, gaps, alpha, lx, lu, lxx, lux, luu, vT, VT, lo=None, hi=None):
+    """The multiple-shooting step of a Gauss–Newton iterate (numpy): for step lengths ``alpha (S, N)``,
+    ``δu_t = α k_t + K_t δx_t`` (clamped so that ``u + δu`` stays in ``[lo, hi]``),
+    ``δx_{t+1} = A_t δx_t + B_t δu_t + α d_t`` from ``δx_0 = 0`` (the linearised dynamics closing a
+    fraction ``α`` of the defects ``d``), and the LQ model's predicted cost change along it.
+
+    Args:
+        A ``(N, T, n, n)``, B ``(N, T, n, m)``; x ``(N, T+1, n)``, u ``(N, T, m)``; K ``(N, T, m, n)``,
+        k ``(N, T, m)``; gaps ``(N, T, n)``; alpha ``(S, N)``; the cost expansion lx ``(N, T, n)``,
+        lu ``(N, T, m)``, lxx ``(N, T, n, n)``, lux ``(N, T, m, n)``, luu ``(N, T, m, m)``, vT ``(N, n)``,
+        VT ``(N, n, n)``; lo, hi ``(N, T, m)`` control bounds or None.
+
+    Returns:
+        x ``(S, N, T+1, n)``, u ``(S, N, T, m)``, model ``(S, N)``.
+    """
+    S, N = alpha.shape
+    T, m = u.shape[1:]
+    xs = np.empty((S, N, T + 1, x.shape[2]), dtype=x.dtype)
+    us = np.empty((S, N, T, m), dtype=x.dtype)
+    model = np.empty((S, N), dtype=x.dtype)
+    bounded = lo is not None
+    if not bounded:
+        lo = hi = np.zeros((1, 1, 1), dtype=x.dtype)
+    _ms_forward(A, B, x, u, K, k, gaps, alpha.astype(x.dtype), bounded, lo, hi, lx, lu, lxx, lux, luu, vT, VT,
+                xs, us, model)  # fmt: skip
+    return xs, us, model

@@ -105,6 +105,8 @@ class ILQRResult:
         history: per-iteration records ``{"cost": (*B,), "mu": (*B,), "alpha": (*B,)}``; entry 0 is
             the initial guess (``alpha`` NaN).
         recursion: ``"compiled"``, ``"scan"`` or ``"sequential"``, the backward pass used last.
+        defect: ``shooting="multiple"``: the largest defect ``‖f(x_t, u_t) − x_{t+1}‖_∞`` of the
+            returned ``x`` ``(*B,)``; None for single shooting (``x`` is a rollout).
     """
 
     x: Tensor
@@ -118,6 +120,7 @@ class ILQRResult:
     n_j: Tensor
     history: list[dict[str, Tensor]] = field(default_factory=list)
     recursion: str = "sequential"
+    defect: Tensor | None = None
 
 
 class QuadraticRunningCost:
@@ -293,6 +296,9 @@ def ilqr(
     recursion: str = "auto",
     line_search: str = "auto",
     bounded_start: str = "saturated",
+    shooting: str = "single",
+    x_init: Tensor | None = None,
+    gap_tol: float = 1e-8,
 ) -> ILQRResult:
     """Solve Eqs. (6.1)–(6.2) with iLQR (control-bounded DDP with bounds) and return Eq. (6.3).
 
@@ -333,6 +339,16 @@ def ilqr(
         bounded_start: with bounds, ``"saturated"`` (first iteration a saturated-LQR step, see the
             module docstring; it counts as an iteration when some problem takes it) or ``"box"``
             (box-DDP from the first iteration). Ignored without bounds.
+        shooting: ``"single"`` (the iterations above: a nonlinear rollout per line-search trial) or
+            ``"multiple"`` (:mod:`anticipatory.control.multiple_shooting`: states and controls of all
+            nodes are the variables, dynamics/costs/derivatives evaluated at all ``(*B, T)`` nodes in
+            one batched call, the linear recursions compiled, an FDDP-like regularisation schedule:
+            nothing nonlinear is sequential, the fast path for nonlinear torch dynamics on a CPU; needs
+            numba). With ``"multiple"`` the callables must treat every leading dimension as a batch of
+            independent nodes; ``line_search``, ``recursion``, ``bounded_start`` and ``terminal_vmap``
+            do not apply, the result carries ``defect (*B,)``, the largest ``‖f(x_t, u_t) − x_{t+1}‖_∞``.
+        x_init: ``(*B, T+1, n)`` initial states for ``"multiple"`` (default: every node at ``x0``).
+        gap_tol: ``"multiple"``: largest defect of a converged iterate.
 
     Returns:
         :class:`ILQRResult`.
@@ -352,8 +368,17 @@ def ilqr(
         raise ValueError(f"need mu_min <= mu_init <= mu_max, got {mu_min}, {mu_init}, {mu_max}")
     if not mu_factor > 1:
         raise ValueError(f"mu_factor must be > 1, got {mu_factor!r}")
+    if shooting not in ("single", "multiple"):
+        raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
     batch = x0.shape[:-1]
     n, (T, m) = x0.shape[-1], u_init.shape[-2:]
+    if shooting == "multiple":
+        return _ilqr_multiple(dynamics, running_cost, terminal_cost, x0, u_init, x_init, jacobians, u_lower, u_upper,
+                              dict(max_iter=max_iter, tol=tol, rtol=rtol, mu_init=mu_init, mu_min=mu_min,
+                                   mu_max=mu_max, mu_factor=mu_factor, armijo=armijo,
+                                   max_line_search=max_line_search, gap_tol=gap_tol))  # fmt: skip
+    if x_init is not None:
+        raise ValueError('x_init is used by shooting="multiple" only')
     use_compiled = _use_compiled(recursion, x0.device)
     scan = False if use_compiled else use_scan(T, x0.device, recursion)
     bounds = _bounds(u_lower, u_upper, u_init)
@@ -380,6 +405,48 @@ def ilqr(
     res.K = res.K.reshape(*batch, T, m, n).contiguous()  # shared gains arrive as a zero-stride view
     res.k = res.k.reshape(*batch, T, m)
     for name in ("cost", "converged", "n_f", "n_j"):
+        setattr(res, name, getattr(res, name).reshape(batch))
+    res.history = [{key: v.reshape(batch) for key, v in h.items()} for h in res.history]
+    return res
+
+
+def _ilqr_multiple(dynamics, running_cost, terminal_cost, x0, u_init, x_init, jacobians, u_lower, u_upper, opts):
+    """:func:`ilqr` with ``shooting="multiple"`` (see :mod:`anticipatory.control.multiple_shooting`)."""
+    from anticipatory.control.multiple_shooting import solve_multiple_shooting
+    from anticipatory.control.nodes import NodeEvaluator
+
+    if not compiled.HAVE_NUMBA:
+        raise ValueError('shooting="multiple" needs numba: pip install -e ".[fast]"')
+    if x0.device.type != "cpu":
+        raise ValueError(f'shooting="multiple" runs on CPU tensors only, got device {x0.device}')
+    if not (math.isfinite(opts["gap_tol"]) and opts["gap_tol"] > 0):
+        raise ValueError(f"gap_tol must be a positive finite float, got {opts['gap_tol']!r}")
+    batch = x0.shape[:-1]
+    n, (T, m) = x0.shape[-1], u_init.shape[-2:]
+    if x_init is not None:
+        if not isinstance(x_init, Tensor) or x_init.shape != (*batch, T + 1, n):
+            raise ValueError(f"x_init must have shape (*B, T+1, n) = {(*batch, T + 1, n)}, got "
+                             f"{tuple(getattr(x_init, 'shape', ()))}")  # fmt: skip
+        if not bool(torch.isfinite(x_init).all()):
+            raise ValueError("x_init must be finite (no NaN/inf)")
+        x_init = x_init.detach().reshape(-1, T + 1, n).to(x0.dtype)
+    bounds = _bounds(u_lower, u_upper, u_init)
+    if bounds is not None:
+        bounds = tuple(b.reshape(-1, T, m).contiguous() for b in bounds)
+    nodes = NodeEvaluator(dynamics, running_cost, terminal_cost, jacobians)
+    with torch.no_grad():
+        res = solve_multiple_shooting(nodes, x0.detach().reshape(-1, n), u_init.detach().reshape(-1, T, m), bounds,
+                                      x_init, **opts)  # fmt: skip
+    if torch.is_grad_enabled():  # graph-connected x, cost, K, k at the solution, as for single shooting
+        res.x = rollout(dynamics, x0.reshape(-1, n), res.u)
+        res.cost = trajectory_cost(running_cost, terminal_cost, res.x, res.u)
+        p = _Problem(dynamics, running_cost, terminal_cost, jacobians, True, bounds, False)
+        res.K, res.k, *_ = p.backward(p.derivatives(res.x, res.u), res.u, res.final_mu, res.last_side)
+    res.x = res.x.reshape(*batch, T + 1, n)
+    res.u = res.u.reshape(*batch, T, m)
+    res.K = res.K.reshape(*batch, T, m, n).contiguous()
+    res.k = res.k.reshape(*batch, T, m)
+    for name in ("cost", "converged", "n_f", "n_j", "defect"):
         setattr(res, name, getattr(res, name).reshape(batch))
     res.history = [{key: v.reshape(batch) for key, v in h.items()} for h in res.history]
     return res
