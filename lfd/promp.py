@@ -329,6 +329,7 @@ class ProMP(nn.Module):
         n_steps: int | None = None,
         reg_covar: float = 1e-8,
         seed: int = 0,
+        standardize: bool = False,
         **bgmm_kwargs: Any,
     ) -> ProMP:
         """Fit the weight distribution to demonstrations.
@@ -346,6 +347,13 @@ class ProMP(nn.Module):
                 modes of Sections 6.2.4 and 6.2.6).
             reg_covar: added to covariance diagonals (Gaussian and GMM).
             seed: random state of scikit-learn.
+            standardize: fit in affine-invariant coordinates (as the context models of
+                :mod:`anticipatory.lfd.context_models` do): contexts mapped to the unit box of their
+                range, weights centred and divided by their pooled standard deviation (one scalar,
+                so correlations and relative scales are kept); ``reg_covar`` and the BGMM priors
+                (``prior_std``, ``covariance_prior``, ``mean_prior``) are then in those units, and
+                the fitted model is mapped back exactly, so the result does not depend on the
+                data's units (metres or millimetres).
 
         Returns:
             ``self``.
@@ -363,6 +371,7 @@ class ProMP(nn.Module):
             labels=labels,
             reg_covar=reg_covar,
             seed=seed,
+            standardize=standardize,
             **bgmm_kwargs,
         )
 
@@ -375,10 +384,13 @@ class ProMP(nn.Module):
         labels: torch.Tensor | Sequence[int] | None = None,
         reg_covar: float = 1e-8,
         seed: int = 0,
+        standardize: bool = False,
         **bgmm_kwargs: Any,
     ) -> ProMP:
         """Fit the weight distribution to weight vectors ``(N, M·D)`` directly (see :meth:`fit`)."""
         model = WeightModel.parse(weight_model)
+        if not isinstance(standardize, bool):
+            raise TypeError(f"standardize must be a bool, got {standardize!r}")
         if not torch.is_tensor(weights) or weights.dim() != 2 or weights.shape[1] != self.n_weights:
             raise ValueError(
                 f"weights must have shape (N, {self.n_weights}) (M·D), got {getattr(weights, 'shape', None)}"
@@ -401,6 +413,8 @@ class ProMP(nn.Module):
             raise ValueError(f"reg_covar must be a non-negative finite float, got {reg_covar!r}")
         if labels is not None and model is not WeightModel.GMM:
             raise ValueError("labels are only used with weight_model='gmm'")
+        if standardize:
+            return self._fit_standardized(X, n_ctx, model, n_components, labels, reg_covar, seed, bgmm_kwargs)
         if model is WeightModel.GAUSSIAN:
             if N < 2:
                 raise ValueError(f"a Gaussian weight model needs at least 2 demonstrations, got {N}")
@@ -434,6 +448,32 @@ class ProMP(nn.Module):
         self.n_context = int(n_context)
         self.log_weights, self.means, self.covs, self.df = bgmm.predictive_params()
         object.__setattr__(self, "bgmm_model", bgmm)  # kept out of the state dict
+        return self
+
+    def _fit_standardized(self, X, n_ctx, model, n_components, labels, reg_covar, seed, bgmm_kwargs) -> ProMP:
+        """Fit on ``z = (x − shift) / scale`` and map the model back (see :meth:`fit`)."""
+        S, W = X[:, :n_ctx], X[:, n_ctx:]
+        lo, width = S.min(0).values, S.max(0).values - S.min(0).values
+        width = torch.where(width > 0, width, torch.ones_like(width))
+        w_mean = W.mean(0)
+        w_std = (W - w_mean).pow(2).mean().sqrt()  # pooled over demonstrations and weights
+        if not bool(w_std > 1e-12 * W.abs().max().clamp_min(1.0)):
+            w_std = torch.ones_like(w_std)
+        scale = torch.cat([width, w_std.expand(W.shape[1])])  # (Dz,)
+        shift = torch.cat([lo, w_mean])  # (Dz,)
+        Z = (X - shift) / scale
+        if not bool(torch.isfinite(Z).all()) or not bool(torch.isfinite(scale).all()):
+            raise ValueError("weights/contexts overflow when standardised (values too large?)")
+        self.fit_weights(Z[:, n_ctx:], contexts=Z[:, :n_ctx] if n_ctx else None, weight_model=model,
+                         n_components=n_components, labels=labels, reg_covar=reg_covar, seed=seed,
+                         standardize=False, **bgmm_kwargs)
+        if model is WeightModel.BGMM:
+            from anticipatory.lfd.context_models import _affine_bgmm
+
+            return self.adopt_bgmm(_affine_bgmm(self.bgmm_model, scale, shift), n_ctx)
+        # x = A z + b with A = diag(scale): means A m + b, covariances A Σ A (exact)
+        self.means = self.means * scale + shift
+        self.covs = sym(self.covs * (scale[:, None] * scale[None, :]))
         return self
 
     @staticmethod

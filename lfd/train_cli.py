@@ -2,7 +2,7 @@
 
 ::
 
-    lfd-train promp --data FILE.npz --out MODEL.pt [--weight-model bgmm] [--n-basis 20] ...
+    lfd-train promp --data FILE.npz --out MODEL.pt [--weight-model gaussian|gmm|bgmm] [--n-basis 20] ...
 
     lfd-train bgmm --data FILE.npz --out MODEL.pt [--n-components 5] [--dt DT] [--device cpu]
     lfd-train finetune --model MODEL.pt --kind promp|bgmm --out DIR [--controller lqt|esls|ilqr]
@@ -11,7 +11,13 @@
 
 ``promp`` fits a ProMP (Gaussian, GMM or BGMM weights, with contexts if the file has them) to
 ``trajectories`` (N, T, D) [``contexts`` (N, D_s)] and saves its state dict (load with
-``torch.load(..., weights_only=True)`` into ``ProMP(D, n_basis)``).
+``torch.load(..., weights_only=True)`` into ``ProMP(D, n_basis)``). The default weight model is
+``gaussian``, as :meth:`anticipatory.lfd.promp.ProMP.fit`'s. Every model is fitted in standardised
+coordinates (``ProMP.fit(standardize=True)``: weights divided by their pooled std, contexts by
+their range) and mapped back exactly, so the fit and the priors (``--weight-std``,
+``--context-std``) do not depend on the data's units; the BGMM's ``ν₀ = D + 2`` keeps every
+predictive component's ``df ≥ 3`` (finite variance). An ``(N, D, T)`` array (more dimensions than
+samples) is refused with a hint.
 
 ``bgmm`` fits a state-feedback policy p(u | x) (Section 7.2.1): a Bayesian GMM on the pairs
 ``[x_t, u_t]`` of every demonstration, with ``x_t`` the trajectory samples and ``u_t`` the
@@ -91,6 +97,14 @@ def _load_npz(path: Path, required: Sequence[str], optional: Sequence[str] = ())
     return out
 
 
+def _check_time_major(path: Path, Y: np.ndarray) -> None:
+    """Refuse an ``(N, D, T)`` array: more dimensions than samples is what a transposed file looks like."""
+    N, T, D = Y.shape
+    if D > T:
+        raise CLIError(f"{path}: 'trajectories' has shape {Y.shape}, read as N={N} demonstrations of T={T} "
+                       f"samples in D={D} dimensions; if it is (N, D, T), save np.transpose(a, (0, 2, 1))")
+
+
 def _save_state(path: Path, state: dict) -> None:
     import torch
 
@@ -127,21 +141,37 @@ def _cmd_promp(args) -> int:
     Y, S = d["trajectories"], d.get("contexts")
     if Y.ndim != 3 or Y.shape[0] < 2:
         raise CLIError(f"{path}: 'trajectories' must be (N, T, D) with N >= 2, got {Y.shape}")
+    _check_time_major(path, Y)
     if S is not None:
         S = S.reshape(S.shape[0], -1)
         if S.shape[0] != Y.shape[0]:
             raise CLIError(f"{path}: 'contexts' has {S.shape[0]} rows, 'trajectories' has {Y.shape[0]}")
+    for name, v in (("--weight-std", args.weight_std), ("--context-std", args.context_std)):
+        if not (v > 0 and np.isfinite(v)):
+            raise CLIError(f"{name} must be a positive number, got {v}")
     try:
         promp = ProMP(n_dims=Y.shape[2], n_basis=args.n_basis)
         kw: dict[str, Any] = {}
         if args.weight_model == "bgmm":
             ds = 0 if S is None else S.shape[1]
+            # The fit is standardised (weights / their pooled std, contexts / their range), so these
+            # prior standard deviations are relative to the data's spread, not in its units.
             kw["prior_std"] = [args.context_std] * ds + [args.weight_std] * promp.n_weights
-        promp.fit(torch.as_tensor(Y), contexts=None if S is None else torch.as_tensor(S),
-                  weight_model=args.weight_model, n_components=args.n_components, seed=args.seed, **kw)
+            # nu_0 = D + 2: every component's predictive Student-t has df = nu_0 + N_k + 1 - D >= 3
+            # (Eq. 7.3), so its covariance df/(df - 2) * scale is finite; scikit-learn's nu_0 = D gives
+            # df = N_k + 1 = 2 for a component that holds one demonstration (infinite variance).
+            kw["degrees_of_freedom_prior"] = float(ds + promp.n_weights + 2)
+            kw["mean_precision_prior"] = 1e-3  # vague, as the context models (components on their data)
+        with np.errstate(all="ignore"):
+            promp.fit(torch.as_tensor(Y), contexts=None if S is None else torch.as_tensor(S),
+                      weight_model=args.weight_model, n_components=args.n_components, seed=args.seed,
+                      standardize=True, **kw)
     except (TypeError, ValueError, FloatingPointError, np.linalg.LinAlgError, torch.linalg.LinAlgError) as exc:
         raise CLIError(f"cannot fit the ProMP: {exc}") from exc
     _check_model_finite(promp)
+    if promp.is_student_t and bool((promp.df <= 2).any()):  # pragma: no cover - nu_0 above rules it out
+        raise CLIError(f"the fitted predictive has df {promp.df.tolist()} <= 2 (infinite variance); "
+                       f"use fewer --n-components or --weight-model gaussian")
     _save_state(out, promp.state_dict())
     print(json.dumps({"out": str(out), "n_demos": int(Y.shape[0]), "T": int(Y.shape[1]), "D": int(Y.shape[2]),
                       "n_basis": args.n_basis, "weight_model": args.weight_model,
@@ -194,6 +224,8 @@ def _cmd_bgmm(args) -> int:
     path = Path(args.data)
     d = _load_npz(path, ["trajectories"], ["actions", "dt"])
     Y = d["trajectories"]
+    if Y.ndim == 3:
+        _check_time_major(path, Y)
     if Y.ndim != 3 or Y.shape[0] < 1 or Y.shape[1] < 3:
         raise CLIError(f"{path}: 'trajectories' must be (N, T, D) with T >= 3, got {Y.shape}")
     dt = _demo_dt(d, Y.shape[1], args.dt)
@@ -304,17 +336,36 @@ def _cmd_finetune(args) -> int:
         if args.controller not in ("lqt", "esls", "ilqr"):
             raise CLIError(f"--controller must be lqt, esls or ilqr for a ProMP, got {args.controller!r}")
         m0, C0 = (t.detach() for t in model.weight_gaussian())
+        # The task loss sees only the mean trajectory (means and mixing weights): the covariances
+        # stay the fitted ones. Training them would only follow round-off: at q = p₀ the KL's
+        # gradient in the covariance is zero analytically, but ~1e-16 / (the ridge of a rank-deficient
+        # covariance) numerically, which Adam's normalised steps turn into moves of size lr.
+        model.parametrizations.covs.original.requires_grad_(False)
+        # Adam's steps are ~lr in the parameters' units: the means move at lr x the weights' spread,
+        # so the same --lr works in metres and in millimetres.
+        spread = float(torch.sqrt(torch.diagonal(C0).mean()))
+        lr_scale = {"means": spread} if spread > 0 and np.isfinite(spread) else None
         D, T = model.n_dims, args.n_steps
         task = _task_loss(args, D)
         dt = 1.0 / (T - 1)
+        # The task loss is in the data's units² and the KL in nats: with --task-scale spread the task
+        # loss is divided by the fitted model's mean positional variance (diag Φ Σ Φᵀ over the T
+        # steps), i.e. measured in the demonstrations' own spread, so that the objective, and what
+        # the optimiser does, is the same in metres and in millimetres.
+        phi = promp.basis_matrix(T, kron=True, dtype=C0.dtype, device=C0.device)  # (T·D, M·D)
+        pos_var = float(torch.einsum("ij,jk,ik->i", phi, C0, phi).mean())
+        if args.task_scale == "spread" and not (pos_var > 0 and np.isfinite(pos_var)):
+            raise CLIError(f"the model's positional variance is {pos_var}; use --task-scale none")
+        task_div = pos_var if args.task_scale == "spread" else 1.0
+        report["task_scale"] = task_div
 
         def executed(mdl):
             return track_reference(mdl(T), args.controller, dt=dt)
 
         def loss_fn(mdl):
             t_loss, parts = task(executed(mdl))
-            kl = promp_kl(mdl, m0, C0)
-            return t_loss + args.kl_weight * kl, {"task": t_loss, "kl": kl, **parts}
+            kl = promp_kl(mdl, m0, C0, floor=args.kl_floor)
+            return t_loss / task_div + args.kl_weight * kl, {"task": t_loss, "kl": kl, **parts}
     elif args.kind == "bgmm":
         from anticipatory.lfd.trainable import TrainableBGMMPolicy
 
@@ -346,6 +397,7 @@ def _cmd_finetune(args) -> int:
             t_loss = sum(p[0] for p in parts_all) / len(parts_all)
             nll = -mdl.log_prob(Xd, Ud).mean()
             return t_loss + args.kl_weight * nll, {"task": t_loss, "nll": nll}
+        lr_scale = None
     else:  # pragma: no cover - argparse choices
         raise CLIError(f"unknown --kind {args.kind}")
     with torch.no_grad():
@@ -353,12 +405,17 @@ def _cmd_finetune(args) -> int:
     outdir.mkdir(parents=True, exist_ok=True)
     try:
         hist = train(model, loss_fn, args.steps, lr=args.lr, checkpoint=outdir / "checkpoint.pt",
-                     checkpoint_every=args.checkpoint_every, progress=not args.no_progress)  # fmt: skip
+                     checkpoint_every=args.checkpoint_every, progress=not args.no_progress,
+                     lr_scale=lr_scale)  # fmt: skip
     except FloatingPointError as exc:
         raise CLIError(str(exc)) from exc
     with torch.no_grad():
         after, after_parts = loss_fn(model)
     _check_model_finite(model)
+    if not float(after) < float(before):
+        raise CLIError(f"fine-tuning did not lower its loss ({float(before):.6g} -> {float(after):.6g} after "
+                       f"{hist.step} steps); {outdir / 'model.pt'} not written. Try a smaller --lr or --kl-weight "
+                       f"(and remove {outdir / 'checkpoint.pt'} to start again)")
     _save_state(outdir / "model.pt", {k: v.cpu() if torch.is_tensor(v) else v for k, v in model.state_dict().items()})
     _plot_history(outdir / "loss.png", hist)
     report.update(steps=hist.step, before={"loss": before, **before_parts}, after={"loss": after, **after_parts})
@@ -375,21 +432,28 @@ def _train_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("promp", help="fit a ProMP / BGMM-ProMP")
     q.add_argument("--data", required=True, help=".npz with 'trajectories' (N, T, D) [and 'contexts' (N, D_s)]")
     q.add_argument("--out", required=True, help="output state dict (.pt)")
-    q.add_argument("--weight-model", default="bgmm", choices=["gaussian", "gmm", "bgmm"])
-    q.add_argument("--n-basis", type=int, default=20)
-    q.add_argument("--n-components", type=int, default=5)
-    q.add_argument("--context-std", type=float, default=0.1)
-    q.add_argument("--weight-std", type=float, default=1.0)
+    q.add_argument("--weight-model", default="gaussian", choices=["gaussian", "gmm", "bgmm"],
+                   help="distribution over the (context, weight) vectors (default gaussian, as ProMP.fit); "
+                   "every model is fitted in standardised coordinates, so the result does not depend on "
+                   "the data's units")
+    q.add_argument("--n-basis", type=int, default=20, help="RBF basis functions per dimension (default 20)")
+    q.add_argument("--n-components", type=int, default=5,
+                   help="mixture components for gmm/bgmm (bgmm: at most; default 5)")
+    q.add_argument("--context-std", type=float, default=0.1,
+                   help="bgmm: prior std of the contexts, in units of the contexts' range (default 0.1)")
+    q.add_argument("--weight-std", type=float, default=1.0,
+                   help="bgmm: prior std of the weights, in units of the weights' pooled std (default 1.0)")
     q.add_argument("--no-contexts", action="store_true", help="ignore 'contexts' in the file")
-    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--seed", type=int, default=0, help="random state of the gmm/bgmm initialisation")
     q.set_defaults(func=_cmd_promp)
     q = sub.add_parser("bgmm", help="fit a state-feedback BGMM policy p(u | x) (Section 7.2.1)")
     q.add_argument("--data", required=True, help=".npz with 'trajectories' (N, T, D) [and 'actions' (N, T, D_u)]")
     q.add_argument("--out", required=True, help="output state dict (.pt) of a TrainableBGMMPolicy")
-    q.add_argument("--n-components", type=int, default=5)
-    q.add_argument("--dt", type=float, default=None, help="sampling period for velocity actions")
-    q.add_argument("--device", default="cpu")
-    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--n-components", type=int, default=5, help="at most this many BGMM components (default 5)")
+    q.add_argument("--dt", type=float, default=None,
+                   help="sampling period in seconds for velocity actions (default: the file's 'dt', else 1/(T-1))")
+    q.add_argument("--device", default="cpu", help="torch device of the saved policy (default cpu)")
+    q.add_argument("--seed", type=int, default=0, help="random state of the BGMM initialisation")
     q.set_defaults(func=_cmd_bgmm)
     q = sub.add_parser("finetune", help="fine-tune a ProMP or BGMM policy through a controller")
     q.add_argument("--model", required=True, help="a state dict from `lfd-train promp` or `lfd-train bgmm`")
@@ -397,17 +461,27 @@ def _train_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output directory (model.pt, history.json, loss.png, checkpoint.pt)")
     q.add_argument("--controller", default=None, help="lqt (default) | esls | ilqr for promp; policy for bgmm")
     q.add_argument("--data", default=None, help="demonstrations (.npz), needed for --kind bgmm")
-    q.add_argument("--viapoint", type=float, nargs="+", default=None, metavar="V", help="PHASE V_1 ... V_D")
-    q.add_argument("--box-lower", type=float, nargs="+", default=None)
-    q.add_argument("--box-upper", type=float, nargs="+", default=None)
-    q.add_argument("--steps", type=int, default=100)
-    q.add_argument("--lr", type=float, default=0.01)
-    q.add_argument("--kl-weight", type=float, default=1.0)
+    q.add_argument("--viapoint", type=float, nargs="+", default=None, metavar="V",
+                   help="PHASE V_1 ... V_D: pass through V (data units) at PHASE in [0, 1]")
+    q.add_argument("--box-lower", type=float, nargs="+", default=None, help="D lower bounds of a box (data units)")
+    q.add_argument("--box-upper", type=float, nargs="+", default=None, help="D upper bounds of a box (data units)")
+    q.add_argument("--steps", type=int, default=100, help="total Adam steps (a rerun resumes; default 100)")
+    q.add_argument("--lr", type=float, default=0.01,
+                   help="Adam learning rate; for --kind promp the means move in units of the weights' "
+                   "spread (so it does not depend on the data's units); default 0.01")
+    q.add_argument("--kl-weight", type=float, default=1.0,
+                   help="weight of the regulariser (promp: KL in nats; bgmm: mean negative log-likelihood)")
+    q.add_argument("--kl-floor", type=float, default=1e-2,
+                   help="promp: isotropic floor of the KL, relative to the fitted weights' mean variance "
+                   "(a covariance fitted to N demonstrations has rank N-1; 0 = exact KL)")
+    q.add_argument("--task-scale", default="spread", choices=["spread", "none"],
+                   help="promp: divide the task loss by the model's mean positional variance (spread, "
+                   "default: unit-free, comparable with the KL) or not (none: data units²)")
     q.add_argument("--n-steps", type=int, default=50, help="time steps of the executed ProMP trajectory")
-    q.add_argument("--dt", type=float, default=None)
-    q.add_argument("--checkpoint-every", type=int, default=10)
-    q.add_argument("--device", default="cpu")
-    q.add_argument("--no-progress", action="store_true")
+    q.add_argument("--dt", type=float, default=None, help="bgmm: sampling period in seconds (default: the file's)")
+    q.add_argument("--checkpoint-every", type=int, default=10, help="save DIR/checkpoint.pt every N steps")
+    q.add_argument("--device", default="cpu", help="torch device for the training (default cpu)")
+    q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=_cmd_finetune)
     return p
 

@@ -81,8 +81,28 @@ class PSDSquareRoot(nn.Module):
         return (vecs * vals.clamp_min(0.0).sqrt().unsqueeze(-2)) @ vecs.transpose(-1, -2)
 
 
-def gaussian_kl(mean0: torch.Tensor, cov0: torch.Tensor, mean1: torch.Tensor, cov1: torch.Tensor) -> torch.Tensor:
-    """``KL(N(mean0, cov0) ‖ N(mean1, cov1))`` for ``(*B, D)`` means and ``(*B, D, D)`` covariances → ``(*B,)``."""
+def gaussian_kl(mean0: torch.Tensor, cov0: torch.Tensor, mean1: torch.Tensor, cov1: torch.Tensor,
+                floor: float = 0.0) -> torch.Tensor:
+    """``KL(N(mean0, cov0 + δI) ‖ N(mean1, cov1 + δI))`` for ``(*B, D)`` means and ``(*B, D, D)``
+    covariances → ``(*B,)``, with ``δ = floor · tr(cov1)/D`` (``floor = 0``: the exact KL).
+
+    Why the floor: a covariance fitted to N demonstrations of an ``M·D``-dimensional weight vector
+    has rank at most ``N − 1`` (7 LASA demonstrations: rank 6 of 40), so the exact KL to it is
+    infinite (numerically ~1e8 per unit², the ridge) for any move of ``mean0`` off its support and
+    an optimiser regularised by it cannot move at all. Adding the same isotropic ``δI`` to both
+    covariances is the KL between the two distributions each blurred by the same noise
+    ``N(0, δI)``: a lower bound of the exact KL (data-processing inequality), zero exactly when
+    the two Gaussians agree, the exact KL as ``δ → 0``, and finite (``‖Δm‖²/2δ`` off the support).
+    ``δ`` is relative to ``cov1``'s mean variance, so it does not depend on the data's units.
+    """
+    if not (isinstance(floor, (int, float)) and math.isfinite(floor) and floor >= 0):
+        raise ValueError(f"floor must be a non-negative finite float, got {floor!r}")
+    if floor > 0:
+        D1 = cov1.shape[-1]
+        eye = torch.eye(D1, dtype=cov1.dtype, device=cov1.device)
+        delta = floor * torch.diagonal(cov1, dim1=-2, dim2=-1).sum(-1) / D1  # (*B,)
+        cov0 = cov0 + delta.detach()[..., None, None] * eye
+        cov1 = cov1 + delta.detach()[..., None, None] * eye
     L1 = safe_cholesky(cov1, name="cov1")
     L0 = safe_cholesky(cov0, name="cov0")
     D = mean0.shape[-1]

@@ -89,6 +89,7 @@ def train(
     checkpoint_every: int = 10,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
+    lr_scale: dict[str, float] | None = None,
 ) -> TrainHistory:
     """Minimise ``loss_fn(model)`` over ``model.parameters()`` with Adam for ``steps`` steps in total.
 
@@ -101,6 +102,10 @@ def train(
         checkpoint_every: save every this many steps (and at the end).
         progress: tqdm progress bar.
         callback: ``callback(step, loss)`` after each step.
+        lr_scale: ``{parameter name: factor}``: those parameters get the learning rate ``lr · factor``
+            (Adam's steps are ``≈ lr`` in the parameter's units, so a parameter in metres and one in
+            millimetres need rates 1000× apart; ``lfd-train finetune`` scales the ProMP means by the
+            weights' spread).
 
     Returns:
         :class:`TrainHistory` (the full history, including steps before a resume).
@@ -111,10 +116,16 @@ def train(
         raise ValueError(f"lr must be a positive finite float, got {lr!r}")
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be a positive int, got {checkpoint_every!r}")
-    params = [p for p in model.parameters() if p.requires_grad]
-    if not params:
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if not named:
         raise ValueError("model has no trainable parameters (wrap it with anticipatory.lfd.trainable first)")
-    opt = torch.optim.Adam(params, lr=lr)
+    scale = dict(lr_scale or {})
+    unknown = set(scale) - {n for n, _ in named}
+    if unknown or not all(isinstance(v, (int, float)) and v > 0 and math.isfinite(v) for v in scale.values()):
+        raise ValueError(f"lr_scale must map parameter names {[n for n, _ in named]} to positive floats, got {scale}")
+    groups = [{"params": [p for n, p in named if n not in scale], "lr": lr}]
+    groups += [{"params": [p for n, p in named if n == k], "lr": lr * float(v)} for k, v in sorted(scale.items())]
+    opt = torch.optim.Adam([g for g in groups if g["params"]], lr=lr)
     hist = TrainHistory()
     path = Path(checkpoint) if checkpoint is not None else None
     if path is not None and path.exists():
@@ -126,24 +137,27 @@ def train(
     from tqdm.auto import tqdm
 
     bar = tqdm(total=steps, initial=min(hist.step, steps), disable=not progress, desc="train", leave=False)
-    while hist.step < steps:
-        opt.zero_grad()
-        total, parts = loss_fn(model)
-        if not bool(torch.isfinite(total)):
-            raise FloatingPointError(f"the loss is not finite at step {hist.step}: {float(total)}")
-        total.backward()
-        opt.step()
-        hist.step += 1
-        hist.loss.append(float(total))
-        for k, v in parts.items():
-            hist.parts.setdefault(k, []).append(float(v))
-        bar.update(1)
-        bar.set_postfix(loss=f"{float(total):.4g}")
-        if callback is not None:
-            callback(hist.step, float(total))
-        if path is not None and (hist.step % checkpoint_every == 0 or hist.step == steps):
-            _save_checkpoint(path, model, opt, hist)
-    bar.close()
+    try:  # the bar is closed on every exit, so that an error message starts on its own line
+        while hist.step < steps:
+            opt.zero_grad()
+            total, parts = loss_fn(model)
+            value = float(total.detach())  # detach: no "tensor with requires_grad to scalar" warning
+            if not math.isfinite(value):
+                raise FloatingPointError(f"the loss is not finite at step {hist.step}: {value}")
+            total.backward()
+            opt.step()
+            hist.step += 1
+            hist.loss.append(value)
+            for k, v in parts.items():
+                hist.parts.setdefault(k, []).append(float(v.detach() if torch.is_tensor(v) else v))
+            bar.update(1)
+            bar.set_postfix(loss=f"{value:.4g}")
+            if callback is not None:
+                callback(hist.step, value)
+            if path is not None and (hist.step % checkpoint_every == 0 or hist.step == steps):
+                _save_checkpoint(path, model, opt, hist)
+    finally:
+        bar.close()
     return hist
 
 
@@ -242,10 +256,12 @@ def box_loss(traj: Tensor, lower: Tensor | Sequence[float], upper: Tensor | Sequ
     return (torch.relu(traj - hi) ** 2 + torch.relu(lo - traj) ** 2).sum()
 
 
-def promp_kl(model: TrainableProMP, mean0: Tensor, cov0: Tensor) -> Tensor:
-    """``KL(q ‖ p₀)`` of the model's moment-matched weight Gaussian ``q`` from the fitted ``p₀ = N(mean0, cov0)``."""
+def promp_kl(model: TrainableProMP, mean0: Tensor, cov0: Tensor, floor: float = 0.0) -> Tensor:
+    """``KL(q ‖ p₀)`` of the model's moment-matched weight Gaussian ``q`` from the fitted ``p₀ = N(mean0, cov0)``
+    (``floor``: the relative isotropic floor of :func:`anticipatory.lfd.trainable.gaussian_kl`, for a
+    rank-deficient ``cov0`` fitted to fewer demonstrations than weights)."""
     m, C = model.weight_gaussian()
-    return gaussian_kl(m, C, mean0, cov0)
+    return gaussian_kl(m, C, mean0, cov0, floor=floor)
 
 
 def rollout_policy(policy: nn.Module, A: Tensor, B: Tensor, x0: Tensor, n_steps: int) -> tuple[Tensor, Tensor]:

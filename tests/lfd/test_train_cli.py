@@ -88,7 +88,7 @@ def test_lfd_train_finetune_promp_through_lqt_reduces_task_loss_and_resumes(tmp_
     capsys.readouterr()
     out = tmp_path / "ft"
     args = ["finetune", "--model", str(model), "--kind", "promp", "--out", str(out), "--controller", "lqt",
-            "--viapoint", "0.5", "0.5", "0.6", "--steps", "12", "--lr", "0.1", "--n-steps", "20",
+            "--viapoint", "0.5", "0.5", "0.6", "--steps", "12", "--lr", "5", "--n-steps", "20",
             "--kl-weight", "1e-6", "--checkpoint-every", "4", "--no-progress"]  # fmt: skip
     assert main_train(args) == 0
     rep = json.loads(capsys.readouterr().out)
