@@ -635,7 +635,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             f"finished, {active['queries_added']} demonstrations added per arm. a, b: success rates (b: mean over "
             f"the random runs); exact one-sided McNemar per pair of arms; Holm over the {len(claims)} claims; "
             f"holds = Holm-adjusted p < {ALPHA}.")
-    (Path(args.out) / f"{NAME}_claims.md").write_text(claims_markdown("cup_in_box: claims over test starts", claims,
+    (Path(args.out) / f"{NAME}_claims.md").write_text(claims_markdown("Claims of cup_in_box over test starts", claims,
                                                                       note))
     use_agg()
     import matplotlib.pyplot as plt

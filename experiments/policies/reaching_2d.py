@@ -774,7 +774,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             f"checkpoints {checkpoints}. Paired over seeds; Holm over the {len(claims)} claims; "
             f"holds = Holm-adjusted p < {ALPHA}. a ± b: mean ± std over seeds; d = a − b per seed, "
             "[95 % bootstrap interval of its mean], r = matched-pairs rank-biserial correlation.")
-    (Path(args.out) / f"{NAME}_claims.md").write_text(claims_markdown("reaching_2d: claims over seeds", claims, note))
+    (Path(args.out) / f"{NAME}_claims.md").write_text(claims_markdown("Claims of reaching_2d over seeds", claims, note))
     fig = _plot(SCENE, fig_data["demos"], fig_data, seeds_out, checkpoints, maps, fig_data["q_gmm0"], args.target)
     save_results(args.out, NAME, metrics, fig)
     return metrics

@@ -133,9 +133,10 @@ def finish_claims(claims: dict[str, dict], alpha: float = ALPHA) -> dict[str, di
 
 
 def claims_markdown(title: str, claims: dict[str, dict], note: str = "") -> str:
-    """A Markdown table of ``claims`` (as :func:`finish_claims` leaves them)."""
-    lines = [f"# {title}", "", note, "", "| claim | a | b | effect | test | p | p (Holm) | holds |",
-             "|---|---|---|---|---|---|---|---|"]
+    """A paragraph (``title: note``) and a Markdown table of ``claims`` (as :func:`finish_claims` leaves
+    them), without a heading: the docs pages include it unchanged."""
+    lines = [f"{title}: {note}" if note else f"{title}.", "",
+             "| claim | a | b | effect | test | p | p (Holm) | holds |", "|---|---|---|---|---|---|---|---|"]
     for c in claims.values():
         if "a_mean" in c:
             a, b = f"{c['a_mean']:.3f} ± {c['a_std']:.3f}", f"{c['b_mean']:.3f} ± {c['b_std']:.3f}"
