@@ -295,6 +295,27 @@ def _plot_history(path: Path, hist) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _check_checkpoint(path: Path, model) -> None:
+    """A checkpoint to resume from must be a plain-tensor file of this model (never unpickled)."""
+    import torch
+
+    if not path.exists():
+        return
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:
+        raise CLIError(f"{path} is not a checkpoint of `lfd-train finetune` (refused to unpickle it: "
+                       f"{type(exc).__name__}); remove it or use another --out") from exc
+    ok = isinstance(state, dict) and {"model", "optimizer", "history", "rng"} <= set(state) \
+        and isinstance(state["model"], dict)
+    if ok:
+        mine = {k: v for k, v in model.state_dict().items() if torch.is_tensor(v)}
+        theirs = {k: v for k, v in state["model"].items() if torch.is_tensor(v)}
+        ok = mine.keys() == theirs.keys() and all(mine[k].shape == theirs[k].shape for k in mine)
+    if not ok:
+        raise CLIError(f"{path} is not a checkpoint of this model; remove it or use another --out")
+
+
 def _cmd_finetune(args) -> int:
     import torch
 
@@ -314,7 +335,13 @@ def _cmd_finetune(args) -> int:
     try:
         state = torch.load(mpath, weights_only=True)
     except Exception as exc:
-        raise CLIError(f"{mpath} is not a readable model file: {exc}") from exc
+        first = str(exc).strip().splitlines()[-1:] or [""]
+        detail = "refused to unpickle it" if "weights_only" in str(exc).lower() or "Unpickler" in str(exc) \
+            else f"{type(exc).__name__}: {first[0]}"
+        raise CLIError(f"{mpath} is not a readable model file ({detail}; only plain tensor files from "
+                       f"`lfd-train` are loaded)") from exc
+    if not isinstance(state, dict):
+        raise CLIError(f"{mpath} is not a state dict (from `lfd-train promp` or `lfd-train bgmm`)")
     if args.controller is None:
         args.controller = "lqt" if args.kind == "promp" else "policy"
     if args.kind == "bgmm" and args.controller != "policy":
@@ -402,6 +429,7 @@ def _cmd_finetune(args) -> int:
         raise CLIError(f"unknown --kind {args.kind}")
     with torch.no_grad():
         before, before_parts = loss_fn(model)
+    _check_checkpoint(outdir / "checkpoint.pt", model)
     outdir.mkdir(parents=True, exist_ok=True)
     try:
         hist = train(model, loss_fn, args.steps, lr=args.lr, checkpoint=outdir / "checkpoint.pt",
@@ -486,14 +514,36 @@ def _train_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(msg: str) -> str:
+    """An error message on one line (torch's unpickling errors span six)."""
+    import re
+
+    return " ".join(re.sub(r"\x1b\[[0-9;]*m", "", str(msg)).split())
+
+
 def main_train(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``lfd-train``; returns the exit status (the console script exits with it)."""
+    import os
+
     parser = _train_parser()
     args = parser.parse_args(argv)
     try:
-        code = int(args.func(args) or 0)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+            code = int(args.func(args) or 0)  # overflow is reported by the checks, not by numpy warnings
     except CLIError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
+        code = 2
+    except KeyboardInterrupt:
+        print("error: interrupted (the last checkpoint is kept)", file=sys.stderr)
+        code = 130
+    except Exception as exc:  # anything else: still one line, exit 2 (LFD_DEBUG=1 shows the traceback)
+        if os.environ.get("LFD_DEBUG"):
+            raise
+        if isinstance(exc, OSError) and exc.filename:
+            msg = f"{type(exc).__name__} {exc.filename}: {exc.strerror or exc}"
+        else:
+            msg = f"{type(exc).__name__}: {exc}"
+        print(f"error: {_one_line(msg)}", file=sys.stderr)
         code = 2
     if argv is None:
         sys.exit(code)
