@@ -114,7 +114,7 @@ def _same(a: dict | None, b: dict | None) -> bool:
 def _open(directory: Path, trust: Sequence[str]):
     """Read the session in ``directory``: parse files (no code runs), resolve the task, load."""
     from anticipatory.lfd.context_active import ActiveLearningSession, read_state
-    from anticipatory.lfd.tasks import make_task
+    from anticipatory.lfd.tasks import make_task, strip_display_kwargs
 
     if not directory.is_dir() or not (directory / _STATE).exists():
         hint = " (an older session? re-run `lfd-active init`)" if (directory / _SESSION).exists() else ""
@@ -132,7 +132,9 @@ def _open(directory: Path, trust: Sequence[str]):
                        f"sessions (restore the matching file or re-run `lfd-active init --force`)")
     if not isinstance(spec.get("task"), str) or not isinstance(spec.get("task_kwargs", {}), dict):
         raise CLIError(f"{directory / _STATE} holds a malformed task description")
-    name, task = make_task(spec["task"], spec.get("task_kwargs", {}), trust)
+    # Folder data never turns on a window (a received state saying gui: true would open an X
+    # display and hang a read-only `status`): such arguments are dropped before anything is built.
+    name, task = make_task(spec["task"], strip_display_kwargs(spec.get("task_kwargs", {})), trust)
     sess = ActiveLearningSession.load(task, directory, st)
     return sess, {"task": name, "task_kwargs": spec.get("task_kwargs", {})}
 
@@ -161,6 +163,72 @@ def _lock(directory: Path):
     with directory_lock(directory, timeout=float(os.environ.get("LFD_LOCK_TIMEOUT", "600"))):
         clean_stale_temps(directory, (_STATE, "model.pt", _SESSION))
         yield
+
+
+_ACTIVE = ".active.lock"
+_HELD_ACTIVE: dict[str, Any] = {}
+
+
+@contextlib.contextmanager
+def _active(directory: Path):
+    """Mark ``directory`` as used by this process for the whole command (``DIR/.active.lock``, held
+    if free, never waited for): commits still go through :func:`_lock`; this only lets another
+    process tell that the session is in use before it advises ``--force``."""
+    from filelock import FileLock, Timeout
+
+    key = str(directory.resolve())
+    lock = None
+    if key not in _HELD_ACTIVE and directory.is_dir():
+        cand = FileLock(os.path.join(key, _ACTIVE), thread_local=False)
+        try:
+            cand.acquire(timeout=0)
+            lock = cand
+            _HELD_ACTIVE[key] = cand
+        except (Timeout, OSError):  # in use by another process, or a read-only folder
+            lock = None
+    try:
+        yield
+    finally:
+        if lock is not None:
+            _HELD_ACTIVE.pop(key, None)
+            lock.release()
+
+
+def _in_use(directory: Path) -> bool:
+    """Whether another process holds ``DIR/.active.lock`` (see :func:`_active`)."""
+    from filelock import FileLock, Timeout
+
+    key = str(directory.resolve())
+    if key in _HELD_ACTIVE or not (directory / _ACTIVE).exists():
+        return False
+    probe = FileLock(os.path.join(key, _ACTIVE), thread_local=False)
+    try:
+        probe.acquire(timeout=0)
+    except Timeout:
+        return True
+    except OSError:
+        return False
+    probe.release()
+    return False
+
+
+def _force_hint(directory: Path, what: str = "overwrite") -> str:
+    """The ``--force`` advice, never given while another process uses the session."""
+    if _in_use(directory):
+        return ("; it is in use by another lfd-active process right now: wait for that one to finish "
+                "(--force would replace the session it is writing)")
+    return f" (use --force to {what})"
+
+
+def _or_force(directory: Path, what: str) -> str:
+    if _in_use(directory):
+        return (" (it is in use by another lfd-active process right now: wait for that one to finish; "
+                "--force would replace the session it is writing)")
+    return f", or --force to {what}"
+
+
+class _Exists(CLIError):
+    """The folder already holds a session (raised by :func:`_commit_new`)."""
 
 
 # ------------------------------------------------------------------------------ figures
@@ -313,7 +381,7 @@ def _commit_new(sess, spec: dict, directory: Path, force: bool) -> None:
     with _lock(directory):
         exists = (directory / _STATE).exists()
         if exists and not force:
-            raise CLIError(f"{directory} already holds a session (use --force to overwrite)")
+            raise _Exists(f"{directory} already holds a session{_force_hint(directory)}")
         old = _read_session_json_quiet(directory) if exists else None
         if old is not None and not _same(old, spec):
             sess.task_spec = {**spec, "replaces": old}  # session.json may lag behind if we are killed now
@@ -327,12 +395,32 @@ def _cmd_init(args) -> int:
     if directory.exists() and not directory.is_dir():
         raise CLIError(f"{directory} exists and is not a folder")
     if (directory / _STATE).exists() and not args.force:
-        raise CLIError(f"{directory} already holds a session (use --force to overwrite)")
+        raise CLIError(f"{directory} already holds a session{_force_hint(directory)}")
     sess, spec = _build(args.task, _parse_task_args(args.task_arg), args, args.trust)
-    _commit_new(sess, spec, directory, args.force)
+    with _new_folder(directory):
+        _commit_new(sess, spec, directory, args.force)
     print(f"initialised {directory}: task {spec['task']}, {sess.n_demos} demonstrations, "
           f"strategy {sess.config.strategy}")
     return 0
+
+
+@contextlib.contextmanager
+def _new_folder(directory: Path):
+    """Create ``directory`` if needed and hold :func:`_active` on it; a folder this command created
+    is removed again if the command fails before anything is committed in it."""
+    created = not directory.exists()
+    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        with _active(directory):
+            yield
+    except BaseException:
+        if created and not (directory / _STATE).exists():
+            for leftover in (_ACTIVE, ".lock"):
+                with contextlib.suppress(OSError):
+                    (directory / leftover).unlink()
+            with contextlib.suppress(OSError):
+                directory.rmdir()
+        raise
 
 
 def _need_two(sess) -> None:
@@ -360,17 +448,21 @@ def _cmd_query(args) -> int:
 
     task = sess.task
     T, D = (int(v) for v in task.trajectory_shape)
-    dim_names = getattr(task, "dim_names", None) or [f"y{i}" for i in range(D)]
+    dim_names = getattr(task, "dim_names", None)
+    dt = getattr(task, "dt", None)
+    demonstrate: dict[str, Any] = {"trajectories": [T, D]}
+    # only what the task says: no invented names ("y0") and no "dt": null for a task that has none
+    for key, val in (("dim_names", None if dim_names is None else list(dim_names)), ("dt", dt),
+                     ("units", getattr(task, "units", None))):
+        if val is not None:
+            demonstrate[key] = val
+    demonstrate["file"] = "an .npz with 'trajectories' (T, D) and 'contexts' (D_s,), see data/README.md"
     info = {"context": dict(zip(task.context_space.names, map(float, s))), "score": score,
-            "strategy": sess.config.strategy, "n_demos": sess.n_demos,
-            "demonstrate": {"trajectories": [T, D], "dim_names": list(dim_names), "dt": getattr(task, "dt", None),
-                            "units": getattr(task, "units", None),
-                            "file": "an .npz with 'trajectories' (T, D) and 'contexts' (D_s,), see data/README.md"}}
+            "strategy": sess.config.strategy, "n_demos": sess.n_demos, "demonstrate": demonstrate}
     if args.template is not None:
         tpl = Path(args.template)
         if tpl.is_dir():
             raise CLIError(f"--template {tpl} is a directory; give a file path")
-        dt = getattr(task, "dt", None)
         save_demonstrations(tpl, np.full((1, T, D), np.nan), s[None], dt=dt, dim_names=dim_names,
                             context_names=task.context_space.names)
         info["template"] = str(tpl)
@@ -384,56 +476,91 @@ def _cmd_add(args) -> int:
     from anticipatory.lfd.io import load_demonstrations, resample
 
     directory = Path(args.dir)
-    demo_path = Path(args.demo)
-    with _lock(directory) if directory.is_dir() else _nolock():
+    paths = [Path(d) for d in args.demo]
+    with _active(directory) if directory.is_dir() else _nolock(), _lock(directory) if directory.is_dir() else _nolock():
         sess, spec = _open(directory, args.trust)
         T, D = (int(v) for v in sess.task.trajectory_shape)
-        try:
-            demos = load_demonstrations(demo_path, n_context=sess.task.context_space.dim)
-        except (FileNotFoundError, ValueError) as exc:
-            raise CLIError(str(exc)) from exc
-        trajs, ctxs = demos.trajectories, demos.contexts
-        if args.context is not None:
-            if trajs.shape[0] != 1:
-                raise CLIError(f"--context applies to one demonstration; {demo_path} holds {trajs.shape[0]}")
-            ctxs = np.asarray(args.context, dtype=np.float64).reshape(1, -1)
-            if ctxs.shape[1] != sess.task.context_space.dim:
-                raise CLIError(f"--context needs {sess.task.context_space.dim} numbers, got {ctxs.shape[1]}")
-        if ctxs is None:
-            raise CLIError("no context: give --context or store 'contexts' in the demonstration file")
-        if trajs.shape[1:] != (T, D):
-            if args.resample and trajs.shape[2] == D:
-                trajs = np.stack([resample(tr, T) for tr in trajs])
-            else:
-                hint = " (--resample interpolates it onto T samples)" if trajs.shape[2] == D else ""
-                raise CLIError(f"{demo_path}: trajectory must have shape {(T, D)}, got {trajs.shape[1:]}{hint}")
-        for i, (s, tr) in enumerate(zip(ctxs, trajs)):
-            dup = sess.find_duplicate(s, tr)
-            if dup is not None and not args.allow_duplicate:
-                raise CLIError(f"{demo_path}: demonstration {i + 1} is already in the session (demonstration "
-                               f"{dup + 1}, from {sess.sources[dup]}); --allow-duplicate adds it again")
+        batches = []
+        for demo_path in paths:
             try:
-                sess.add_demonstration(s, tr, source=str(demo_path))
-            except ValueError as exc:
-                raise CLIError(f"{demo_path}: {exc}") from exc
+                demos = load_demonstrations(demo_path, n_context=sess.task.context_space.dim)
+            except (FileNotFoundError, ValueError) as exc:
+                raise CLIError(str(exc)) from exc
+            trajs, ctxs = demos.trajectories, demos.contexts
+            if args.context is not None:
+                if trajs.shape[0] != 1 or len(paths) != 1:
+                    raise CLIError(f"--context applies to one demonstration; got {len(paths)} file(s), "
+                                   f"{demo_path} holds {trajs.shape[0]}")
+                ctxs = np.asarray(args.context, dtype=np.float64).reshape(1, -1)
+                if ctxs.shape[1] != sess.task.context_space.dim:
+                    raise CLIError(f"--context needs {sess.task.context_space.dim} numbers, got {ctxs.shape[1]}")
+            if ctxs is None:
+                raise CLIError(f"{demo_path}: no context: give --context or store 'contexts' in the file")
+            if trajs.shape[1:] != (T, D):
+                if args.resample and trajs.shape[2] == D:
+                    trajs = np.stack([resample(tr, T) for tr in trajs])
+                else:
+                    hint = " (--resample interpolates it onto T samples)" if trajs.shape[2] == D else ""
+                    raise CLIError(f"{demo_path}: trajectory must have shape {(T, D)}, got {trajs.shape[1:]}{hint}")
+            batches.append((demo_path, ctxs, trajs))
+        for demo_path, ctxs, trajs in batches:
+            for i, (s, tr) in enumerate(zip(ctxs, trajs)):
+                dup = sess.find_duplicate(s, tr)
+                if dup is not None and not args.allow_duplicate:
+                    repaired = _repair_model(_open(directory, args.trust)[0], directory)
+                    note = " (its model.pt, stale after an interrupted commit, was refitted)" if repaired else ""
+                    raise CLIError(f"{demo_path}: demonstration {i + 1} is already in the session (demonstration "
+                                   f"{dup + 1}, from {sess.sources[dup]}){note}; --allow-duplicate adds it again")
+                try:
+                    sess.add_demonstration(s, tr, source=str(demo_path))
+                except ValueError as exc:
+                    raise CLIError(f"{demo_path}: {exc}") from exc
+        all_ctx = np.concatenate([c for _, c, _ in batches], 0)
         if sess.n_demos >= 2:
             model = _fit(sess)
+            names = ", ".join(str(p) for p in paths)
             try:
                 rec = sess.evaluate(model, with_cost=False)
             except (ValueError, RuntimeError, ArithmeticError) as exc:
-                raise CLIError(f"cannot evaluate the model with {demo_path}: {type(exc).__name__}: {exc}") from exc
+                raise CLIError(f"cannot evaluate the model with {names}: {type(exc).__name__}: {exc}") from exc
             if not all(math.isfinite(v) for v in rec.values() if isinstance(v, float)):
-                raise CLIError(f"{demo_path}: the model fitted with this demonstration is not finite "
+                raise CLIError(f"{names}: the model fitted with these demonstrations is not finite "
                                f"(values too large? {rec})")
-            rec.update(query=ctxs[-1].tolist(), score=None, source="manual")
+            # a manual demonstration was not queried: its context is recorded as such, not as a query
+            rec.update(query=None, context=all_ctx[-1].tolist(), score=None, source="manual")
             sess.history.append(rec)
         sess.save()
         _write_mirror(directory, spec)
-    n = trajs.shape[0]
+    n = all_ctx.shape[0]
     first = sess.n_demos - n + 1
     which = f"demonstration {sess.n_demos}" if n == 1 else f"demonstrations {first}-{sess.n_demos}"
-    print(f"added {which} at context {ctxs.tolist() if n > 1 else ctxs[0].tolist()}")
+    print(f"added {which} at context {all_ctx.tolist() if n > 1 else all_ctx[0].tolist()}")
     return 0
+
+
+def _repair_model(sess, directory: Path) -> bool:
+    """Write ``model.pt`` for the committed state when the one on disk is stale (a kill between the
+    rename of ``state.npz`` and that of ``model.pt``); ``True`` if it was rewritten."""
+    import hashlib
+
+    import torch
+
+    from anticipatory.lfd.context_active import BGMMContextModel
+    from anticipatory.lfd.io import atomic_write_bytes
+
+    if sess.n_demos < 2 or sess.config.strategy not in ("ours", "random") or sess.saved_model_state() is not None:
+        return False
+    model = _fit(sess)  # sess must hold exactly the committed state (freshly opened)
+    if not isinstance(model, BGMMContextModel) or model.promp is None:
+        return False
+    buf = io.BytesIO()
+    torch.save({"n_demos": int(sess.n_demos), "state_sha256": sess._base_digest, **model.state_dict()}, buf)
+    with _lock(directory):
+        on_disk = hashlib.sha256((directory / _STATE).read_bytes()).hexdigest()
+        if on_disk != sess._base_digest:  # another writer committed meanwhile: its save writes the model
+            return False
+        atomic_write_bytes(directory / "model.pt", buf.getvalue())
+    return True
 
 
 class _nolock:
@@ -459,27 +586,54 @@ def _check_iterations(sess, n: int) -> None:
                            f"--iterations can be at most {most}")
 
 
+def _committed_requests(directory: Path) -> int | None:
+    """Requested demonstrations in the committed ``state.npz`` (``None`` if unreadable)."""
+    from anticipatory.lfd.context_active import read_state
+
+    try:
+        st = read_state(directory)
+        return max(int(st.contexts.shape[0]) - int(st.meta["config"].get("n_init", 2)), 0)
+    except Exception:
+        return None
+
+
 def _run(directory: Path, n: int, trust, progress: bool):
     from anticipatory.lfd.context_active import SessionConflict
 
+    noted = False
     for _ in range(_MAX_RETRIES):
         sess, spec = _open(directory, trust)
         _check_iterations(sess, n)
+        if n < sess.n_requested and not noted:
+            print(f"note: {directory} already has {sess.n_requested} requested demonstrations, more than "
+                  f"--iterations {n}; nothing to run (demonstrations are never removed)", file=sys.stderr)
+            noted = True
         try:
             sess.run(n, progress=progress)
             with _lock(directory):  # repair a session.json left behind by a killed `init --force`
                 _write_mirror(directory, spec)
+            _repair_model(_open(directory, trust)[0], directory)  # a model.pt left stale by a kill
             return sess, spec
         except SessionConflict:
             continue  # another writer committed: re-read its state and continue from there
         except (ValueError, RuntimeError, ArithmeticError) as exc:
-            raise CLIError(f"run stopped after {sess.n_requested} requested demonstrations (those are saved): "
-                           f"{type(exc).__name__}: {exc}") from exc
+            done = _committed_requests(directory)
+            raise CLIError(f"run stopped after {done if done is not None else '?'} requested demonstrations "
+                           f"(those are saved): {type(exc).__name__}: {exc}") from exc
+        except OSError as exc:  # a full or read-only disk: say what *was* committed
+            done = _committed_requests(directory)
+            where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+            why = "no space left on the device" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+            raise CLIError(f"{why} while writing{where}; run stopped with {done if done is not None else '?'} "
+                           f"requested demonstrations committed (the last uncommitted one is lost; run again "
+                           f"to continue)") from exc
     raise CLIError(f"{directory} kept changing under the run ({_MAX_RETRIES} retries)")
 
 
 def _cmd_run(args) -> int:
-    sess, _ = _run(Path(args.dir), args.iterations, args.trust, not args.no_progress)
+    directory = Path(args.dir)
+    with _active(directory) if directory.is_dir() else _nolock():
+        sess, _ = _run(directory, args.iterations, args.trust, not args.no_progress)
     last = sess.history[-1] if sess.history else {}
     ent = last.get("mean_entropy")
     print(f"{sess.n_requested} requested demonstrations; mean epistemic entropy "
@@ -491,7 +645,9 @@ def _print_table(sess, spec) -> None:
     print(f"task {spec['task']}  strategy {sess.config.strategy}  demonstrations {sess.n_demos}")
     print(f"{'n_demos':>7} {'requested':>9} {'query':>24} {'score':>10} {'entropy':>10} {'cost':>8}")
     for h in sess.history:
-        q = "-" if h.get("query") is None else ",".join(f"{v:.3f}" for v in h["query"])
+        # only queried demonstrations have a query (a manual `add` recorded its context there before)
+        queried = h.get("query") is not None and h.get("source") != "manual"
+        q = ",".join(f"{v:.3f}" for v in h["query"]) if queried else "-"
         sc = "-" if h.get("score") is None else f"{h['score']:.3f}"
         co = "-" if h.get("cost") is None else f"{h['cost']:.2f}"
         en = "-" if h.get("mean_entropy") is None else f"{h['mean_entropy']:.3f}"
@@ -537,18 +693,47 @@ def _cmd_tasks(args) -> int:
 def _cmd_demo(args) -> int:
     """The main job: active learning on the committed pouring database, no physics."""
     directory = Path(args.dir)
+    if directory.exists() and not directory.is_dir():
+        raise CLIError(f"{directory} exists and is not a folder")
+    with _new_folder(directory):
+        return _demo(args, directory)
+
+
+def _check_resume(sess, have: dict, spec: dict, args, directory: Path) -> None:
+    """Options given on a resume must be the session's own (no silent switch of strategy or seed)."""
+    if not _same(have, spec):
+        raise CLIError(f"{directory} holds another session ({have['task']} {have['task_kwargs']}); use another "
+                       f"folder{_or_force(directory, 'replace it')}")
+    for opt, stored in (("strategy", sess.config.strategy), ("seed", sess.config.seed)):
+        given = getattr(args, opt)
+        if given is not None and given != stored:
+            raise CLIError(f"{directory} holds a session with --{opt} {stored}; this command asks for --{opt} "
+                           f"{given}. Resume without --{opt} (or with --{opt} {stored}), use another folder"
+                           f"{_or_force(directory, 'start over')}")
+
+
+def _demo(args, directory: Path) -> int:
     spec = {"task": "pouring-db", "task_kwargs": {"dims": args.dims}}
     if (directory / _STATE).exists() and not args.force:
         sess, have = _open(directory, args.trust)
-        if not _same(have, spec):
-            raise CLIError(f"{directory} holds another session ({have['task']} {have['task_kwargs']}); "
-                           f"use another folder or --force")
+        _check_resume(sess, have, spec, args, directory)
         print(f"resuming {directory}: {sess.n_demos} demonstrations")
     else:
         args.n_init, args.search, args.no_cost, args.tpe_evals, args.manual = 2, "grid", False, 60, False
+        given = {"strategy": args.strategy, "seed": args.seed}
+        args.strategy = "ours" if args.strategy is None else args.strategy
+        args.seed = 0 if args.seed is None else args.seed
         sess, spec = _build(spec["task"], spec["task_kwargs"], args, args.trust)
-        _commit_new(sess, spec, directory, args.force)
-        print(f"initialised {directory}: task {spec['task']} (dims={args.dims}), {sess.n_demos} demonstrations")
+        try:
+            _commit_new(sess, spec, directory, args.force)
+            print(f"initialised {directory}: task {spec['task']} (dims={args.dims}), {sess.n_demos} demonstrations")
+        except _Exists:
+            # Another `demo` initialised the folder while this one built its session: join it (the
+            # same task and options) rather than fail, or say why not; never advise --force here.
+            sess, have = _open(directory, args.trust)
+            args.strategy, args.seed = given["strategy"], given["seed"]
+            _check_resume(sess, have, spec, args, directory)
+            print(f"resuming {directory} (initialised by another process meanwhile): {sess.n_demos} demonstrations")
     sess, _ = _run(directory, args.iterations, args.trust, not args.no_progress)
     model = _fit(sess)
     s, _score = sess.query(model)
@@ -567,6 +752,9 @@ def _cmd_demo(args) -> int:
 
 
 # ------------------------------------------------------------------------------ parser + dispatch
+_STRATEGIES = ["ours", "random", "gp", "conkey19"]  # anticipatory.lfd.context_models.Strategy (checked in tests)
+
+
 def _active_parser() -> argparse.ArgumentParser:
     trust_help = "allow this import path as a task (runs its code; see README 'Security')"
     top = _Parser(add_help=False)
@@ -578,41 +766,46 @@ def _active_parser() -> argparse.ArgumentParser:
                 "(thesis Section 7.4).", parents=[top])
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     q = sub.add_parser("init", help="create a session", parents=[common])
-    q.add_argument("dir")
+    q.add_argument("dir", help="the session folder (created)")
     q.add_argument("--task", required=True, help="an installed task name (see `lfd-active tasks`) or a "
                    "--trust'ed MODULE:CLASS implementing anticipatory.lfd.context_active.Task")
-    q.add_argument("--task-arg", action="append", metavar="KEY=VALUE", help="task constructor argument")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--strategy", default="ours", help="ours | random | gp | conkey19")
-    q.add_argument("--search", default="grid", help="grid | tpe")
-    q.add_argument("--n-init", type=int, default=2)
-    q.add_argument("--tpe-evals", type=int, default=60)
+    q.add_argument("--task-arg", action="append", metavar="KEY=VALUE",
+                   help="task constructor argument (JSON value, else a string); repeatable")
+    q.add_argument("--seed", type=int, default=0, help="seed of the initial contexts and the fits (default 0)")
+    q.add_argument("--strategy", default="ours", choices=_STRATEGIES,
+                   help="how the next context is chosen (default ours: max epistemic entropy)")
+    q.add_argument("--search", default="grid", choices=["grid", "tpe"],
+                   help="argmax over the task's candidates/a grid, or hyperopt's TPE in the box (default grid)")
+    q.add_argument("--n-init", type=int, default=2, help="random initial demonstrations (>= 2, default 2)")
+    q.add_argument("--tpe-evals", type=int, default=60, help="score evaluations per TPE search (default 60)")
     q.add_argument("--manual", action="store_true", help="no automatic initial demonstrations")
     q.add_argument("--no-cost", action="store_true", help="never execute the task to measure its cost")
     q.add_argument("--force", action="store_true", help="replace an existing session (atomically)")
     q.set_defaults(func=_cmd_init)
     q = sub.add_parser("query", help="print the next context to demonstrate and what to record", parents=[common])
-    q.add_argument("dir")
+    q.add_argument("dir", help="the session folder")
     q.add_argument("--template", default=None, metavar="FILE.npz",
                    help="write a demonstration file to fill in (NaN trajectory of the right shape, the context)")
     q.add_argument("--png", default=None, metavar="PATH", help="write the figure here instead of DIR/query.png")
     q.add_argument("--no-png", action="store_true", help="no figure")
     q.set_defaults(func=_cmd_query)
     q = sub.add_parser("add", help="add recorded demonstrations", parents=[common])
-    q.add_argument("dir")
-    q.add_argument("--demo", required=True, help=".npz with 'trajectories' (T, D) or (N, T, D) "
-                   "[and 'contexts' (D_s,) or (N, D_s)], see data/README.md")
-    q.add_argument("--context", type=float, nargs="+", default=None)
+    q.add_argument("dir", help="the session folder")
+    q.add_argument("--demo", required=True, nargs="+", metavar="FILE.npz",
+                   help="one or more .npz with 'trajectories' (T, D) or (N, T, D) [and 'contexts' (D_s,) or "
+                   "(N, D_s)], see data/README.md; all are added in one commit")
+    q.add_argument("--context", type=float, nargs="+", default=None, metavar="V",
+                   help="the D_s context values of a single demonstration (instead of the file's 'contexts')")
     q.add_argument("--resample", action="store_true", help="interpolate other lengths onto the task's T samples")
     q.add_argument("--allow-duplicate", action="store_true", help="add a demonstration already in the session")
     q.set_defaults(func=_cmd_add)
     q = sub.add_parser("run", help="automatic loop with the task's demonstrator", parents=[common])
-    q.add_argument("dir")
+    q.add_argument("dir", help="the session folder")
     q.add_argument("--iterations", type=int, required=True, help="total requested demonstrations to reach")
-    q.add_argument("--no-progress", action="store_true")
+    q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=_cmd_run)
     q = sub.add_parser("status", help="history table and curves", parents=[common])
-    q.add_argument("dir")
+    q.add_argument("dir", help="the session folder")
     q.add_argument("--png", default=None, metavar="PATH", help="write the figure here instead of DIR/status.png")
     q.add_argument("--no-png", action="store_true", help="no figure")
     q.set_defaults(func=_cmd_status)
@@ -620,13 +813,16 @@ def _active_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=_cmd_tasks)
     q = sub.add_parser("demo", help="the main job: active learning on the committed pouring database "
                        "(no physics), learning curve + uncertainty heatmap", parents=[common])
-    q.add_argument("dir")
-    q.add_argument("--dims", type=int, default=2, choices=[1, 2])
-    q.add_argument("--iterations", type=int, default=10)
-    q.add_argument("--strategy", default="ours", help="ours | random | gp | conkey19")
-    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("dir", help="the session folder (created, or resumed)")
+    q.add_argument("--dims", type=int, default=2, choices=[1, 2], help="context dimensions of the database")
+    q.add_argument("--iterations", type=int, default=10,
+                   help="total requested demonstrations to reach (default 10; a resume continues to it)")
+    q.add_argument("--strategy", default=None, choices=_STRATEGIES,
+                   help="how the next context is chosen (new session: default ours; a resume keeps the "
+                   "session's and refuses another)")
+    q.add_argument("--seed", type=int, default=None, help="seed (new session: default 0; a resume keeps the session's)")
     q.add_argument("--force", action="store_true", help="replace another session in DIR")
-    q.add_argument("--no-progress", action="store_true")
+    q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=_cmd_demo)
     return p
 
@@ -651,12 +847,34 @@ def _error_line(exc: BaseException) -> str:
     return "error: " + " ".join(msg.split())  # one line
 
 
+def _safe_streams() -> None:
+    """Never fail on printing a path: characters the terminal's encoding lacks (PYTHONIOENCODING=ascii
+    and a folder named DIR_ünïcødé) are written as backslash escapes instead of raising after a commit."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(AttributeError, ValueError, io.UnsupportedOperation):
+            stream.reconfigure(errors="backslashreplace")
+
+
+def _quiet_stdout() -> None:
+    """The reader of stdout went away (``| head -3``): drop the rest of the output silently."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+
+
 def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+    _safe_streams()
     try:
         args = parser.parse_args(argv)
-        return int(args.func(args) or 0)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+            code = int(args.func(args) or 0)  # overflow is reported by the finiteness checks
+        sys.stdout.flush()  # a closed pipe shows up here, not in the interpreter's exit
+        return code
     except SystemExit as exc:  # --help
         return int(exc.code or 0) if isinstance(exc.code, int) else 0
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 0
     except KeyboardInterrupt:
         print("error: interrupted (the last committed state is kept)", file=sys.stderr)
         return 130

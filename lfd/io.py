@@ -45,6 +45,7 @@ __all__ = [
     "load_demonstrations",
     "save_demonstrations",
     "resample",
+    "not_npz_reason",
 ]
 
 
@@ -283,6 +284,33 @@ def _names(z: Any, key: str, n: int, path: Path) -> tuple[str, ...] | None:
     return tuple(str(v) for v in a.tolist())
 
 
+def not_npz_reason(path: str | os.PathLike) -> str | None:
+    """Why ``path`` is not an ``.npz`` archive, judged from its first bytes (``None``: it may be one).
+
+    ``np.load(allow_pickle=False)`` answers anything that is not a zip or ``.npy`` with "use
+    allow_pickle=", which sends a user with a MATLAB file the wrong way."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(128)
+    except OSError:
+        return None
+    if head.startswith(b"PK"):
+        return None
+    if head.startswith(b"MATLAB") or head.startswith(b"\x89HDF") or Path(path).suffix.lower() == ".mat":
+        kind = "a MATLAB .mat file"
+        fix = ("convert it, e.g. d = scipy.io.loadmat(FILE); np.savez('demos.npz', trajectories=...) "
+               "with an (N, T, D) array, see data/README.md")
+    elif head.startswith(b"\x93NUMPY"):
+        kind, fix = "a single .npy array", "save it as np.savez('demos.npz', trajectories=a)"
+    elif head[:1] in (b"\x80",):
+        kind, fix = "a Python pickle (never loaded)", "save the arrays with np.savez"
+    elif not head:
+        kind, fix = "empty", "write it again with np.savez"
+    else:
+        kind, fix = "not a zip archive", "save the arrays with np.savez (see data/README.md)"
+    return f"{path} is not a readable .npz file ({kind}); {fix}"
+
+
 def load_demonstrations(path: str | os.PathLike, *, n_context: int | None = None) -> Demonstrations:
     """Read and validate a demonstration file (schema: :data:`DEMO_KEYS`, data/README.md).
 
@@ -293,6 +321,9 @@ def load_demonstrations(path: str | os.PathLike, *, n_context: int | None = None
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"demonstration file {path} does not exist")
+    reason = not_npz_reason(path)
+    if reason is not None:
+        raise _SchemaError(reason)
     try:
         with np.load(path, allow_pickle=False) as z:
             files = {_ALIASES.get(k, k): k for k in z.files}

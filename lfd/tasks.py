@@ -37,6 +37,8 @@ __all__ = [
     "make_task",
     "task_fingerprint",
     "check_task_kwargs",
+    "strip_display_kwargs",
+    "DISPLAY_KWARGS",
 ]
 
 GROUP = "anticipatory.tasks"
@@ -102,6 +104,12 @@ def resolve_task(spec: str, trust: Iterable[str] = ()) -> tuple[str, Any]:
         if not _is_import_path(spec):
             raise UntrustedTask(f"--trust expects MODULE:CLASS, got {spec!r}")
         return spec, _import(spec, cwd=True)
+    if not _is_import_path(spec):  # a name, not MODULE:CLASS: a typo is likelier than code to trust
+        import difflib
+
+        close = difflib.get_close_matches(spec, sorted(installed), n=1, cutoff=0.6)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise UntrustedTask(f"task {spec!r} is not an installed '{GROUP}' entry point; {hint}(installed: {names})")
     raise UntrustedTask(
         f"task {spec!r} is not an installed '{GROUP}' entry point (installed: {names}); "
         f"if you trust this code, pass --trust {spec}")
@@ -115,6 +123,16 @@ def check_task_kwargs(kwargs: Any) -> dict[str, Any]:
         return json.loads(json.dumps(dict(kwargs), allow_nan=False))
     except (TypeError, ValueError) as exc:
         raise TaskError(f"task arguments must be JSON values: {exc}") from exc
+
+
+#: constructor arguments that open a window or otherwise reach beyond the process; a session folder
+#: never turns them on (a received state saying ``gui: true`` must not open an X display or hang).
+DISPLAY_KWARGS = ("gui",)
+
+
+def strip_display_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """``kwargs`` (validated by :func:`check_task_kwargs`) without :data:`DISPLAY_KWARGS`."""
+    return {k: v for k, v in check_task_kwargs(kwargs).items() if k not in DISPLAY_KWARGS}
 
 
 def make_task(spec: str, kwargs: Mapping[str, Any] | None = None, trust: Iterable[str] = ()) -> tuple[str, Any]:

@@ -75,8 +75,15 @@ def _check_positive(name: str, value: int) -> None:
 
 
 def _load_npz(path: Path, required: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    from anticipatory.lfd.io import not_npz_reason
+
     if not path.exists():
         raise CLIError(f"data file {path} does not exist")
+    if path.is_dir():
+        raise CLIError(f"data file {path} is a directory")
+    reason = not_npz_reason(path)
+    if reason is not None:
+        raise CLIError(reason)
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in required if k not in z.files]
@@ -485,7 +492,8 @@ def _train_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=_cmd_bgmm)
     q = sub.add_parser("finetune", help="fine-tune a ProMP or BGMM policy through a controller")
     q.add_argument("--model", required=True, help="a state dict from `lfd-train promp` or `lfd-train bgmm`")
-    q.add_argument("--kind", required=True, choices=["promp", "bgmm"])
+    q.add_argument("--kind", required=True, choices=["promp", "bgmm"],
+                   help="what --model holds: a `lfd-train promp` or a `lfd-train bgmm` output")
     q.add_argument("--out", required=True, help="output directory (model.pt, history.json, loss.png, checkpoint.pt)")
     q.add_argument("--controller", default=None, help="lqt (default) | esls | ilqr for promp; policy for bgmm")
     q.add_argument("--data", default=None, help="demonstrations (.npz), needed for --kind bgmm")

@@ -123,7 +123,7 @@ def test_add_demo_and_malformed_files(tmp_path, capsys):
     assert main_active(["init", str(d), "--task", TASK]) == 2  # exists already
     assert main_active(["init", str(tmp_path / "x"), "--task", "no.such.module:Task"]) == 2
     assert main_active(["init", str(tmp_path / "y"), "--task", TASK, "--strategy", "magic"]) == 2
-    assert "strategy must be one of" in capsys.readouterr().err
+    assert "invalid choice: 'magic'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv", [["frobnicate"], []])
