@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["signed_rank_ranks", "wilcoxon_less", "holm", "rank_biserial", "bootstrap_median_ci", "paired",
-           "study_comparisons", "claim_rows", "render", "main", "ALPHA"]
+           "study_comparisons", "claim_rows", "cost_plateau", "stopping_calibration", "stopping_rows", "render",
+           "report_text", "main", "ALPHA"]
 
 ALPHA = 0.05
 _COUNTS = (0, 5, 10, 15, 20)
@@ -206,10 +207,8 @@ def study_comparisons(raw: dict) -> list[dict[str, Any]]:
 def claim_rows(results_dir: str | Path) -> list[dict[str, Any]]:
     """Every comparison of every raw study in ``results_dir`` with its statistics, Holm-corrected
     over the whole table (claims and guards together)."""
-    results_dir = Path(results_dir)
-    files = sorted(results_dir.glob("pouring_active_*_raw.json"))
-    key = {f: f.name[len("pouring_active_"):-len("_raw.json")] for f in files}
-    files.sort(key=lambda f: (_ORDER.index(key[f]) if key[f] in _ORDER else len(_ORDER), key[f]))
+    files = _raw_files(Path(results_dir))
+    key = {f: _key(f) for f in files}
     rows = []
     for f in files:
         raw = json.loads(f.read_text())
@@ -230,12 +229,108 @@ def claim_rows(results_dir: str | Path) -> list[dict[str, Any]]:
     return rows
 
 
+# ----------------------------------------------------------------------------------- stopping rule
+def cost_plateau(costs: dict[int, dict[int, float]]) -> int | None:
+    """The request count from which the cost stops improving significantly: the smallest ``n`` such
+    that no later count's cost is significantly lower (paired one-sided Wilcoxon over the
+    repetitions, Holm over the later counts, α = 0.05). ``costs``: ``{n: {seed: cost}}``."""
+    ns = sorted(costs)
+    for i, n in enumerate(ns):
+        later = ns[i + 1:]
+        ps = []
+        for m in later:
+            common = sorted(set(costs[n]) & set(costs[m]))
+            if len(common) < 2:
+                continue
+            ps.append(wilcoxon_less(np.array([costs[m][s] - costs[n][s] for s in common]))[1])
+        if not ps or bool(np.all(holm(ps) >= ALPHA)):
+            return int(n)
+    return None
+
+
+def stopping_calibration(raw: dict, thresholds: np.ndarray | None = None, patiences=(1, 2, 3),
+                         tol: int = 3) -> dict[str, Any]:
+    """Calibrate the stopping rule (:func:`anticipatory.lfd.context_active.stopping_point`) on half
+    of the repetitions of ``ours`` and check it on the other half (issue 23, deliverable 4).
+
+    Seeds sorted; even positions calibrate, odd ones hold out. On each half the cost plateau is
+    :func:`cost_plateau`; a run is a hit when its rule fires within ``tol`` requests of its half's
+    plateau (a rule that never fires is a miss). The (threshold, patience) with the most calibration
+    hits (ties: the larger threshold, i.e. the earlier stop, then the smaller patience) is applied
+    unchanged to the hold-out half.
+    """
+    from anticipatory.lfd.context_active import stopping_point
+
+    runs = raw["runs"].get("ours", {})
+    seeds_ = sorted(runs, key=int)
+    if thresholds is None:
+        thresholds = np.exp(np.linspace(np.log(0.05), np.log(50.0), 61))
+    halves = {"calibration": seeds_[0::2], "holdout": seeds_[1::2]}
+
+    def plateau(sds):
+        costs: dict[int, dict[int, float]] = {}
+        for sd in sds:
+            for n, c in zip(runs[sd]["n"], runs[sd]["costs"]):
+                if c is not None:
+                    costs.setdefault(int(n), {})[int(sd)] = float(np.mean(c))
+        return cost_plateau(costs)
+
+    def fires(sd, thr, pat):
+        hist = [{"n_requested": n, "epistemic_ratio_max": r} for n, r in zip(runs[sd]["n"],
+                                                                             runs[sd]["epistemic_ratio_max"])]
+        return stopping_point(hist, float(thr), int(pat))
+
+    def hits(sds, plat, thr, pat):
+        f = [fires(sd, thr, pat) for sd in sds]
+        return [x is not None and plat is not None and abs(x - plat) <= tol for x in f], f
+
+    out: dict[str, Any] = {"tol": tol, "n_calibration": len(halves["calibration"]),
+                           "n_holdout": len(halves["holdout"])}
+    if len(halves["holdout"]) < 2:
+        return {**out, "calibrated": None}
+    pc, ph = plateau(halves["calibration"]), plateau(halves["holdout"])
+    best = None
+    for pat in patiences:
+        for thr in thresholds:
+            h, _ = hits(halves["calibration"], pc, thr, pat)
+            key = (sum(h), float(thr), -pat)
+            if best is None or key > best[0]:
+                best = (key, float(thr), int(pat))
+    _, thr, pat = best
+    hc, fc = hits(halves["calibration"], pc, thr, pat)
+    hh, fh = hits(halves["holdout"], ph, thr, pat)
+    d1, f1 = hits(halves["holdout"], ph, 1.0, 2)
+    return {**out, "plateau_calibration": pc, "plateau_holdout": ph, "threshold": thr, "patience": pat,
+            "calibration_hit_rate": float(np.mean(hc)), "holdout_hit_rate": float(np.mean(hh)),
+            "holdout_fires_at": fh, "calibration_fires_at": fc,
+            "default_rule_holdout_hit_rate": float(np.mean(d1)), "default_rule_holdout_fires_at": f1}
+
+
+def stopping_rows(results_dir: str | Path) -> list[dict[str, Any]]:
+    """:func:`stopping_calibration` of every raw study in ``results_dir``."""
+    rows = []
+    for f in _raw_files(Path(results_dir)):
+        raw = json.loads(f.read_text())
+        rows.append({"study": _key(f), "label": raw.get("label", _key(f)), **stopping_calibration(raw)})
+    return rows
+
+
+def _key(f: Path) -> str:
+    return f.name[len("pouring_active_"):-len("_raw.json")]
+
+
+def _raw_files(results_dir: Path) -> list[Path]:
+    files = list(results_dir.glob("pouring_active_*_raw.json"))
+    files.sort(key=lambda f: (_ORDER.index(_key(f)) if _key(f) in _ORDER else len(_ORDER), _key(f)))
+    return files
+
+
 def _g(x: float) -> str:
     return f"{x:.3g}" if abs(x) < 1e-3 and x != 0 else f"{x:.3f}" if x < 1 else f"{x:.2f}"
 
 
-def render(rows: list[dict[str, Any]]) -> str:
-    """Markdown table of :func:`claim_rows`."""
+def render(rows: list[dict[str, Any]], stopping: list[dict[str, Any]] | None = None) -> str:
+    """Markdown table of :func:`claim_rows` (and of :func:`stopping_rows` when given)."""
     m = len(rows)
     out = [f"Claims of the pouring studies from their raw per-repetition data "
            f"(`python -m anticipatory.experiments.pouring.report`). Paired one-sided Wilcoxon signed-rank "
@@ -252,7 +347,31 @@ def render(rows: list[dict[str, Any]]) -> str:
             f"{r['a_mean']:.2f} ± {r['a_std']:.2f} | {r['b_mean']:.2f} ± {r['b_std']:.2f} | "
             f"{r['median_diff']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] | {r['rank_biserial']:.2f} | "
             f"{_g(r['p'])} | {_g(r['p_holm'])} | {'✓' if r['holds'] else '✗'} |")
+    if stopping:
+        out += ["", "Stopping rule (`lfd-active status`: the largest epistemic/aleatoric ratio below a threshold "
+                "for `patience` models) calibrated on the even-ranked seeds of ours, checked on the odd ones; "
+                "plateau = first request count after which no later count is significantly cheaper (paired "
+                "Wilcoxon, Holm, α = 0.05); hit = the rule fires within ±3 requests of its half's plateau "
+                "(target: ≥ 70 % of runs). Default rule: threshold 1, patience 2.", "",
+                "| study | runs (cal./hold-out) | plateau (cal./hold-out) | threshold | patience | hits cal. | "
+                "hits hold-out | hold-out fires at | default rule: hits hold-out |",
+                "|---|---|---|---|---|---|---|---|---|"]
+        for r in stopping:
+            if r.get("calibrated", True) is None:
+                out.append(f"| {r['label']} | {r['n_calibration']}/{r['n_holdout']} | too few runs | | | | | | |")
+                continue
+            fa = ", ".join("–" if x is None else str(x) for x in r["holdout_fires_at"])
+            out.append(f"| {r['label']} | {r['n_calibration']}/{r['n_holdout']} | {r['plateau_calibration']}/"
+                       f"{r['plateau_holdout']} | {r['threshold']:.3g} | {r['patience']} | "
+                       f"{100 * r['calibration_hit_rate']:.0f} % | {100 * r['holdout_hit_rate']:.0f} % | {fa} | "
+                       f"{100 * r['default_rule_holdout_hit_rate']:.0f} % |")
     return "\n".join(out) + "\n"
+
+
+def report_text(results_dir: str | Path) -> tuple[str, dict[str, Any]]:
+    """The Markdown of ``pouring_claims.md`` and the JSON record, from the raw files alone."""
+    rows, stop = claim_rows(results_dir), stopping_rows(results_dir)
+    return render(rows, stop), {"alpha": ALPHA, "rows": rows, "stopping": stop}
 
 
 def main(argv=None) -> str:
@@ -262,8 +381,8 @@ def main(argv=None) -> str:
     parser.add_argument("--out", type=Path, default=None,
                         help="markdown file (default RESULTS/pouring_claims.md; '-' prints it)")
     args = parser.parse_args(argv)
-    rows = claim_rows(args.results)
-    text = render(rows)
+    text, record = report_text(args.results)
+    rows = record["rows"]
     if str(args.out) == "-":
         print(text, end="")
         return text
@@ -272,7 +391,7 @@ def main(argv=None) -> str:
 
     atomic_write_bytes(out, text.encode())
     atomic_write_bytes(out.with_suffix(".json"),
-                       json.dumps(to_jsonable({"alpha": ALPHA, "rows": rows}), indent=1, sort_keys=True).encode())
+                       json.dumps(to_jsonable(record), indent=1, sort_keys=True).encode())
     print(f"{len(rows)} rows, {sum(r['holds'] for r in rows)} hold -> {out} (+ .json)")
     return text
 
