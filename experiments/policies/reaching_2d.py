@@ -380,8 +380,8 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
     ax.set_ylabel("H₂(q) (nats)")
     ax2.set_ylabel("H₂(p(x)) (nats)")
     ax.set_title(f"Fig. 7.3, seed {seeds_out[0]['seed']}: H₂(q) (left axis), H₂(p(x)) (right axis)", fontsize=9)
-    ax.legend(loc="upper left", fontsize=7)
-    ax2.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="lower left", fontsize=6)
+    ax2.legend(loc="upper right", fontsize=6)
     panels = ((axs[2, 1], "bgmm", "Fig. 7.4a: BGMM after AL"), (axs[2, 2], "poe", "Fig. 7.4b: PoE after AL"))
     for ax, key, title in panels:
         frame(ax, title)
@@ -419,7 +419,7 @@ def _plot(scene, demos0, fig_seed, seeds_out, checkpoints, maps, q_gmm, target_k
     ax.legend(fontsize=7)
     fig.suptitle(f"reaching_2d: {len(seeds_out)} seeds ({', '.join(str(o['seed']) for o in seeds_out)}); "
                  f"panels of rows 1–3 show seed {seeds_out[0]['seed']}", fontsize=11)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.985))
     return fig
 
 
