@@ -278,14 +278,24 @@ class BayesianGMM(nn.Module):
         from sklearn.exceptions import ConvergenceWarning
 
         if isinstance(X, np.ndarray):
+            if X.dtype == bool or not (np.issubdtype(X.dtype, np.floating) or np.issubdtype(X.dtype, np.integer)):
+                raise TypeError(f"X must be a real numeric array, got dtype {X.dtype}")
             X = torch.from_numpy(np.asarray(X, dtype=np.float64))
         if not torch.is_tensor(X):
             raise TypeError(f"X must be a torch.Tensor or numpy array, got {type(X).__name__}")
         if X.dim() != 2 or X.shape[1] < 1:
             raise ValueError(f"X must have shape (N, D), got {tuple(X.shape)}")
+        if X.shape[0] < 2:
+            raise ValueError(f"X must hold at least 2 samples (N, D), got {tuple(X.shape)}")
         if not X.is_floating_point():
             raise TypeError(f"X must be floating point, got {X.dtype}")
         check_finite(X, "X")
+        # scikit-learn forms squared deviations and covariances: beyond ~1e150 they overflow float64.
+        biggest = float(X.detach().abs().max())
+        if biggest > 1e150:
+            raise ValueError(f"X has values up to {biggest:.3g}: its covariances overflow float64 (squares beyond "
+                             f"1e300); rescale the data")
+        self._check_priors()
         n = int(X.shape[0])
         if n_demos is None:
             n_demos = n
@@ -302,6 +312,11 @@ class BayesianGMM(nn.Module):
             warnings.simplefilter("always", ConvergenceWarning)
             skm.fit(Xn)
         self._sklearn_warnings = [str(w.message) for w in caught]
+        if not bool(skm.converged_):  # scikit-learn's own warning was caught above: say which fit it was
+            warnings.warn(ConvergenceWarning(
+                f"BayesianGMM.fit ({k} components, {n} samples of dimension {X.shape[1]}, {n_demos} "
+                f"demonstrations) stopped at max_iter={self.max_iter} before the lower bound converged "
+                f"(tol={self.tol}); raise max_iter or check the data's scale"), stacklevel=2)
         self.load_sklearn(skm, dtype=X.dtype, device=X.device)
         self.fit_info = BGMMFitInfo(
             converged=bool(skm.converged_),
@@ -312,6 +327,28 @@ class BayesianGMM(nn.Module):
             n_demos=n_demos,
         )
         return self
+
+    def _check_priors(self) -> None:
+        """The scalar priors must be positive finite floats and ``mean_prior`` finite (named errors
+        instead of scikit-learn's)."""
+        for name in ("weight_concentration_prior", "mean_precision_prior", "degrees_of_freedom_prior"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise TypeError(f"{name} must be a float or None, got {type(v).__name__}")
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite float or None, got {v!r}")
+        for name in ("mean_prior", "covariance_prior", "prior_std"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            try:
+                a = np.asarray(torch.as_tensor(v).detach().cpu(), dtype=np.float64)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise TypeError(f"{name} must be numeric, got {type(v).__name__}") from exc
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} must be finite, got {a}")
 
     def load_sklearn(self, skm: Any, dtype: torch.dtype = torch.float64, device: Any = None) -> BayesianGMM:
         """Copy the posterior of a fitted full-covariance ``BayesianGaussianMixture`` into the buffers."""

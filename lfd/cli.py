@@ -866,7 +866,15 @@ def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> in
     _safe_streams()
     try:
         args = parser.parse_args(argv)
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+        import warnings
+
+        from sklearn.exceptions import ConvergenceWarning
+
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"), \
+                warnings.catch_warnings():
+            # the context models' BGMM settings are pinned (Section 7.4.1, max_iter=100): a fit that
+            # stops there is the thesis's behaviour, not something the user can act on
+            warnings.simplefilter("ignore", ConvergenceWarning)
             code = int(args.func(args) or 0)  # overflow is reported by the finiteness checks
         sys.stdout.flush()  # a closed pipe shows up here, not in the interpreter's exit
         return code

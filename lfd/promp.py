@@ -56,6 +56,14 @@ class WeightModel(Option):
 
 
 
+def _broadcastable(a: tuple[int, ...], b: tuple[int, ...]) -> bool:
+    try:
+        torch.broadcast_shapes(torch.Size(a), torch.Size(b))
+    except RuntimeError:
+        return False
+    return True
+
+
 def resample_trajectory(traj: torch.Tensor, n_steps: int) -> torch.Tensor:
     """Linear interpolation of a ``(T_i, D)`` trajectory onto ``n_steps`` evenly spaced phases.
 
@@ -678,6 +686,19 @@ class ProMP(nn.Module):
             if c.dim() > 1 or not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
                 raise ValueError(f"cov must be a non-negative scalar or a (*B, D, D) matrix, got {cov!r}")
             R = c[..., None, None] * eye
+        # Every batch shape must broadcast with the model's: name the argument instead of torch's
+        # "size of tensor a must match" from deep inside the Kalman update.
+        shapes = {"batch of the ProMP": tuple(self.batch_shape), "t": tuple(t.shape), "y": tuple(y.shape[:-1]),
+                  "cov": tuple(R.shape[:-2])}
+        try:
+            torch.broadcast_shapes(*(torch.Size(v) for v in shapes.values()))
+        except RuntimeError:
+            bad = [k for k in ("t", "y", "cov") if not _broadcastable(shapes[k], shapes["batch of the ProMP"])]
+            raise ValueError(
+                f"{' and '.join(bad) or 't, y and cov'}: batch shapes must broadcast with each other and with the "
+                f"ProMP's batch {shapes['batch of the ProMP']}, got t {shapes['t']}, y {shapes['y']} "
+                f"(+ ({self.n_dims},)), cov {shapes['cov']} (+ ({self.n_dims}, {self.n_dims}))"
+            ) from None
         H = self.features(t, max_order=0)[0]  # (*B, D, Dz)
         return self._observe(H, y, R)
 

@@ -532,11 +532,18 @@ def _one_line(msg: str) -> str:
 def main_train(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``lfd-train``; returns the exit status (the console script exits with it)."""
     import os
+    import warnings
 
     parser = _train_parser()
     args = parser.parse_args(argv)
+
+    def _warning_line(message, category, filename, lineno, file=None, line=None):  # one line per warning
+        print(f"warning: {_one_line(message)}", file=sys.stderr)
+
     try:
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"), \
+                warnings.catch_warnings():
+            warnings.showwarning = _warning_line
             code = int(args.func(args) or 0)  # overflow is reported by the checks, not by numpy warnings
     except CLIError as exc:
         print(f"error: {_one_line(exc)}", file=sys.stderr)
