@@ -38,7 +38,7 @@ import numpy as np
 
 from anticipatory.experiments.common import atomic_write_json, experiment_parser
 
-__all__ = ["variants", "teacher_noise", "main"]
+__all__ = ["variants", "teacher_noise", "render", "main"]
 
 COUNTS = (0, 5, 10, 20)
 
@@ -100,6 +100,45 @@ def _tests(values: dict[str, dict[int, dict[int, float]]]) -> dict[str, Any]:
     return out
 
 
+def render(record: dict[str, Any]) -> str:
+    """Markdown tables of a record written by :func:`main` (means over the repetitions; p: paired
+    one-sided Wilcoxon against the fixed model ``mode`` on the same demonstrations, uncorrected)."""
+    out = [f"Controlled experiments, {record['dims']}D pouring database (`python -m "
+           f"anticipatory.experiments.pouring.ablation`): the same demonstrations, one model change at a time. "
+           f"Teacher noise: a demonstration differs from its nearest neighbour's by "
+           f"{record['teacher_nn_deg']:.2f} deg RMS.", ""]
+    for strategy, per in record.get("proxy", {}).items():
+        tests = record["proxy_tests"][strategy]
+        out += [f"Held-out RMS tilt error (deg) on {strategy}'s demonstrations; p< / p>: variant below / above "
+                "mode", "", "| variant | " + " | ".join(f"n = {n}" for n in record["counts"]) + " |",
+                "|---|" + "---|" * len(record["counts"])]
+        for name, vals in per.items():
+            cells = []
+            for n in record["counts"]:
+                v = vals.get(str(n))
+                if not v:
+                    cells.append("")
+                    continue
+                t = tests.get(f"{name}@{n}")
+                ps = "" if t is None else f" (p< {t['p_variant_below_mode']:.2g}, p> {t['p_mode_below_variant']:.2g})"
+                cells.append(f"{np.mean(list(v.values())):.2f}{ps}")
+            out.append(f"| {name} | " + " | ".join(cells) + " |")
+        out.append("")
+    if "physics_costs" in record:
+        out += ["PyBullet task cost (spheres, mean over the test contexts) on ours' demonstrations", "",
+                "| readout | " + " | ".join(f"n = {n}" for n in record["counts"]) + " |",
+                "|---|" + "---|" * len(record["counts"])]
+        for ro, per in record["physics_costs"].items():
+            cells = []
+            for n in record["counts"]:
+                v = per.get(str(n), {})
+                t = record["physics_tests"].get(f"mean@{n}") if ro == "mean" else None
+                ps = "" if t is None else f" (p> {t['p_mode_below_variant']:.2g})"
+                cells.append(f"{np.mean([np.mean(c) for c in v.values()]):.2f} [{len(v)} reps]{ps}" if v else "")
+            out.append(f"| {ro} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def main(argv=None) -> dict:
     from anticipatory.experiments.pouring.database import DEFAULT_DATABASES
     from anticipatory.lfd.context_active import held_out_error
@@ -112,6 +151,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--sequences", nargs="+", default=["ours", "random"], choices=["ours", "random"],
                         help="whose demonstration sequences (strategies of the proxy study)")
     parser.add_argument("--variants", nargs="+", default=None, help="subset of the variants (default: all)")
+    parser.add_argument("--counts", type=int, nargs="+", default=list(COUNTS), help="request counts compared")
     args = parser.parse_args(argv)
     with np.load(DEFAULT_DATABASES[args.dims], allow_pickle=False) as z:
         C, Y = np.asarray(z["contexts"]), np.asarray(z["trajectories"])
@@ -122,14 +162,15 @@ def main(argv=None) -> dict:
         if bad:
             raise SystemExit(f"error: unknown variants {bad}; valid: {sorted(facs)}")
         facs = {k: v for k, v in facs.items() if k in set(args.variants) | {"mode", "mean"}}
-    record: dict[str, Any] = {"dims": args.dims, "checkpoint": str(args.checkpoint), "counts": list(COUNTS),
+    counts = tuple(args.counts)
+    record: dict[str, Any] = {"dims": args.dims, "checkpoint": str(args.checkpoint), "counts": list(counts),
                               "teacher_nn_deg": teacher_noise(C, Y), "proxy": {}, "proxy_tests": {}}
     for strategy in args.sequences:
         seqs = _sequences(args.checkpoint, strategy, args.seeds)
         vals: dict[str, dict[int, dict[int, float]]] = {k: {} for k in facs}
         for r, (seed, S) in enumerate(seqs.items()):
             idx = np.array([idx_of[tuple(np.round(s, 9))] for s in S])
-            for n in COUNTS:
+            for n in counts:
                 sel = idx[: 2 + n]
                 if len(sel) < 2 + n:
                     continue
@@ -139,7 +180,7 @@ def main(argv=None) -> dict:
         record["proxy"][strategy] = {k: {str(n): {str(s): x for s, x in v.items()} for n, v in per.items()}
                                      for k, per in vals.items()}
         record["proxy_tests"][strategy] = _tests(vals)
-        print(strategy, "proxy (deg):", {k: [round(float(np.mean(list(v[n].values()))), 2) for n in COUNTS if n in v]
+        print(strategy, "proxy (deg):", {k: [round(float(np.mean(list(v[n].values()))), 2) for n in counts if n in v]
                                         for k, v in vals.items()}, flush=True)
     name = f"pouring_ablation_{args.dims}d"
     if args.physics:
@@ -151,20 +192,26 @@ def main(argv=None) -> dict:
         costs: dict[str, Any] = {"mode": {}, "mean": {}}
         for r, (seed, S) in enumerate(_sequences(args.checkpoint, "ours", args.seeds).items()):
             idx = np.array([idx_of[tuple(np.round(s, 9))] for s in S])
-            for n in COUNTS:
+            for n in counts:
                 sel = idx[: 2 + n]
+                if len(sel) < 2 + n:
+                    continue
                 for ro in ("mode", "mean"):
                     m = facs[ro](len(sel)).fit(C[sel], Y[sel], seed=r)
                     c = [float(task.cost(s, task.execute(tr, s))) for s, tr in zip(test, m.trajectory(test))]
                     costs[ro].setdefault(str(n), {})[str(seed)] = c
                     pv[ro].setdefault(n, {})[seed] = float(np.mean(c))
-            print("physics", seed, {ro: [round(pv[ro][n][seed], 1) for n in COUNTS] for ro in pv}, flush=True)
+            print("physics", seed, {ro: [round(pv[ro][n][seed], 1) for n in counts if seed in pv[ro].get(n, {})]
+                                    for ro in pv}, flush=True)
             record.update(physics_costs=costs, physics_tests=_tests(pv), test_contexts=test.tolist())
             atomic_write_json(Path(args.out) / f"{name}_physics.json", record)  # after every repetition
         task.close()
         name += "_physics"
     Path(args.out).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(args.out) / f"{name}.json", record)
+    from anticipatory.lfd.io import atomic_write_bytes
+
+    atomic_write_bytes(Path(args.out) / f"{name}.md", render(record).encode())
     print(f"{name}: -> {Path(args.out) / (name + '.json')}")
     return record
 
