@@ -16,10 +16,11 @@ average ranks, :func:`wilcoxon_less`), Holm-corrected over every test of the tab
 interval (:func:`bootstrap_median_ci`, seeded) and the matched-pairs rank-biserial correlation
 (−1: every repetition favours a). ✓ only when the Holm-adjusted p is below α = 0.05.
 
-Two kinds of rows: ``claim`` rows (the thesis's "a beats b": ✓ when significant) and ``guard`` rows
-("no significant rise / not significantly worse": the one-sided test of the opposite direction; the
-row holds (✓) when that test is *not* significant after the same correction — absence of evidence,
-stated as such).
+Two kinds of rows: ``claim`` rows (the thesis's "a beats b": ✓ when significant after Holm's
+correction over every claim row of the table) and ``guard`` rows ("no significant rise / not
+significantly worse": the one-sided test of the opposite direction; the row holds (✓) when that test
+is *not* significant at α = 0.05 *uncorrected*, the stricter reading — absence of evidence, stated
+as such).
 """
 
 from __future__ import annotations
@@ -205,8 +206,8 @@ def study_comparisons(raw: dict) -> list[dict[str, Any]]:
 
 
 def claim_rows(results_dir: str | Path) -> list[dict[str, Any]]:
-    """Every comparison of every raw study in ``results_dir`` with its statistics, Holm-corrected
-    over the whole table (claims and guards together)."""
+    """Every comparison of every raw study in ``results_dir`` with its statistics; claims
+    Holm-corrected over every claim row, guards judged uncorrected (see the module docstring)."""
     files = _raw_files(Path(results_dir))
     key = {f: _key(f) for f in files}
     rows = []
@@ -221,11 +222,14 @@ def claim_rows(results_dir: str | Path) -> list[dict[str, Any]]:
             rows.append({"study": key[f], "label": raw.get("label", key[f]), "n_reps": raw.get("n_reps_complete"),
                          "setup": raw.get("setup"), "metric_unit": raw.get("cost_unit") if c["metric"] == "cost"
                          else "nats", **c, "a": f"{c['a'][0]}@{c['a'][1]}", "b": f"{c['b'][0]}@{c['b'][1]}", **st})
-    adj = holm([r["p"] for r in rows]) if rows else []
-    for r, pa in zip(rows, adj):
+    claims_ = [r for r in rows if r["kind"] == "claim"]
+    for r, pa in zip(claims_, holm([r["p"] for r in claims_]) if claims_ else []):
         r["p_holm"] = float(pa)
-        sig = bool(pa < ALPHA)
-        r["holds"] = sig if r["kind"] == "claim" else not sig
+        r["holds"] = bool(pa < ALPHA)
+    for r in rows:
+        if r["kind"] == "guard":  # uncorrected: the stricter reading of "no significant rise / worse"
+            r["p_holm"] = None
+            r["holds"] = not bool(r["p"] < ALPHA)
     return rows
 
 
@@ -331,12 +335,13 @@ def _g(x: float) -> str:
 
 def render(rows: list[dict[str, Any]], stopping: list[dict[str, Any]] | None = None) -> str:
     """Markdown table of :func:`claim_rows` (and of :func:`stopping_rows` when given)."""
-    m = len(rows)
+    m = sum(r["kind"] == "claim" for r in rows)
     out = [f"Claims of the pouring studies from their raw per-repetition data "
            f"(`python -m anticipatory.experiments.pouring.report`). Paired one-sided Wilcoxon signed-rank "
-           f"tests over the repetitions (shared seeds and initial demonstrations), Holm-corrected over all "
-           f"{m} rows; ✓ claim: significant at α = {ALPHA}; ✓ guard: the opposite direction is not "
-           f"significant. Δ = median over repetitions of (a − b), 95 % bootstrap CI; r = rank-biserial.", "",
+           f"tests over the repetitions (shared seeds and initial demonstrations); claims Holm-corrected over "
+           f"all {m} claim rows, ✓ when significant at α = {ALPHA}; guards ✓ when the opposite direction is not "
+           f"significant at α = {ALPHA} uncorrected. Δ = median over repetitions of (a − b), 95 % bootstrap CI; "
+           f"r = rank-biserial.", "",
            "| study | reps | kind | statement | a | b | metric | a mean ± std | b mean ± std | Δ [95 % CI] | r | p "
            "| p Holm | holds |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -346,7 +351,7 @@ def render(rows: list[dict[str, Any]], stopping: list[dict[str, Any]] | None = N
             f"| {r['label']} | {r['n_pairs']} | {r['kind']} | {r['statement']} | {r['a']} | {r['b']} | {metric} | "
             f"{r['a_mean']:.2f} ± {r['a_std']:.2f} | {r['b_mean']:.2f} ± {r['b_std']:.2f} | "
             f"{r['median_diff']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] | {r['rank_biserial']:.2f} | "
-            f"{_g(r['p'])} | {_g(r['p_holm'])} | {'✓' if r['holds'] else '✗'} |")
+            f"{_g(r['p'])} | {'–' if r['p_holm'] is None else _g(r['p_holm'])} | {'✓' if r['holds'] else '✗'} |")
     if stopping:
         out += ["", "Stopping rule (`lfd-active status`: the largest epistemic/aleatoric ratio below a threshold "
                 "for `patience` models) calibrated on the even-ranked seeds of ours, checked on the odd ones; "

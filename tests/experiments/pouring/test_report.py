@@ -128,8 +128,10 @@ def test_claim_rows_on_fixture(tmp_path):
     assert r["p"] == pytest.approx(1 / 256)
     assert r["median_diff"] == pytest.approx(np.median(a - b))
     assert r["rank_biserial"] == -1.0
-    np.testing.assert_allclose([x["p_holm"] for x in rows], rp.holm([x["p"] for x in rows]))
+    claims = [x for x in rows if x["kind"] == "claim"]
+    np.testing.assert_allclose([x["p_holm"] for x in claims], rp.holm([x["p"] for x in claims]))
     assert r["holds"] is (r["p_holm"] < 0.05)
+    assert all(x["holds"] is (x["p"] >= 0.05) for x in rows if x["kind"] == "guard")
     # guards: no rise of ours' cost, not worse than GP -> hold (tests of the opposite direction)
     g = by[("ours not worse than gp at 5 requests", "gp@5", "ours@5")]
     assert g["kind"] == "guard" and g["holds"] is True
@@ -141,6 +143,6 @@ def test_committed_claims_table_is_the_report_output():
     """docs/results/pouring_claims.md is exactly what the report computes from the committed raw data."""
     if not list(RESULTS.glob("pouring_active_*_raw.json")):
         pytest.skip("no raw study committed")
-    expected = rp.render(rp.claim_rows(RESULTS))
+    expected, _ = rp.report_text(RESULTS)
     assert (RESULTS / "pouring_claims.md").read_text() == expected, (
         "regenerate with `python -m anticipatory.experiments.pouring.report --results docs/results`")
