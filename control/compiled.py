@@ -26,6 +26,10 @@ stride-0 views):
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 
 try:  # optional: pip install -e ".[fast]"
@@ -41,7 +45,9 @@ except ImportError:  # pragma: no cover - exercised on installs without the extr
         return lambda f: f
 
 
-__all__ = ["HAVE_NUMBA", "linear_closed_loop", "linear_rollout", "ms_forward", "riccati_backward"]
+__all__ = ["HAVE_NUMBA", "linear_closed_loop", "linear_rollout", "ms_forward", "ready", "riccati_backward", "warm_up"]
+
+_c = np.ascontiguousarray
 
 
 @njit(cache=True)
@@ -430,27 +436,36 @@ def riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, 
     """
     N, T, n, m = B.shape
     dt = B.dtype
+    shared = lo is None and gaps is None and N > 1 and _shared((A, B, lxx, lux, luu, VT), mu)
+    if shared:  # the problem axis is a broadcast: hand the kernel one copy
+        A, B, lxx, lux, luu, VT = (_c(v[:1]) for v in (A, B, lxx, lux, luu, VT))
+    else:  # one memory layout (C-contiguous) for every call: one compiled specialisation per dtype
+        A, B, lx, lu, lxx, lux, luu, vT, VT = (_c(v) for v in (A, B, lx, lu, lxx, lux, luu, vT, VT))
+    mu = _c(mu)
     bounded = lo is not None
     if not bounded:
         lo = hi = np.zeros((1, 1, 1), dtype=dt)
+    else:
+        lo, hi = _c(lo), _c(hi)
+    if warm is not None:
+        warm = _c(warm)
     use_warm = warm is not None
     if not use_warm:
         warm = np.zeros((1, 1, 1), dtype=dt)
     dV = np.empty((N, 2), dtype=dt)
     ok = np.empty(N, dtype=np.bool_)
     use_gaps = gaps is not None
-    if not use_gaps:
-        gaps = np.zeros((1, 1, 1), dtype=dt)
-    if not bounded and not use_gaps and N > 1 and _shared((A, B, lxx, lux, luu, VT), mu):
+    gaps = np.zeros((1, 1, 1), dtype=dt) if gaps is None else _c(gaps)
+    if shared:
         K = np.empty((1, T, m, n), dtype=dt)
         kt = np.empty((T, N, m), dtype=dt)  # time-major for the row products
-        _riccati_shared(A, B, np.ascontiguousarray(lx.transpose(1, 0, 2)), np.ascontiguousarray(lu.transpose(1, 0, 2)),
-                        lxx, lux, luu, np.ascontiguousarray(vT), VT, mu.astype(dt), K, kt, dV, ok)  # fmt: skip
+        _riccati_shared(A, B, _c(lx.transpose(1, 0, 2)), _c(lu.transpose(1, 0, 2)),
+                        lxx, lux, luu, _c(vT), VT, _c(mu.astype(dt)), K, kt, dV, ok)  # fmt: skip
         return K, kt.transpose(1, 0, 2), dV[:, 0], dV[:, 1], ok, None
     K = np.empty((N, T, m, n), dtype=dt)
     k = np.empty((N, T, m), dtype=dt)
     side = np.empty((N, T, m), dtype=np.int8)
-    _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, mu.astype(dt), bounded, lo, hi, warm, use_warm, gaps, use_gaps,
+    _riccati(A, B, lx, lu, lxx, lux, luu, vT, VT, _c(mu.astype(dt)), bounded, lo, hi, warm, use_warm, gaps, use_gaps,
              K, k, dV, ok, side)  # fmt: skip
     return K, k, dV[:, 0], dV[:, 1], ok, (side if bounded else None)
 
@@ -458,6 +473,7 @@ def riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, 
 @njit(cache=True)
 def _closed_loop(A, B, x, u, K, k, alpha, bounded, lo, hi, xs, us):  # pragma: no cover - compiled
     S, N = alpha.shape
+    shared_K = K.shape[0] == 1
     T, m = u.shape[1], u.shape[2]
     n = x.shape[2]
     dx = np.empty(n, dtype=x.dtype)
@@ -471,8 +487,9 @@ def _closed_loop(A, B, x, u, K, k, alpha, bounded, lo, hi, xs, us):  # pragma: n
                     dx[i] = xs[a, b, t, i] - x[b, t, i]
                 for i in range(m):
                     s = u[b, t, i] + al * k[b, t, i]
+                    bk = 0 if shared_K else b
                     for j in range(n):
-                        s += K[b, t, i, j] * dx[j]
+                        s += K[bk, t, i, j] * dx[j]
                     if bounded:
                         s = min(max(s, lo[b, t, i]), hi[b, t, i])
                     us[a, b, t, i] = s
@@ -502,7 +519,8 @@ def linear_closed_loop(A, B, x, u, K, k, alpha, lo=None, hi=None):
     bounded = lo is not None
     if not bounded:
         lo = hi = np.zeros((1, 1, 1), dtype=x.dtype)
-    _closed_loop(A, B, x, u, K, k, alpha.astype(x.dtype), bounded, lo, hi, xs, us)
+    K = _c(K[:1]) if K.shape[0] == 1 or K.strides[0] == 0 else _c(K)  # gains shared by the problems: one copy
+    _closed_loop(_c(A), _c(B), _c(x), _c(u), K, _c(k), _c(alpha.astype(x.dtype)), bounded, _c(lo), _c(hi), xs, us)
     return xs, us
 
 
@@ -528,7 +546,7 @@ def linear_rollout(A, B, x0, u):
     u ``(N, T, m)`` → ``(N, T+1, n)``."""
     N, T, _ = u.shape
     xs = np.empty((N, T + 1, x0.shape[1]), dtype=x0.dtype)
-    _rollout(A, B, x0, u, xs)
+    _rollout(_c(A), _c(B), _c(x0), _c(u), xs)
     return xs
 
 
@@ -611,6 +629,83 @@ def ms_forward(A, B, x, u, K, k, gaps, alpha, lx, lu, lxx, lux, luu, vT, VT, lo=
     bounded = lo is not None
     if not bounded:
         lo = hi = np.zeros((1, 1, 1), dtype=x.dtype)
-    _ms_forward(A, B, x, u, K, k, gaps, alpha.astype(x.dtype), bounded, lo, hi, lx, lu, lxx, lux, luu, vT, VT,
-                xs, us, model)  # fmt: skip
+    _ms_forward(*(_c(v) for v in (A, B, x, u, K, k, gaps)), _c(alpha.astype(x.dtype)), bounded, _c(lo), _c(hi),
+                *(_c(v) for v in (lx, lu, lxx, lux, luu, vT, VT)), xs, us, model)  # fmt: skip
     return xs, us, model
+
+
+# ============================================================================ cold start (issue 26)
+_KERNELS = ("_riccati", "_riccati_shared", "_closed_loop", "_rollout", "_ms_forward")
+_state: dict = {"ready": False, "proc": None}
+
+
+def _cached_on_disk() -> bool:
+    """Whether numba's on-disk cache holds machine code of every kernel (its index files exist)."""
+    try:  # the index is checked against this file's stamp: an edited source has no valid cache
+        return all(bool(globals()[name]._cache._cache_file._load_index()) for name in _KERNELS)
+    except Exception:  # no numba, or a numba without this cache layout: treat as not cached
+        return False
+
+
+def ready(wait: bool = False) -> bool:
+    """Whether the kernels can be called without compiling them now (issue 26's cold start).
+
+    Compiling the kernels takes ~25–40 s on 2 cores; numba caches the machine code on disk
+    (``cache=True``: next to this file, or numba's user cache directory, or ``NUMBA_CACHE_DIR``), so
+    only the first use after an install pays. That first use does not wait: the kernels are compiled
+    by a background process (``python -m anticipatory.control.compiled``, on another core), and until
+    it has finished ``ready()`` is False and :func:`anticipatory.control.ilqr.ilqr`'s ``"auto"``
+    recursion runs the torch recursions instead. ``wait=True`` blocks until the background compile
+    is done. With ``ANTICIPATORY_COMPILE=inline`` in the environment the kernels are compiled in
+    the calling process on first use instead (the behaviour before issue 26).
+    """
+    if _state["ready"] or not HAVE_NUMBA:
+        return _state["ready"] or HAVE_NUMBA
+    if os.environ.get("ANTICIPATORY_COMPILE", "background") == "inline" or _cached_on_disk():
+        _state["ready"] = True
+        return True
+    proc = _state["proc"]
+    if proc is None:
+        try:
+            proc = _state["proc"] = subprocess.Popen(
+                [sys.executable, "-m", "anticipatory.control.compiled"], stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        except OSError:  # cannot start a process: compile in this one
+            _state["ready"] = True
+            return True
+    if proc.poll() is None and not wait:
+        return False
+    proc.wait()
+    _state["ready"] = True  # compiled and cached by the child (or it failed: compile here on first use)
+    return True
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel for float64 inputs, with the memory layout
+    the wrappers pass (C-contiguous): ``python -m anticipatory.control.compiled`` runs this once after
+    an install (~25–40 s on 2 cores; later processes load the cached code in ~1 s)."""
+    N, T, n, m = 2, 3, 2, 1
+    rng = np.random.default_rng(0)
+    A = np.tile(np.eye(n), (N, T, 1, 1)) + 0.1 * rng.normal(size=(N, T, n, n))
+    B = rng.normal(size=(N, T, n, m))
+    lx, lu, vT = rng.normal(size=(N, T, n)), rng.normal(size=(N, T, m)), rng.normal(size=(N, n))
+    lxx, luu, VT = np.tile(np.eye(n), (N, T, 1, 1)), np.tile(np.eye(m), (N, T, 1, 1)), np.tile(np.eye(n), (N, 1, 1))
+    lux = np.zeros((N, T, m, n))
+    mu = np.zeros(N)
+    lo, hi = -np.ones((N, T, m)), np.ones((N, T, m))
+    riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu)
+    riccati_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo, hi, np.zeros((N, T, m)), gaps=np.zeros((N, T, n)))
+    bc = lambda v: np.broadcast_to(v[:1], v.shape)  # noqa: E731 - shared quadratic terms
+    riccati_backward(bc(A), bc(B), lx, lu, bc(lxx), bc(lux), bc(luu), vT, bc(VT), mu)
+    x, u = np.zeros((N, T + 1, n)), np.zeros((N, T, m))
+    K, k = np.zeros((N, T, m, n)), np.zeros((N, T, m))
+    alpha = np.ones((1, N))
+    linear_closed_loop(A[0, 0], B[0, 0], x, u, K, k, alpha)
+    linear_closed_loop(A[0, 0], B[0, 0], x, u, K, k, alpha, lo, hi)
+    linear_rollout(A[0, 0], B[0, 0], x[:, 0], u)
+    ms_forward(A, B, x, u, K, k, np.zeros((N, T, n)), alpha, lx, lu, lxx, lux, luu, vT, VT)
+    ms_forward(A, B, x, u, K, k, np.zeros((N, T, n)), alpha, lx, lu, lxx, lux, luu, vT, VT, lo, hi)
+
+
+if __name__ == "__main__":  # python -m anticipatory.control.compiled: compile and cache the kernels
+    warm_up()

@@ -42,8 +42,14 @@ unclamped linear closed loop (then rolls the clamped controls out exactly) inste
 inside the loop. The scan needs ``l_uu + μI ≻ 0``; otherwise that pass falls back to the sequential
 one. ``"compiled"`` runs the sequential recursions as machine code (:mod:`anticipatory.control.compiled`, needs
 numba: the ``fast`` extra): the backward pass always, the rollouts for linear dynamics (a nonlinear
-``dynamics`` callable is still called step by step); it is the ``"auto"`` choice on a CPU when numba
-is installed — there the per-step cost, not the horizon's depth, is what matters.
+``dynamics`` callable is still called step by step; ``shooting="multiple"`` avoids that); it is the
+``"auto"`` choice on a CPU when numba is installed and the kernels are compiled — there the per-step
+cost, not the horizon's depth, is what matters. Cold start (issue 26): the kernels' machine code is
+cached on disk by numba; the first ``"auto"`` call after an install does not wait ~30 s for the
+compile but runs the torch recursions while a background process compiles and caches the kernels
+(:func:`anticipatory.control.compiled.ready`; ``python -m anticipatory.control.compiled`` does it
+ahead of time). In the no-grad iterations the derivatives of nonlinear callables come from
+:class:`anticipatory.control.nodes.NodeEvaluator` (all nodes in one batched reverse-mode call).
 
 Gradients (issue 15): the iterations run under ``torch.no_grad``. When grad mode is on at the call,
 a final pass at the solution recomputes ``x`` (a rollout from the given ``x0`` with the returned
@@ -417,6 +423,7 @@ def _ilqr_multiple(dynamics, running_cost, terminal_cost, x0, u_init, x_init, ja
 
     if not compiled.HAVE_NUMBA:
         raise ValueError('shooting="multiple" needs numba: pip install -e ".[fast]"')
+    compiled.ready(wait=True)  # no torch fallback here: a first call after an install waits for the compile
     if x0.device.type != "cpu":
         raise ValueError(f'shooting="multiple" runs on CPU tensors only, got device {x0.device}')
     if not (math.isfinite(opts["gap_tol"]) and opts["gap_tol"] > 0):
@@ -478,7 +485,9 @@ def _use_compiled(recursion: str, device: torch.device) -> bool:
         if device.type != "cpu":
             raise ValueError(f'recursion="compiled" runs on CPU tensors only, got device {device}')
         return True
-    return recursion in (None, "auto") and device.type == "cpu" and compiled.HAVE_NUMBA
+    # "auto": the compiled kernels once they are compiled (or cached); a first call after an install
+    # runs the torch recursions while a background process compiles them (compiled.ready).
+    return recursion in (None, "auto") and device.type == "cpu" and compiled.HAVE_NUMBA and compiled.ready()
 
 
 def _np(v: Tensor):
@@ -497,6 +506,7 @@ class _Problem:
         self.last_side = None  # clamped sets of the last box-DDP backward pass (warm start)
         self.used = "sequential"
         self.compiled = False
+        self._nodes = None
 
     def rollout(self, x0: Tensor, u: Tensor) -> Tensor:
         """Open-loop rollout ``(N, T+1, n)`` (compiled for linear dynamics)."""
@@ -510,6 +520,16 @@ class _Problem:
         """A (N,T,n,n), B (N,T,n,m), l_x (N,T,n), l_u (N,T,m), l_xx, l_ux, l_uu, v_T (N,n), V_T (N,n,n)."""
         N, T, m = u.shape
         n = x.shape[-1]
+        if not self.linear and not torch.is_grad_enabled():
+            # The solver's iterations: every node in one batched call by replicated reverse mode
+            # (anticipatory.control.nodes), no torch.func — whose first use costs seconds (issue 26's
+            # cold start) and whose per-call overhead dominates small node batches.
+            if self._nodes is None:
+                from anticipatory.control.nodes import NodeEvaluator
+
+                self._nodes = NodeEvaluator(self.f, self.lt, self.lT, self.jacobians)
+            d = self._nodes.derivatives(x, u)
+            return d.A, d.B, d.lx, d.lu, d.lxx, d.lux, d.luu, d.vT, d.VT
         xs = x[:, :-1]  # (N, T, n)
         if self.linear:
             A, B = self.f.jacobians(xs, u)  # constant, expanded views

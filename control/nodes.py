@@ -113,7 +113,8 @@ class NodeEvaluator:
                 A, B = self.jacobians(xs, us)
             else:
                 zf = torch.cat([xs, us], -1).expand(n, P, n + m).clone().requires_grad_(True)  # (n, P, n+m)
-                fr = self.f(zf[..., :n], zf[..., n:])  # (n, P, n)
+                zf2 = zf.reshape(n * P, n + m)  # replicas folded into one batch dimension (2-D callables work)
+                fr = self.f(zf2[:, :n], zf2[:, n:]).reshape(n, P, n)
                 fz = fr[0]
                 outs.append(fr)
                 cots.append(self._cot(n, P, n, 0, fr))
@@ -125,7 +126,8 @@ class NodeEvaluator:
             else:
                 k = n + m
                 zl = torch.cat([xs, us], -1).expand(k, P, k).clone().requires_grad_(True)  # (n+m, P, n+m)
-                lr = self.lt(zl[..., :n], zl[..., n:], ts.expand(k, P))  # (n+m, P)
+                zl2 = zl.reshape(k * P, k)
+                lr = self.lt(zl2[:, :n], zl2[:, n:], ts.repeat(k)).reshape(k, P)
                 l = lr[0]
                 first.append(lr.sum())
                 first_in.append(zl)
@@ -134,7 +136,7 @@ class NodeEvaluator:
                 vT, VT = self.lT.derivatives(xT)
             else:
                 xTr = xT.expand(n, N, n).clone().requires_grad_(True)  # (n, N, n)
-                lTr = self.lT(xTr)
+                lTr = self.lT(xTr.reshape(n * N, n)).reshape(n, N)
                 lT = lTr[0]
                 first.append(lTr.sum())
                 first_in.append(xTr)

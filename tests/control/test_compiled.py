@@ -226,3 +226,57 @@ def test_compiled_recursion_needs_numba(monkeypatch):
         ilqr(f, run, term, torch.ones(2, dtype=D), torch.zeros(5, 2, dtype=D), recursion="compiled")
     res = ilqr(f, run, term, torch.ones(2, dtype=D), torch.zeros(5, 2, dtype=D))  # auto: the torch path
     assert res.recursion == "sequential"
+
+
+# ----------------------------------------------------------------------------- cold start (issue 26)
+class _FakeProc:
+    def __init__(self, *a, **k):
+        self.done = False
+
+    def poll(self):
+        return 0 if self.done else None
+
+    def wait(self):
+        self.done = True
+        return 0
+
+
+def test_first_call_without_cached_kernels_runs_torch_and_compiles_in_the_background(monkeypatch):
+    """No cached machine code: ``ready()`` starts the background compile and says False, so the
+    ``"auto"`` recursion takes the torch path (no 30 s wait); once the compile is done it says True."""
+    import torch
+
+    from anticipatory.control import compiled
+    from anticipatory.control.ilqr import ilqr
+
+    if not compiled.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    started = []
+
+    def popen(*a, **k):
+        started.append(a[0])
+        return _FakeProc()
+
+    monkeypatch.setattr(compiled, "_cached_on_disk", lambda: False)
+    monkeypatch.setattr(compiled.subprocess, "Popen", popen)
+    monkeypatch.setattr(compiled, "_state", {"ready": False, "proc": None})
+    monkeypatch.delenv("ANTICIPATORY_COMPILE", raising=False)
+    assert compiled.ready() is False
+    assert started and started[0][-2:] == ["-m", "anticipatory.control.compiled"]
+
+    def f(x, u):
+        return x + 0.1 * u
+
+    def lt(x, u, t):
+        return (x**2).sum(-1) + (u**2).sum(-1)
+
+    with torch.no_grad():
+        res = ilqr(f, lt, lambda x: (x**2).sum(-1), torch.ones(2, dtype=torch.float64),
+                   torch.zeros(5, 2, dtype=torch.float64))  # fmt: skip
+    assert res.recursion in ("sequential", "scan") and bool(res.converged)
+    assert len(started) == 1  # one background compile, not one per call
+    compiled._state["proc"].done = True
+    assert compiled.ready() is True
+    monkeypatch.setenv("ANTICIPATORY_COMPILE", "inline")
+    monkeypatch.setattr(compiled, "_state", {"ready": False, "proc": None})
+    assert compiled.ready() is True and len(started) == 1  # inline: compile in this process, no child
