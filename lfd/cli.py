@@ -16,7 +16,7 @@
 
 Tasks are resolved by :mod:`anticipatory.lfd.tasks`: an installed ``anticipatory.tasks`` entry point (``tasks``
 lists them) or an import path ``MODULE:CLASS`` given with ``--trust MODULE:CLASS`` on every
-command. A session folder never makes the CLI import anything else (README "Security"). The
+command. A session folder never makes the CLI import anything else (docs/security.md). The
 constructor gets the ``--task-arg`` values (JSON when they parse, else strings).
 
 Demonstration files (``add``, ``query --template``) follow the one schema of ``data/README.md``
@@ -756,7 +756,7 @@ _STRATEGIES = ["ours", "random", "gp", "conkey19"]  # anticipatory.lfd.context_m
 
 
 def _active_parser() -> argparse.ArgumentParser:
-    trust_help = "allow this import path as a task (runs its code; see README 'Security')"
+    trust_help = "allow this import path as a task (runs its code; see docs/security.md)"
     top = _Parser(add_help=False)
     top.add_argument("--trust", action="append", default=[], metavar="MODULE:CLASS", help=trust_help)
     common = _Parser(add_help=False)  # SUPPRESS: a subcommand's default must not reset a top-level --trust
