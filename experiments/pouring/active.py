@@ -10,7 +10,14 @@ with the scripted demonstrator and searches contexts with hyperopt's TPE. After 
 of requested demonstrations the learned mean trajectory is executed in PyBullet on the test
 contexts and the task cost |spheres in the mug − desired| averaged. Writes
 ``DIR/pouring_active_{dims}d.json`` and ``.png`` (mean ± std over repetitions of the mean epistemic
-entropy and of the task cost vs the number of requested demonstrations).
+entropy and of the task cost vs the number of requested demonstrations; the title says how many
+repetitions finished) and ``DIR/pouring_active_{dims}d_raw.json``, the raw per-repetition data
+(:func:`raw_data`) from which :mod:`anticipatory.experiments.pouring.report` computes every claim.
+The BGMM-ProMP executes its conditional's most likely component (``--readout mode``, the default;
+:class:`anticipatory.lfd.context_models.Readout`); ``--readout mean`` is the GMR mean and
+``--setup thesis`` the thesis read literally (raw coordinates, GMR mean), written with the
+suffixes ``_mean`` and ``_thesis``. With ``--checkpoint DIR`` every run is a resumable session folder
+(one unit of work per strategy × repetition); ``--collect`` aggregates what is finished.
 
 ``--quick`` (smoke test, well under a minute): the small committed database (1D) or the small scene
 online (2D, 3D), one or two repetitions, one or two requests, a handful of test contexts.
