@@ -310,8 +310,11 @@ def ilqr(
 
     Args:
         dynamics: discrete dynamics ``f(x (..., n), u (..., m)) -> (..., n)``; must work on any
-            leading batch shape (it is vmapped for the Jacobians unless it is a
-            :class:`~anticipatory.control.shooting.LinearDynamics` or ``jacobians`` is given).
+            leading batch shape and treat it as independent nodes (row ``i`` of the output depends on
+            row ``i`` of the inputs only): the solver's Jacobians come from one batched reverse-mode
+            call over all nodes (:class:`~anticipatory.control.nodes.NodeEvaluator`) unless it is a
+            :class:`~anticipatory.control.shooting.LinearDynamics` or ``jacobians`` is given; the
+            graph-connected pass at the solution vmaps it.
         running_cost: ``c_t(x (..., n), u (..., m), t (...) long) -> (...)``; if it has a method
             ``derivatives(x, u, t) -> (l_x, l_u, l_xx, l_ux, l_uu)`` (e.g.
             :class:`QuadraticRunningCost`), that is used instead of autodiff.

@@ -152,7 +152,7 @@ class NodeEvaluator:
             rows = {}
             if outs:
                 uniq = list({id(v): v for v in leaves}.values())
-                got = torch.autograd.grad([(o * c).sum() for o, c in zip(outs, cots)], uniq, allow_unused=True)
+                got = torch.autograd.grad(outs, uniq, cots, allow_unused=True)  # one-hot cotangents: the rows
                 rows = {id(v): (torch.zeros_like(v) if r is None else r) for v, r in zip(uniq, got)}
         if not own_f:
             J = rows[id(zf)].transpose(0, 1)  # (P, n, n+m): replica i → row i
