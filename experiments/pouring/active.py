@@ -396,6 +396,7 @@ def main(argv=None) -> dict:
     if db is not None and not args.proxy and Path(db).exists():
         teacher = teacher_cost(db, np.asarray(test, dtype=float))
     metrics["teacher_cost"] = teacher
+    raw["teacher_cost"] = teacher  # the floor: mean cost of the database demonstrations at the test contexts
     from anticipatory.experiments.common import atomic_write_json
 
     Path(args.out).mkdir(parents=True, exist_ok=True)

@@ -198,6 +198,9 @@ def study_comparisons(raw: dict) -> list[dict[str, Any]]:
         add("guard", f"ours' cost does not rise from {n0} to {n1} requests", ("ours", n0), ("ours", n1))
     if ns and 0 in ns:
         add("claim", f"ours improves on its start (0 vs {last} requests)", ("ours", last), ("ours", 0))
+    if raw.get("teacher_cost") is not None and last:
+        add("claim", f"ours within 15 % of the teacher's floor ({raw['teacher_cost']:.2f}) after {last} requests",
+            ("ours", last), ("1.15 × teacher", last))
     for b in ("gp", "conkey19"):
         for n in ns:
             if n > 0:
@@ -215,7 +218,10 @@ def claim_rows(results_dir: str | Path) -> list[dict[str, Any]]:
         raw = json.loads(f.read_text())
         for c in study_comparisons(raw):
             va = _values(raw, c["a"][0], c["a"][1], c["metric"])
-            vb = _values(raw, c["b"][0], c["b"][1], c["metric"])
+            if c["b"][0] == "1.15 × teacher":  # a constant: the one-sample signed-rank test of a − 1.15·floor
+                vb = {sd: 1.15 * float(raw["teacher_cost"]) for sd in va}
+            else:
+                vb = _values(raw, c["b"][0], c["b"][1], c["metric"])
             st = paired(va, vb)
             if st["p"] is None:
                 continue

@@ -135,6 +135,13 @@ def test_claim_rows_on_fixture(tmp_path):
     # guards: no rise of ours' cost, not worse than GP -> hold (tests of the opposite direction)
     g = by[("ours not worse than gp at 5 requests", "gp@5", "ours@5")]
     assert g["kind"] == "guard" and g["holds"] is True
+    # the teacher's floor: one-sample signed-rank test of ours@20 - 1.15 * floor
+    raw["teacher_cost"] = 18.0
+    (tmp_path / "pouring_active_1d_raw.json").write_text(json.dumps(raw))
+    rows = rp.claim_rows(tmp_path)
+    t = next(x for x in rows if x["statement"].startswith("ours within 15 %"))
+    a20 = np.array([np.mean(raw["runs"]["ours"][s]["costs"][3]) for s in sorted(raw["runs"]["ours"])])
+    assert t["p"] == pytest.approx(ss.wilcoxon(a20 - 1.15 * 18.0, alternative="less", method="exact").pvalue)
     text = rp.render(rows)
     assert text.count("\n| 1D test |") == len(rows)
 
