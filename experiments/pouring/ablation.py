@@ -163,7 +163,8 @@ def main(argv=None) -> dict:
             raise SystemExit(f"error: unknown variants {bad}; valid: {sorted(facs)}")
         facs = {k: v for k, v in facs.items() if k in set(args.variants) | {"mode", "mean"}}
     counts = tuple(args.counts)
-    record: dict[str, Any] = {"dims": args.dims, "checkpoint": str(args.checkpoint), "counts": list(counts),
+    # the proxy study the sequences come from, by its folder name (no machine path in a committed result)
+    record: dict[str, Any] = {"dims": args.dims, "checkpoint": args.checkpoint.name, "counts": list(counts),
                               "teacher_nn_deg": teacher_noise(C, Y), "proxy": {}, "proxy_tests": {}}
     for strategy in args.sequences:
         seqs = _sequences(args.checkpoint, strategy, args.seeds)

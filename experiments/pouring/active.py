@@ -137,6 +137,13 @@ def raw_data(results: list[dict], *, dims: int, proxy: bool, setup: str, readout
             "loop": loop, "test_contexts": test, "n_reps_complete": len(seeds_), "runs": runs}
 
 
+def _repo_relative(path: str | Path) -> str:
+    """``path`` relative to the repository's root if it lies inside it, else its file name."""
+    p = Path(path).resolve()
+    root = _DATA.parent.resolve()
+    return str(p.relative_to(root)) if p.is_relative_to(root) else p.name
+
+
 def study_name(dims: int, proxy: bool, setup: str, readout: str) -> str:
     """``pouring_active_{dims}d[_proxy][_thesis|_mean]``: ``_thesis`` the thesis-literal set-up
     (raw coordinates, GMR-mean readout), ``_mean`` the standardized set-up read out by its mean."""
@@ -335,6 +342,9 @@ def main(argv=None) -> dict:
     if args.eval_at is not None:
         cfg["loop"]["eval_at"] = tuple(args.eval_at)
     reps = args.reps or cfg["reps"]
+    recorded_kwargs = dict(cfg["task_kwargs"])  # as written into the results: the database relative to the repo
+    if recorded_kwargs.get("database") is not None:
+        recorded_kwargs["database"] = _repo_relative(recorded_kwargs["database"])
     iters = args.iterations if args.iterations is not None else cfg["iterations"]
     db = cfg["task_kwargs"].get("database")
     if db is not None and not Path(db).exists():
@@ -375,11 +385,11 @@ def main(argv=None) -> dict:
     label = f"{args.dims}D " + ("proxy" if args.proxy else "physics") + {
         "thesis": ", thesis set-up", "mean": ", GMR-mean readout"}.get(name.rsplit("_", 1)[-1], "")
     raw = raw_data(results, dims=args.dims, proxy=bool(args.proxy), setup=args.setup, readout=readout,
-                   iterations=iters, task=cfg["task"], task_kwargs=cfg["task_kwargs"], loop=cfg["loop"], label=label)
+                   iterations=iters, task=cfg["task"], task_kwargs=recorded_kwargs, loop=cfg["loop"], label=label)
     metrics = {
         "dims": args.dims, "quick": bool(args.quick), "reps": reps, "iterations": iters, "backend": backend,
         "setup": args.setup, "readout": readout, "proxy": bool(args.proxy),
-        "n_reps_complete": raw["n_reps_complete"], "task": cfg["task"], "task_kwargs": cfg["task_kwargs"],
+        "n_reps_complete": raw["n_reps_complete"], "task": cfg["task"], "task_kwargs": recorded_kwargs,
         "loop": cfg["loop"], "strategies": list(args.strategies), "n_runs": len(results),
         "runs_complete": sum(1 for r in results if r["history"] and r["history"][-1]["n_requested"] >= iters),
         "entropy": entropy, "cost": cost, "traj_error": curves_by_key["traj_error"],
