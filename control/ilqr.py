@@ -426,7 +426,7 @@ def _ilqr_multiple(dynamics, running_cost, terminal_cost, x0, u_init, x_init, ja
 
     if not compiled.HAVE_NUMBA:
         raise ValueError('shooting="multiple" needs numba: pip install -e ".[fast]"')
-    compiled.ready(wait=True)  # no torch fallback here: a first call after an install waits for the compile
+    use_compiled = compiled.ready()  # a first call after an install: torch recursions while the kernels compile
     if x0.device.type != "cpu":
         raise ValueError(f'shooting="multiple" runs on CPU tensors only, got device {x0.device}')
     if not (math.isfinite(opts["gap_tol"]) and opts["gap_tol"] > 0):
@@ -446,7 +446,7 @@ def _ilqr_multiple(dynamics, running_cost, terminal_cost, x0, u_init, x_init, ja
     nodes = NodeEvaluator(dynamics, running_cost, terminal_cost, jacobians)
     with torch.no_grad():
         res = solve_multiple_shooting(nodes, x0.detach().reshape(-1, n), u_init.detach().reshape(-1, T, m), bounds,
-                                      x_init, **opts)  # fmt: skip
+                                      x_init, **opts, use_compiled=use_compiled)  # fmt: skip
     if torch.is_grad_enabled():  # graph-connected x, cost, K, k at the solution, as for single shooting
         res.x = rollout(dynamics, x0.reshape(-1, n), res.u)
         res.cost = trajectory_cost(running_cost, terminal_cost, res.x, res.u)
@@ -676,8 +676,12 @@ def _expected(k: Tensor, Qu: Tensor, Quu: Tensor) -> tuple[Tensor, Tensor]:
     return dV1, dV2
 
 
-def _sequential_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, side=None, warm=None):
+def _sequential_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, side=None, warm=None,
+                         gaps=None):  # fmt: skip
     """Riccati-like backward pass, one step at a time. Returns K, k, Q_u, Q_uu, ok (N,), side.
+
+    ``gaps (N, T, n)``: defects of a multiple-shooting iterate, ``δx_{t+1} = A δx + B δu + d_t``;
+    they enter F̂'s homogeneous column (``F̂ = [[A, d, B], [0, 1, 0]]``).
 
     Written in homogeneous coordinates ẑ = [δx; 1; δu] to keep the per-step op count low: with
     F̂_t = [[A_t, 0, B_t], [0, 1, 0]] and V̂ = [[V_xx, V_x], [V_xᵀ, ·]], the Q-function is
@@ -693,7 +697,8 @@ def _sequential_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=No
     z1 = B.new_zeros(N, T, 1, n)
     one = torch.ones(N, T, 1, 1, dtype=dt, device=dev)
     # F̂ (N, T, n+1, n+1+m)
-    Fh = torch.cat([torch.cat([A, B.new_zeros(N, T, n, 1), B], -1),
+    dcol = B.new_zeros(N, T, n, 1) if gaps is None else gaps.unsqueeze(-1)
+    Fh = torch.cat([torch.cat([A, dcol, B], -1),
                     torch.cat([z1, one, B.new_zeros(N, T, 1, m)], -1)], -2)  # fmt: skip
     FhT = Fh.mT
     # l̂ (N, T, n+1+m, n+1+m) in the order [x, 1, u]

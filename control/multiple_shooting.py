@@ -30,7 +30,8 @@ short steps do not ratchet it up for good (the single-shooting schedule's stall 
 Converged: the predicted change ``|m(1)|`` below ``tol`` with every defect below ``gap_tol``, or an
 accepted step that changed the merit by less than ``rtol·|φ|`` with the defects below ``gap_tol``.
 The returned ``x`` is the final iterate: a trajectory of the dynamics up to ``ILQRResult.defect``.
-Needs the compiled kernels (numba, the ``fast`` extra) and CPU tensors.
+Needs numba (the ``fast`` extra) and CPU tensors; until the kernels are compiled (a first call after an
+install, :func:`anticipatory.control.compiled.ready`) the same recursions run in torch, step by step.
 """
 
 from __future__ import annotations
@@ -58,8 +59,36 @@ def _side_start(side, lo, hi):
 
 def _trial(fwd_args, alpha: Tensor, cost_np, lo_np, hi_np):
     """Linear multiple-shooting steps for ``alpha (S, N)``: x (S,N,T+1,n), u (S,N,T,m), model (S,N)."""
-    xs, us, model = compiled.ms_forward(*fwd_args, _np(alpha), *cost_np, lo_np, hi_np)
-    return torch.from_numpy(xs), torch.from_numpy(us), torch.from_numpy(model)
+    if not isinstance(fwd_args[0], Tensor):
+        xs, us, model = compiled.ms_forward(*fwd_args, _np(alpha), *cost_np, lo_np, hi_np)
+        return torch.from_numpy(xs), torch.from_numpy(us), torch.from_numpy(model)
+    return _ms_forward_torch(*fwd_args, alpha, *cost_np, lo_np, hi_np)
+
+
+def _ms_forward_torch(A, B, x, u, K, k, gaps, alpha, lx, lu, lxx, lux, luu, vT, VT, lo=None, hi=None):
+    """:func:`anticipatory.control.compiled.ms_forward` in torch, one step at a time (the path of a
+    first call while the kernels compile). Shapes as there; returns tensors."""
+    S, N = alpha.shape
+    T = u.shape[1]
+    a = alpha.unsqueeze(-1)  # (S, N, 1)
+    dx = x.new_zeros(S, N, x.shape[-1])
+    q = x.new_zeros(S, N)
+    xs, us = [x[:, 0].expand(S, *x[:, 0].shape)], []
+
+    def mv(M, v):  # (N, r, c) @ (S, N, c) -> (S, N, r)
+        return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+    for t in range(T):
+        du = a * k[:, t] + mv(K[:, t], dx)
+        if lo is not None:
+            du = torch.minimum(torch.maximum(u[:, t] + du, lo[:, t]), hi[:, t]) - u[:, t]
+        q = q + (lx[:, t] * dx).sum(-1) + (lu[:, t] * du).sum(-1) + 0.5 * (dx * mv(lxx[:, t], dx)).sum(-1) \
+            + (du * mv(lux[:, t], dx)).sum(-1) + 0.5 * (du * mv(luu[:, t], du)).sum(-1)
+        us.append(u[:, t] + du)
+        dx = mv(A[:, t], dx) + mv(B[:, t], du) + a * gaps[:, t]
+        xs.append(x[:, t + 1] + dx)
+    q = q + (vT * dx).sum(-1) + 0.5 * (dx * mv(VT, dx)).sum(-1)
+    return torch.stack(xs, 2), torch.stack(us, 2), q
 
 
 def _evaluate(nodes: NodeEvaluator, xs: Tensor, us: Tensor, nu: Tensor):
@@ -86,6 +115,7 @@ def solve_multiple_shooting(
     armijo: float = 1e-4,
     max_line_search: int = 12,
     gap_tol: float = 1e-8,
+    use_compiled: bool = True,
 ):
     """Solve ``N`` OCPs by multiple-shooting iLQR (see the module docstring).
 
@@ -97,12 +127,14 @@ def solve_multiple_shooting(
             node starts at ``x0`` (Crocoddyl's default; the first iterations close the gaps).
         max_iter, tol, rtol, mu_*, armijo, max_line_search: as :func:`anticipatory.control.ilqr.ilqr`.
         gap_tol: largest defect ``‖d_t‖_∞`` of a converged iterate.
+        use_compiled: the compiled kernels (else the torch recursions, step by step: what a first
+            call after an install runs while the kernels compile).
 
     Returns:
         :class:`~anticipatory.control.ilqr.ILQRResult` with ``defect (N,)``, the largest defect of
         the returned iterate; ``history`` records also carry ``"defect"``.
     """
-    from anticipatory.control.ilqr import ILQRResult  # ilqr imports this module lazily
+    from anticipatory.control.ilqr import ILQRResult, _sequential_backward  # ilqr imports this module lazily
 
     N, T, m = u.shape
     n = x0.shape[-1]
@@ -160,16 +192,21 @@ def solve_multiple_shooting(
         lo = hi = None
         if bl is not None:
             lo, hi = bl[0] - u, bl[1] - u
-        A, B = _np(d.A), _np(d.B)
-        cost_np = [_np(v) for v in (d.lx, d.lu, d.lxx, d.lux, d.luu, d.vT, d.VT)]
-        gaps_np = _np(gaps)
+        conv = _np if use_compiled else (lambda v: v)
+        A, B = conv(d.A), conv(d.B)
+        cost_np = [conv(v) for v in (d.lx, d.lu, d.lxx, d.lux, d.luu, d.vT, d.VT)]
+        gaps_np = conv(gaps)
         active = torch.ones(Nl, dtype=torch.bool, device=dev)
         while True:  # backward pass; raise μ where Q_uu + μI is not positive definite
             warm = _side_start(side, lo, hi)
-            extra = [None if v is None else _np(v) for v in (lo, hi, warm)]
-            Kn, kn, _, _, ok, side_n = compiled.riccati_backward(A, B, *cost_np[:5], cost_np[5], cost_np[6], _np(mu),
-                                                                 *extra, gaps=gaps_np)  # fmt: skip
-            Kn, kn, ok = torch.from_numpy(Kn), torch.from_numpy(kn), torch.from_numpy(ok)
+            if use_compiled:
+                extra = [None if v is None else _np(v) for v in (lo, hi, warm)]
+                Kn, kn, _, _, ok, side_n = compiled.riccati_backward(A, B, *cost_np[:5], cost_np[5], cost_np[6],
+                                                                     _np(mu), *extra, gaps=gaps_np)  # fmt: skip
+                Kn, kn, ok = torch.from_numpy(Kn), torch.from_numpy(kn), torch.from_numpy(ok)
+            else:
+                Kn, kn, _, _, ok, side_n = _sequential_backward(d.A, d.B, d.lx, d.lu, d.lxx, d.lux, d.luu, d.vT, d.VT,
+                                                                mu, lo, hi, side, warm, gaps=gaps)  # fmt: skip
             bad = active & ~ok
             if not bool(bad.any()):
                 break
@@ -178,10 +215,10 @@ def solve_multiple_shooting(
             mu = torch.clamp(mu, max=mu_max)
             if not bool(active.any()):
                 break
-        side = None if side_n is None else torch.from_numpy(side_n)
-        lo_np = None if bl is None else _np(bl[0])
-        hi_np = None if bl is None else _np(bl[1])
-        fwd_args = (A, B, _np(x), _np(u), _np(Kn), _np(kn), gaps_np)
+        side = None if side_n is None else (torch.from_numpy(side_n) if use_compiled else side_n)
+        lo_np = None if bl is None else conv(bl[0])
+        hi_np = None if bl is None else conv(bl[1])
+        fwd_args = (A, B, conv(x), conv(u), conv(Kn), conv(kn), gaps_np)
         xs1, us1, model1 = _trial(fwd_args, torch.ones(1, Nl, dtype=dt), cost_np, lo_np, hi_np)
         feasible = gaps.abs().amax((-1, -2)) <= gap_tol
         newly = active & feasible & ((model1[0].abs() < tol) | small_step)
@@ -276,7 +313,7 @@ def solve_multiple_shooting(
     x, u, J = out["x"], out["u"], out["J"]
     K, k, converged, n_f, n_j, mu, side = (out[key] for key in ("K", "k", "conv", "n_f", "n_j", "mu", "side"))
     res = ILQRResult(x=x, u=u, K=K, k=k, cost=J, converged=converged, iterations=iterations, n_f=n_f, n_j=n_j,
-                     history=history, recursion="compiled")  # fmt: skip
+                     history=history, recursion="compiled" if use_compiled else "sequential")  # fmt: skip
     res.defect = out["defect"]
     res.final_mu = mu
     res.last_side = side

@@ -182,3 +182,25 @@ def test_bad_arguments():
         ilqr(unicycle, uni_cost, uni_terminal, x0, u, x_init=torch.zeros(6, 3, dtype=D))
     with pytest.raises(ValueError, match="gap_tol"):
         ilqr(unicycle, uni_cost, uni_terminal, x0, u, shooting="multiple", gap_tol=0.0)
+
+
+@pytest.mark.parametrize("bounded", [False, True], ids=["unbounded", "bounded"])
+def test_torch_recursions_equal_the_compiled_kernels(monkeypatch, bounded):
+    """While the kernels compile (a first call after an install) the same iterations run in torch:
+    the gap-aware Riccati pass of ilqr._sequential_backward and a torch ms_forward, an independent
+    implementation of the compiled kernels."""
+    compiled.ready(wait=True)
+    T = 15
+    x0 = torch.tensor([[-1.0, -1.0, 1.0], [0.5, 0.2, -2.0]], dtype=D)
+    kw = dict(shooting="multiple", tol=1e-12, **(dict(u_lower=-1.5, u_upper=1.5) if bounded else {}))
+    with torch.no_grad():
+        ref = ilqr(unicycle, uni_cost, uni_terminal, x0, torch.zeros(2, T, 2, dtype=D), **kw)
+        monkeypatch.setattr(compiled, "ready", lambda wait=False: False)
+        res = ilqr(unicycle, uni_cost, uni_terminal, x0, torch.zeros(2, T, 2, dtype=D), **kw)
+    assert ref.recursion == "compiled" and res.recursion == "sequential"
+    assert res.iterations == ref.iterations and bool(res.converged.all())
+    if bounded:
+        assert bool((ref.u.abs() >= 1.5 - 1e-12).any())
+    np.testing.assert_allclose(res.u.numpy(), ref.u.numpy(), atol=1e-9)
+    np.testing.assert_allclose(res.K.numpy(), ref.K.numpy(), atol=1e-7)
+    np.testing.assert_allclose(res.cost.numpy(), ref.cost.numpy(), rtol=1e-12)
