@@ -38,7 +38,13 @@ Assumptions of ``"implicit"`` (stated where they matter)
 ---------------------------------------------------------
 * The solution is a converged strict local minimum: the stationarity residual is small and the
   reduced Hessian is positive definite (second-order sufficient condition). The residual is
-  returned (``stationarity``); a non-PD reduced Hessian raises ``ValueError``.
+  returned (``stationarity``); the solution is first polished by Newton steps on the KKT
+  conditions (``polish``). A non-PD reduced Hessian raises :class:`DegenerateSolutionError` (a
+  ``ValueError``) in :func:`ilqr_implicit`; :func:`ilqr_differentiable` warns and uses ``"unroll"``.
+* iLQR with control bounds: strict complementarity. A control at its bound whose Lagrangian
+  gradient points outwards is active and gets a zero derivative; the reduced KKT system of the
+  free controls is solved (exact). A control at a bound with a zero multiplier is degenerate: the
+  solution map has a kink there (same handling as a non-PD Hessian).
 * ALSPG: strict complementarity. The active set is read from the multipliers (``|λ| > active_tol``)
   and held fixed; active constraints become equalities. Separable sets (``Bounds``, ``BoxInside``,
   ``ZeroSet`` …, attribute ``separable``) are handled per component; for other sets each point's
