@@ -260,8 +260,8 @@ def cup_in_box() -> str:
     """Section 7.3.4 (``cup_in_box.json`` → ``success_change``): success rate from the test starts before the
     queries, after the queried demonstrations and after as many random ones."""
     d = load("cup_in_box.json")
-    rows = [[k.replace("_", " (") + " action)", f"{v['before']:.1f}", f"{v['after_queries']:.1f}",
-             f"{v['after_random']:.1f}"] for k, v in d["success_change"].items()]
+    rows = [[k.replace("_", " (") + " action)", f"{v['before']:.2f}", f"{v['after_queries']:.2f}",
+             f"{v['after_random']:.2f}"] for k, v in d["success_change"].items()]
     return _md(["policy", "before", f"after {d['n_queries']} queried demonstrations",
                 f"after {d['n_queries']} random ones"], rows)
 
