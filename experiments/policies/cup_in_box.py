@@ -27,9 +27,17 @@ Protocol:
    limits, their deviation from upright (angle between the hand z axis and −z), and the success
    rate (cup within 4 cm of the goal, no collision, tilt < 25° all along) of the BGMM policy and
    of the PoE policy (BGMM × a joint-space LQT expert, Section 7.2.2) from fixed random test
-   configurations before and after adding the queried demonstrations.
+   configurations (50) before and after adding the queried demonstrations, and after adding as
+   many random ones (``--random-reps`` runs, 5) — every arm from the same starts with the same
+   rollout seed per start; the per-start outcomes are the raw data.
+6. Claims (:func:`start_claims`): per policy × action mode, success after the queries > before,
+   and > after the random demonstrations (against every random run), each an exact one-sided
+   McNemar test over the starts, Holm-corrected over the claims (``cup_in_box_claims.md``).
+7. Resumable: the units (``active.json``, ``random_RR.json``) are files in ``--runs``; a re-run
+   skips the finished ones, ``--finished-only`` reports over them without running any.
 
-Run: ``python -m anticipatory.experiments.policies.cup_in_box [--quick] [--out DIR] [--seed N] [--gui]``.
+Run: ``python -m anticipatory.experiments.policies.cup_in_box [--quick] [--out DIR] [--seed N] [--random-reps 5]
+[--runs DIR] [--finished-only] [--gui]``.
 """
 
 from __future__ import annotations

@@ -29,16 +29,19 @@ Protocol (thesis Sections 7.2.2 and 7.3.4):
    states and by distance to them, and — at the same checkpoints for active and random runs — the
    success rate (goal reached without collision) of the BGMM and PoE policies from 20 fixed test
    starts (the same for every seed, run and strategy, the same rollout seed).
-7. ``--seeds`` seeds (3): each changes the demonstrator noise, the BGMM initialisation, q's
-   initialisation and the random queries.
+7. ``--seeds`` seeds (10): each changes the demonstrator noise, the BGMM initialisation, q's
+   initialisation and the random queries. One result file per seed in ``--runs``: a re-run skips the
+   finished seeds, ``--finished-only`` reports over them without running any.
+8. Claims (:func:`seed_claims`): paired one-sided tests over the seeds (exact Wilcoxon signed-rank),
+   Holm-corrected over the claims (``reaching_2d_claims.md``).
 
 Scripted demonstrator: the shortest collision-free path on the visibility graph of the obstacle
 corners (obstacles inflated by a 0.4 margin), followed at speed 1 with a proportional slow-down
 near G (``u = min(1, 1.5‖G − x‖)`` along the path) and N(0, 0.03²) action noise; it stops within
 0.05 of G.
 
-Run: ``python -m anticipatory.experiments.policies.reaching_2d [--quick] [--out DIR] [--seed N] [--seeds 3]
-[--target feasible]``.
+Run: ``python -m anticipatory.experiments.policies.reaching_2d [--quick] [--out DIR] [--seed N] [--seeds 10]
+[--target feasible] [--runs DIR] [--finished-only]``.
 """
 
 from __future__ import annotations
