@@ -250,7 +250,7 @@ def teacher_cost(database: str | Path, test_contexts: np.ndarray) -> float:
 
 
 def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool, teacher: float | None = None,
-          n_reps: int | None = None, setup_label: str = ""):
+          n_reps: int | None = None, setup_label: str = "", in_progress: str = ""):
     use_agg()
     import matplotlib.pyplot as plt
 
@@ -277,7 +277,7 @@ def _plot(dims: int, curves_by_key: dict[str, dict], proxy: bool, teacher: float
         ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
         ax.legend(fontsize=8)
     panel = "a/b" if len(keys) > 1 else "a"
-    reps = "" if n_reps is None else f"; {n_reps} finished repetitions, line = mean, band = ± 1 std"
+    reps = "" if n_reps is None else f"; {n_reps} finished repetitions{in_progress}, line = mean, band = ± 1 std"
     fig.suptitle(f"Simulated pouring, {dims}D context (cf. Fig. {fig_no}{panel})"
                  + (" — physics-free proxy" if proxy else "") + setup_label + reps, fontsize=10)
     fig.tight_layout()
@@ -412,8 +412,10 @@ def main(argv=None) -> dict:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(args.out) / f"{name}_raw.json", raw)
     setup_label = {"thesis": " — thesis set-up", "mean": " — GMR-mean readout"}.get(name.rsplit("_", 1)[-1], "")
+    n_open = sum(not run["complete"] for v in raw["runs"].values() for run in v.values())
     paths = save_results(args.out, name, metrics, _plot(args.dims, curves_by_key, args.proxy, teacher,
-                                                        raw["n_reps_complete"], setup_label))
+                                                        raw["n_reps_complete"], setup_label,
+                                                        f" (+ {n_open} runs in progress)" if n_open else ""))
     print(f"{name}: {raw['n_reps_complete']} complete repetitions, {len(results)} runs -> {paths['json']}, "
           f"{Path(args.out) / (name + '_raw.json')}")
     return metrics
