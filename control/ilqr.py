@@ -66,14 +66,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 from torch.func import jacfwd, jacrev, vmap
 
 from anticipatory.control import compiled
+from anticipatory.control.backward_pass import sequential_backward
 from anticipatory.control.boxqp import box_qp, free_solve
+from anticipatory.control.ilqr_result import ILQRResult
 from anticipatory.control.scan import affine_recursion, lqr_backward, use_scan
 from anticipatory.control.shooting import LinearDynamics
 
@@ -93,40 +94,6 @@ TerminalCost = Callable[[Tensor], Tensor]
 Jacobians = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
 
 
-@dataclass
-class ILQRResult:
-    """Result of :func:`ilqr` (``*B`` are the problems' batch dimensions).
-
-    Attributes:
-        x: nominal states ``(*B, T+1, n)`` (``x[..., 0, :] = x0``).
-        u: nominal controls ``(*B, T, m)``.
-        K: feedback gains ``(*B, T, m, n)`` of Eq. (6.3).
-        k: feedforward terms ``(*B, T, m)`` of Eq. (6.3) around the returned nominal.
-        cost: total cost of the nominal ``(*B,)``.
-        converged: ``(*B,)`` bool; a problem that hit ``max_iter`` or the regularisation ceiling
-            is reported here, never raised.
-        iterations: number of outer iterations run (the batch's maximum).
-        n_f: objective evaluations (rollouts) per problem ``(*B,)`` long.
-        n_j: derivative evaluations per problem ``(*B,)`` long.
-        history: per-iteration records ``{"cost": (*B,), "mu": (*B,), "alpha": (*B,)}``; entry 0 is
-            the initial guess (``alpha`` NaN).
-        recursion: ``"compiled"``, ``"scan"`` or ``"sequential"``, the backward pass used last.
-        defect: ``shooting="multiple"``: the largest defect ``‖f(x_t, u_t) − x_{t+1}‖_∞`` of the
-            returned ``x`` ``(*B,)``; None for single shooting (``x`` is a rollout).
-    """
-
-    x: Tensor
-    u: Tensor
-    K: Tensor
-    k: Tensor
-    cost: Tensor
-    converged: Tensor
-    iterations: int
-    n_f: Tensor
-    n_j: Tensor
-    history: list[dict[str, Tensor]] = field(default_factory=list)
-    recursion: str = "sequential"
-    defect: Tensor | None = None
 
 
 class QuadraticRunningCost:
@@ -599,7 +566,7 @@ class _Problem:
                     return (K, k, *_expected(k, Qu, Quu - mu[:, None, None, None] * eye),
                             torch.linalg.cholesky_ex(Quu)[1].eq(0).all(-1))  # fmt: skip
         self.used = "sequential"
-        K, k, Qu, Quu, ok, side_new = _sequential_backward(
+        K, k, Qu, Quu, ok, side_new = sequential_backward(
             A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo, hi, side, _side_start(side, lo, hi)
         )
         self.last_side = side_new
@@ -676,65 +643,6 @@ def _expected(k: Tensor, Qu: Tensor, Quu: Tensor) -> tuple[Tensor, Tensor]:
     return dV1, dV2
 
 
-def _sequential_backward(A, B, lx, lu, lxx, lux, luu, vT, VT, mu, lo=None, hi=None, side=None, warm=None,
-                         gaps=None):  # fmt: skip
-    """Riccati-like backward pass, one step at a time. Returns K, k, Q_u, Q_uu, ok (N,), side.
-
-    ``gaps (N, T, n)``: defects of a multiple-shooting iterate, ``δx_{t+1} = A δx + B δu + d_t``;
-    they enter F̂'s homogeneous column (``F̂ = [[A, d, B], [0, 1, 0]]``).
-
-    Written in homogeneous coordinates ẑ = [δx; 1; δu] to keep the per-step op count low: with
-    F̂_t = [[A_t, 0, B_t], [0, 1, 0]] and V̂ = [[V_xx, V_x], [V_xᵀ, ·]], the Q-function is
-    Q̂ = l̂_t + F̂_tᵀ V̂ F̂_t, whose blocks are Q_xx, Q_x, Q_ux, Q_u, Q_uu; with S = [−K | −k] the
-    value update V̂ = Q̂_aa + SᵀQ_uu S − SᵀQ̂_ua − Q̂_au S (a = [x; 1]) is Tassa's
-    V_xx = Q_xx + KᵀQ_uu K + KᵀQ_ux + Q_uxᵀK, V_x = Q_x + KᵀQ_uu k + KᵀQ_u + Q_uxᵀk, valid for any
-    (regularised or box-constrained) K, k.
-    """
-    N, T, n, m = B.shape
-    n1 = n + 1
-    dt, dev = B.dtype, B.device
-    eye = torch.eye(m, dtype=dt, device=dev)
-    z1 = B.new_zeros(N, T, 1, n)
-    one = torch.ones(N, T, 1, 1, dtype=dt, device=dev)
-    # F̂ (N, T, n+1, n+1+m)
-    dcol = B.new_zeros(N, T, n, 1) if gaps is None else gaps.unsqueeze(-1)
-    Fh = torch.cat([torch.cat([A, dcol, B], -1),
-                    torch.cat([z1, one, B.new_zeros(N, T, 1, m)], -1)], -2)  # fmt: skip
-    FhT = Fh.mT
-    # l̂ (N, T, n+1+m, n+1+m) in the order [x, 1, u]
-    lh = torch.cat([torch.cat([lxx, lx.unsqueeze(-1), lux.mT], -1),
-                    torch.cat([lx.unsqueeze(-2), one * 0, lu.unsqueeze(-2)], -1),
-                    torch.cat([lux, lu.unsqueeze(-1), luu], -1)], -2)  # fmt: skip
-    Vh = torch.cat([torch.cat([VT, vT.unsqueeze(-1)], -1),
-                    torch.cat([vT.unsqueeze(-2), VT.new_zeros(N, 1, 1)], -1)], -2)  # fmt: skip
-    mu_eye = mu[:, None, None] * eye  # Levenberg term μ I
-    sols, Quas, Quus, infos, sides = [], [], [], [], []
-    for t in range(T - 1, -1, -1):
-        Qh = torch.baddbmm(lh[:, t], FhT[:, t], Vh @ Fh[:, t])  # (N, n+1+m, n+1+m)
-        Qua = Qh[:, n1:, :n1]  # [Q_ux | Q_u] (N, m, n+1)
-        Quu = Qh[:, n1:, n1:]  # (N, m, m)
-        if lo is None:
-            L, info = torch.linalg.cholesky_ex(Quu + mu_eye)
-            S = torch.cholesky_solve(Qua, L)  # −[K | k]; solve, never invert
-        else:
-            H = Quu + mu_eye
-            info = torch.linalg.cholesky_ex(H)[1]
-            kt, st, _ = box_qp(H, Qua[..., n], lo[:, t], hi[:, t], None if warm is None else warm[:, t])
-            Kt = -free_solve(H, st == 0, Qua[..., :n])  # free rows −H_ff⁻¹ Q_fx, clamped rows 0
-            S = -torch.cat([Kt, kt.unsqueeze(-1)], -1)
-            sides.append(st)
-        G = torch.baddbmm(Qua, Quu, S, beta=-1)  # Q_uu S − Q̂_ua
-        Vh = torch.baddbmm(torch.baddbmm(Qh[:, :n1, :n1], S.mT, G), Qua.mT, S, alpha=-1)
-        sols.append(S)
-        Quas.append(Qua)
-        Quus.append(Quu)
-        infos.append(info)
-    sol = -torch.stack(sols[::-1], 1)  # (N, T, m, n+1) = [K | k]
-    Qu = torch.stack(Quas[::-1], 1)[..., n]  # (N, T, m)
-    Quu = torch.stack(Quus[::-1], 1)
-    ok = torch.stack(infos, 1).eq(0).all(1)
-    side = torch.stack(sides[::-1], 1) if sides else None
-    return sol[..., :n], sol[..., n], Qu, Quu, ok, side
 
 
 def _gains(A, B, lx, lu, lux, luu_r, S, s):
@@ -804,7 +712,7 @@ def _scan_box_backward(
             if ts == T:
                 return None  # nothing settled: the caller runs the sequential pass
             K = -free_solve(Quu, side_new == 0, Qux)
-            Kh, kh, Quh, Quuh, _, sh = _sequential_backward(
+            Kh, kh, Quh, Quuh, _, sh = sequential_backward(
                 A[:, :ts], B[:, :ts], lx[:, :ts], lu[:, :ts], lxx[:, :ts], lux[:, :ts], luu_r[:, :ts],
                 s[:, ts], S[:, ts], torch.zeros(N, dtype=B.dtype, device=B.device), lo[:, :ts], hi[:, :ts],
                 warm=_side_start(side_new[:, :ts], lo[:, :ts], hi[:, :ts]),

@@ -42,6 +42,8 @@ import torch
 from torch import Tensor
 
 from anticipatory.control import compiled
+from anticipatory.control.backward_pass import sequential_backward
+from anticipatory.control.ilqr_result import ILQRResult
 from anticipatory.control.nodes import NodeEvaluator
 
 __all__ = ["solve_multiple_shooting"]
@@ -134,7 +136,6 @@ def solve_multiple_shooting(
         :class:`~anticipatory.control.ilqr.ILQRResult` with ``defect (N,)``, the largest defect of
         the returned iterate; ``history`` records also carry ``"defect"``.
     """
-    from anticipatory.control.ilqr import ILQRResult, _sequential_backward  # ilqr imports this module lazily
 
     N, T, m = u.shape
     n = x0.shape[-1]
@@ -205,7 +206,7 @@ def solve_multiple_shooting(
                                                                      _np(mu), *extra, gaps=gaps_np)  # fmt: skip
                 Kn, kn, ok = torch.from_numpy(Kn), torch.from_numpy(kn), torch.from_numpy(ok)
             else:
-                Kn, kn, _, _, ok, side_n = _sequential_backward(d.A, d.B, d.lx, d.lu, d.lxx, d.lux, d.luu, d.vT, d.VT,
+                Kn, kn, _, _, ok, side_n = sequential_backward(d.A, d.B, d.lx, d.lu, d.lxx, d.lux, d.luu, d.vT, d.VT,
                                                                 mu, lo, hi, side, warm, gaps=gaps)  # fmt: skip
             bad = active & ~ok
             if not bool(bad.any()):

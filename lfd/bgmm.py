@@ -30,7 +30,7 @@ from torch import nn
 from anticipatory.control.options import Option
 from anticipatory.lfd.linalg import check_finite, safe_cholesky, sym
 
-__all__ = ["WeightPrior", "BGMMFitInfo", "BayesianGMM", "effective_components"]
+__all__ = ["affine_bgmm", "WeightPrior", "BGMMFitInfo", "BayesianGMM", "effective_components"]
 
 _BUFFERS = ("alpha", "beta", "m", "W", "nu", "log_weights")
 
@@ -524,3 +524,19 @@ class BayesianGMM(nn.Module):
         k = self.n_fitted_components if self.is_fitted else "unfitted"
         return f"n_components={self.n_components}, weight_prior={self.weight_prior.value}, K={k}"
 
+
+def affine_bgmm(bgmm: BayesianGMM, scale: torch.Tensor, shift: torch.Tensor) -> BayesianGMM:
+    """The posterior of ``x = scale · z + shift`` given a BayesianGMM over ``z`` (scale (D,) > 0).
+
+    A Normal-Wishart posterior is equivariant under an affine change of variables: ``m ↦ A m + b``,
+    ``W ↦ A⁻ᵀ W A⁻¹``, with α, β, ν and the mixing weights unchanged (Bishop, PRML 10.2). Every
+    quantity downstream (the predictive (7.1)–(7.5), conditioning (7.6)–(7.11) and the split
+    (7.12)–(7.14)) is then the one of the model fitted in the original coordinates.
+    """
+    out = BayesianGMM(bgmm.n_components, weight_prior=bgmm.weight_prior)
+    state = {k: v.clone() for k, v in bgmm.state_dict().items()}
+    state["m"] = bgmm.m * scale + shift  # (K, D)
+    state["W"] = bgmm.W / (scale[:, None] * scale[None, :])  # (K, D, D): A⁻ᵀ W A⁻¹, A = diag(scale)
+    out.load_state_dict(state)
+    out.fit_info = bgmm.fit_info
+    return out

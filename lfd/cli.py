@@ -57,6 +57,8 @@ from typing import Any
 
 import numpy as np
 
+from anticipatory.lfd.console import quiet_stdout, safe_streams
+
 __all__ = ["main_active", "main", "CLIError"]
 
 _SESSION = "session.json"
@@ -847,23 +849,12 @@ def _error_line(exc: BaseException) -> str:
     return "error: " + " ".join(msg.split())  # one line
 
 
-def _safe_streams() -> None:
-    """Never fail on printing a path: characters the terminal's encoding lacks (PYTHONIOENCODING=ascii
-    and a folder named DIR_ünïcødé) are written as backslash escapes instead of raising after a commit."""
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(AttributeError, ValueError, io.UnsupportedOperation):
-            stream.reconfigure(errors="backslashreplace")
 
 
-def _quiet_stdout() -> None:
-    """The reader of stdout went away (``| head -3``): drop the rest of the output silently."""
-    with contextlib.suppress(OSError, ValueError, AttributeError):
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
 
 
 def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
-    _safe_streams()
+    safe_streams()
     try:
         args = parser.parse_args(argv)
         import warnings
@@ -881,7 +872,7 @@ def _dispatch(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> in
     except SystemExit as exc:  # --help
         return int(exc.code or 0) if isinstance(exc.code, int) else 0
     except BrokenPipeError:
-        _quiet_stdout()
+        quiet_stdout()
         return 0
     except KeyboardInterrupt:
         print("error: interrupted (the last committed state is kept)", file=sys.stderr)

@@ -111,23 +111,6 @@ class Readout(Option):
     MODE = "mode"  #: the mean of the most likely component, argmax_k π_k(s) (Sections 6.2.4–6.2.5)
 
 
-def _affine_bgmm(bgmm, scale: torch.Tensor, shift: torch.Tensor):
-    """The posterior of ``x = scale · z + shift`` given a BayesianGMM over ``z`` (scale (D,) > 0).
-
-    A Normal-Wishart posterior is equivariant under an affine change of variables: ``m ↦ A m + b``,
-    ``W ↦ A⁻ᵀ W A⁻¹``, with α, β, ν and the mixing weights unchanged (Bishop, PRML 10.2). Every
-    quantity downstream (the predictive (7.1)–(7.5), conditioning (7.6)–(7.11) and the split
-    (7.12)–(7.14)) is then the one of the model fitted in the original coordinates.
-    """
-    from anticipatory.lfd.bgmm import BayesianGMM
-
-    out = BayesianGMM(bgmm.n_components, weight_prior=bgmm.weight_prior)
-    state = {k: v.clone() for k, v in bgmm.state_dict().items()}
-    state["m"] = bgmm.m * scale + shift  # (K, D)
-    state["W"] = bgmm.W / (scale[:, None] * scale[None, :])  # (K, D, D): A⁻ᵀ W A⁻¹, A = diag(scale)
-    out.load_state_dict(state)
-    out.fit_info = bgmm.fit_info
-    return out
 
 
 class BGMMContextModel(ContextModel):
@@ -153,7 +136,7 @@ class BGMMContextModel(ContextModel):
     the covariance prior of std 0.1 / 1 then being relative to those scales; the mean precision prior
     is vague (``mean_precision_prior`` β₀ = 1e-3, the non-informative limit of the same conjugate
     prior), so components sit on their demonstrations. The posterior is mapped back exactly
-    (:func:`_affine_bgmm`), so predictions and entropies are in the task's units.
+    (:func:`affine_bgmm`), so predictions and entropies are in the task's units.
 
     ``readout`` is the trajectory executed for a context (Section 7.4 does not say which). With
     ``"mean"`` it is the mean of the conditional mixture (GMR, Eq. 7.9 mixed with the weights 7.7):
@@ -205,7 +188,7 @@ class BGMMContextModel(ContextModel):
         return scale, shift
 
     def fit(self, S: np.ndarray, Y: np.ndarray, seed: int = 0) -> BGMMContextModel:
-        from anticipatory.lfd.bgmm import BayesianGMM
+        from anticipatory.lfd.bgmm import BayesianGMM, affine_bgmm
         from anticipatory.lfd.promp import ProMP
 
         S, Y = _check_data(S, Y)
@@ -224,7 +207,7 @@ class BGMMContextModel(ContextModel):
                          reg_covar=1e-6, n_init=1, init_params="kmeans", random_state=int(seed), min_count=0.0)
         bg.fit(_as_t(Z), n_demos=Z.shape[0])
         if self.setup is not ModelSetup.THESIS:
-            bg = _affine_bgmm(bg, _as_t(scale), _as_t(shift))
+            bg = affine_bgmm(bg, _as_t(scale), _as_t(shift))
         self.promp = promp.adopt_bgmm(bg, self.n_context)
         self.bgmm = bg
         return self

@@ -476,9 +476,9 @@ class ProMP(nn.Module):
                          n_components=n_components, labels=labels, reg_covar=reg_covar, seed=seed,
                          standardize=False, **bgmm_kwargs)
         if model is WeightModel.BGMM:
-            from anticipatory.lfd.context_models import _affine_bgmm
+            from anticipatory.lfd.bgmm import affine_bgmm
 
-            return self.adopt_bgmm(_affine_bgmm(self.bgmm_model, scale, shift), n_ctx)
+            return self.adopt_bgmm(affine_bgmm(self.bgmm_model, scale, shift), n_ctx)
         # x = A z + b with A = diag(scale): means A m + b, covariances A Σ A (exact)
         self.means = self.means * scale + shift
         self.covs = sym(self.covs * (scale[:, None] * scale[None, :]))

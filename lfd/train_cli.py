@@ -534,9 +534,9 @@ def main_train(argv: Sequence[str] | None = None) -> int:
     import os
     import warnings
 
-    from anticipatory.lfd.cli import _safe_streams
+    from anticipatory.lfd.console import safe_streams
 
-    _safe_streams()  # an ascii terminal gets escapes, never a UnicodeEncodeError after the model was written
+    safe_streams()  # an ascii terminal gets escapes, never a UnicodeEncodeError after the model was written
     parser = _train_parser()
     args = parser.parse_args(argv)
 

@@ -8,12 +8,12 @@ import pytest
 import torch
 
 import anticipatory.control.compiled as cc
+from anticipatory.control.backward_pass import sequential_backward
 from anticipatory.control.ilqr import (
     QuadraticRunningCost,
     QuadraticTerminalCost,
     _expected,
     _forward,
-    _sequential_backward,
     ilqr,
 )
 from anticipatory.control.shooting import LinearDynamics
@@ -42,7 +42,7 @@ def test_riccati_equals_torch_backward():
     d = _derivs()
     mu = torch.tensor([0.0, 1e-3, 0.5], dtype=D)
     K, k, dV1, dV2, ok, side = cc.riccati_backward(*_np(*d, mu))
-    Kr, kr, Qu, Quu, okr, _ = _sequential_backward(*d, mu)
+    Kr, kr, Qu, Quu, okr, _ = sequential_backward(*d, mu)
     e1, e2 = _expected(kr, Qu, Quu)
     assert side is None and ok.all() and okr.all()
     np.testing.assert_allclose(K, Kr.numpy(), rtol=1e-10, atol=1e-12)
@@ -66,7 +66,7 @@ def test_box_riccati_equals_torch_box_pass():
     hi = 0.3 * torch.rand(2, 25, 3, generator=g, dtype=D)
     mu = torch.full((2,), 1e-6, dtype=D)
     K, k, dV1, dV2, ok, side = cc.riccati_backward(*_np(*d, mu, lo, hi))
-    Kr, kr, Qu, Quu, okr, sr = _sequential_backward(*d, mu, lo, hi)
+    Kr, kr, Qu, Quu, okr, sr = sequential_backward(*d, mu, lo, hi)
     assert (side != 0).mean() > 0.1  # the bounds matter
     np.testing.assert_array_equal(side, sr.numpy())
     np.testing.assert_allclose(K, Kr.numpy(), rtol=1e-9, atol=1e-11)

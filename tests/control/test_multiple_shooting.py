@@ -187,7 +187,7 @@ def test_bad_arguments():
 @pytest.mark.parametrize("bounded", [False, True], ids=["unbounded", "bounded"])
 def test_torch_recursions_equal_the_compiled_kernels(monkeypatch, bounded):
     """While the kernels compile (a first call after an install) the same iterations run in torch:
-    the gap-aware Riccati pass of ilqr._sequential_backward and a torch ms_forward, an independent
+    the gap-aware Riccati pass of ilqr.sequential_backward and a torch ms_forward, an independent
     implementation of the compiled kernels."""
     compiled.ready(wait=True)
     T = 15

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from anticipatory.control.backward_pass import sequential_backward as _sequential_backward
 from anticipatory.control.boxqp import box_qp
-from anticipatory.control.ilqr import _scan_backward, _scan_box_backward, _sequential_backward
+from anticipatory.control.ilqr import _scan_backward, _scan_box_backward
 from anticipatory.control.scan import affine_recursion, associative_scan, lqr_backward, use_scan
 
 D = torch.float64

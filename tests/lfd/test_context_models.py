@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from anticipatory.lfd.bgmm import BayesianGMM
-from anticipatory.lfd.context_models import BGMMContextModel, ModelSetup, _affine_bgmm, epistemic_entropy
+from anticipatory.lfd.bgmm import BayesianGMM, affine_bgmm
+from anticipatory.lfd.context_models import BGMMContextModel, ModelSetup, epistemic_entropy
 
 warnings.filterwarnings("ignore", message=".*did not converge.*")
 
@@ -61,7 +61,7 @@ def test_affine_map_equals_fit_in_original_coordinates():
     cov0, m0 = np.diag([0.5, 1.0, 2.0]), np.array([0.1, 0.2, -0.3])
     kw = {"mean_precision_prior": 0.1, "reg_covar": 0.0, "tol": 1e-10, "max_iter": 500, "random_state": 0}
     bz = BayesianGMM(2, covariance_prior=cov0, mean_prior=m0, **kw).fit(Z)  # reg_covar 0: it is not equivariant
-    mapped = _affine_bgmm(bz, torch.full((3,), c, dtype=torch.float64), torch.as_tensor(b))
+    mapped = affine_bgmm(bz, torch.full((3,), c, dtype=torch.float64), torch.as_tensor(b))
     bx = BayesianGMM(2, covariance_prior=c**2 * cov0, mean_prior=c * m0 + b, **kw).fit(c * Z + b)
     for name in ("m", "W", "nu", "beta", "log_weights"):
         np.testing.assert_allclose(getattr(mapped, name).numpy(), getattr(bx, name).numpy(), rtol=1e-6, atol=1e-9)
