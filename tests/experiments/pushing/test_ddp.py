@@ -118,7 +118,7 @@ def test_merge_joins_runs_of_the_same_targets_and_settings(tmp_path):
     assert data["config"]["methods"] == ["ds", "dc", "ws", "ddp"] == out["config"]["methods"]
     assert data["ordering"]["holds"] is True and data["wall_s"] == 6.0
     assert data["ordering"]["paired_tests"]["ds_over_ddp"] == {"n10": 6, "n01": 0, "p": 1 / 64}
-    assert data["merged_from"] == [str(a), str(b)]
+    assert data["merged_from"] == [f"{p.parent.name}/{p.name}" for p in (a, b)]  # never an absolute path
     assert (tmp_path / "m" / "push_ddp.png").exists()
     c = _fake_run(tmp_path / "c.json", {"ds": HALF}, solver={**push_ddp.SOLVER, "max_iter": 30})
     with pytest.raises(ValueError, match="solver settings differ"):
