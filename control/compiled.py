@@ -15,7 +15,7 @@ stride-0 views):
 - :func:`riccati_backward`: the backward pass of iLQR (``Q_uu + μ I`` by Cholesky) and of
   control-bounded DDP (Tassa, Mansard & Todorov 2014: the box QP of :func:`anticipatory.control.boxqp.box_qp`
   per step, free rows of ``K`` from the free block), the same arithmetic as
-  ``anticipatory.control.ilqr._sequential_backward`` (equal to round-off, tested). A batch of unbounded problems
+  ``anticipatory.control.backward_pass.sequential_backward`` (equal to round-off, tested). A batch of unbounded problems
   that share their quadratic terms (``A, B, l_xx, l_ux, l_uu, V_T`` broadcast along the problem
   axis, e.g. one system and cost towards many goals or from many starts) runs the matrix Riccati
   recursion once and only the vector one per problem: the gains ``K`` are the same for all.
