@@ -266,10 +266,42 @@ def cup_in_box() -> str:
                 f"after {d['n_queries']} random ones"], rows)
 
 
+def _median(v) -> float:
+    v = sorted(v)
+    return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
+
+
+def bench_nonlinear() -> str:
+    """Issue 26 (``bench_nonlinear.json``): torch-callable unicycle vs Crocoddyl FDDP, our time / FDDP's."""
+    d = load("bench_nonlinear.json")
+    rows = []
+    for r in d["rows"]:
+        ms, ss = r["ours"], r["ours_single"]
+        rows.append([r["row"], f"{1e3 * _median(r['crocoddyl_time_s']):.2f} ms, {r['crocoddyl_iterations']} it",
+                     f"{1e3 * _median(ms['time_s']):.1f} ms, {ms['iterations']} it",
+                     f"{ms['ratio_median']:.1f} [{ms['ratio_min']:.1f}, {ms['ratio_max']:.1f}]",
+                     f"{ss['ratio_median']:.0f}", f"{ms['cost_rel_diff_max']:.0e}",
+                     f"{ms['same_cost_1e-6']}/{r['P']}"])
+    return _md(["problem", "Crocoddyl FDDP (median)", "ours, multiple shooting (median)",
+                "ratio (ours / FDDP) median [min, max]", "ratio, single shooting", "largest cost gap (rel.)",
+                "same cost to 1e-6"], rows)
+
+
+def bench_cold_start() -> str:
+    """Issue 26 (``bench_cold_start.json``): the first ``ilqr`` call after an install (empty numba cache)."""
+    d = load("bench_cold_start.json")
+    rows = [[r["case"].replace("|", "\\|"), f"{r['empty_cache']['first_call_s']:.1f} s",
+             f"{r['empty_cache']['second_call_s']:.2f} s", f"{r['filled_cache']['first_call_s']:.1f} s",
+             f"{r['empty_cache']['import_s']:.1f} s"] for r in d["rows"]]
+    return _md(["case", "first call, empty cache", "second call", "first call, kernels cached",
+                "import of torch + anticipatory"], rows)
+
+
 TABLES = {"push_ddp": push_ddp, "push_ddp_tests": push_ddp_tests, "push_fddp": push_fddp, "bench_ocp": bench_ocp,
           "bench_push_mpc": bench_push_mpc, "bench_alspg_table33": bench_alspg_table33, "bench_sls": bench_sls,
           "spg_vs_ilqr_horizon": spg_vs_ilqr_horizon, "push_tracking_runs": push_tracking_runs,
-          "push_tracking_resisted": push_tracking_resisted, "reaching_2d": reaching_2d, "cup_in_box": cup_in_box}
+          "push_tracking_resisted": push_tracking_resisted, "reaching_2d": reaching_2d, "cup_in_box": cup_in_box,
+          "bench_nonlinear": bench_nonlinear, "bench_cold_start": bench_cold_start}
 
 
 def render(name: str) -> str:
