@@ -17,6 +17,7 @@ import torch
 from anticipatory.control import compiled_pushing
 
 __all__ = [
+    "push_frames",
     "double_integrator",
     "planar_arm_fk",
     "planar_arm_jacobian",
@@ -263,8 +264,12 @@ def motion_cone(
     return g_up, g_dn
 
 
-def _push_frames(x: torch.Tensor, params: PusherSliderParams):
-    """Face rotation (cos θ_f, sin θ_f), pusher position q_p and velocity v_f in the face frame."""
+def push_frames(x: torch.Tensor, params: PusherSliderParams):
+    """Face rotation (cos θ_f, sin θ_f), pusher position q_p and velocity v_f in the face frame.
+
+    ``x (..., 7)`` pusher-slider states (Appendix A.1); returns six ``(...)`` tensors
+    ``cos θ_f, sin θ_f, p_x, p_y, v_n, v_t``.
+    """
     xf, yf, vx, vy = x[..., 3], x[..., 4], x[..., 5], x[..., 6]
     face = contact_face(x[..., 3:5].detach(), params)  # (...) piecewise constant, no gradient
     theta_f = face.to(x.dtype) * (math.pi / 2)  # (...) FACE_ANGLES[face], written vmap-friendly
@@ -300,7 +305,7 @@ def pusher_slider_mode(x: torch.Tensor, params: PusherSliderParams | None = None
     """
     _check_push(x)
     params = params or PusherSliderParams()
-    _, _, p_x, p_y, v_n, v_t = _push_frames(x, params)
+    _, _, p_x, p_y, v_n, v_t = push_frames(x, params)
     return _mode_from(p_x, p_y, v_n, v_t, params)
 
 
@@ -338,7 +343,7 @@ def pusher_slider_xdot(
     if x.shape[:-1] != u.shape[:-1]:  # (torch.broadcast_shapes is slow; this runs 640× per rollout)
         batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
         x, u = x.expand(*batch, 7), u.expand(*batch, 2)
-    cf, sf, p_x, p_y, v_n, v_t = _push_frames(x, params)
+    cf, sf, p_x, p_y, v_n, v_t = push_frames(x, params)
     g_up, g_dn = motion_cone(p_y, params)
     cone = (g_up.detach(), g_dn.detach())
     mode = _mode_from(p_x.detach(), p_y.detach(), v_n.detach(), v_t.detach(), params, cone)  # (...)
@@ -403,7 +408,7 @@ def pusher_slider_step(
 
 def _project_onto_face(x: torch.Tensor, params: PusherSliderParams) -> torch.Tensor:
     """``x`` with a penetrating pusher put back on its closest face (``p_x = -(r_s + r_p)``)."""
-    cf, sf, p_x, p_y, _, _ = _push_frames(x, params)
+    cf, sf, p_x, p_y, _, _ = push_frames(x, params)
     reach = params.r_s + params.r_p
     inside = (p_x > -reach) & (p_y.abs() <= params.r_s)
     p_x = torch.where(inside, torch.full_like(p_x, -reach), p_x)

@@ -90,10 +90,10 @@ def sensitivity(plan_x: torch.Tensor, plan_u: torch.Tensor, K: torch.Tensor, dt:
     Args:
         plan_x ``(T+1, 7)``, plan_u ``(T, 2)``, K ``(T, 2, 7)``; dt [s]; deltas: relative changes of c.
     """
-    from anticipatory.control.dynamics import _push_frames
+    from anticipatory.control.dynamics import push_frames
 
     base = replace(PUSHING_PARAMS, project_contact=True)
-    _, _, px, py, _, _ = _push_frames(plan_x, base)
+    _, _, px, py, _, _ = push_frames(plan_x, base)
     gap = -px - (base.r_s + base.r_p)
     out = []
     for delta in deltas:
