@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import functools
+import io
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,6 +25,8 @@ import numpy as np
 from anticipatory.lfd.io import atomic_write_bytes, atomic_write_json, to_jsonable
 
 __all__ = [
+    "save_arrays",
+    "load_arrays",
     "experiment_parser",
     "save_results",
     "atomic_write_bytes",
@@ -106,3 +110,44 @@ def single_threaded(fn):
             torch.set_num_threads(n_threads)
 
     return wrapper
+
+
+def _flatten(obj: Any, key: str, arrays: dict[str, np.ndarray]) -> Any:
+    """The layout of ``obj`` (nested dicts / lists / tuples of arrays and numbers) with its arrays
+    moved into ``arrays`` under path keys."""
+    if isinstance(obj, dict):
+        return {"dict": {str(k): _flatten(v, f"{key}/{k}", arrays) for k, v in obj.items()}}
+    if isinstance(obj, (list, tuple)):
+        return {type(obj).__name__: [_flatten(v, f"{key}/{i}", arrays) for i, v in enumerate(obj)]}
+    arrays[key] = np.asarray(obj)
+    return {"array": key}
+
+
+def _unflatten(layout: dict, z) -> Any:
+    (kind, body), = layout.items()
+    if kind == "dict":
+        return {k: _unflatten(v, z) for k, v in body.items()}
+    if kind in ("list", "tuple"):
+        items = [_unflatten(v, z) for v in body]
+        return items if kind == "list" else tuple(items)
+    if kind == "array":
+        return z[body]
+    raise ValueError(f"unknown layout entry {kind!r}")
+
+
+def save_arrays(path: str | os.PathLike, obj: Any) -> None:
+    """Write nested dicts / lists / tuples of numpy arrays atomically as one ``.npz`` (no pickles:
+    the layout is a JSON string, read back by :func:`load_arrays` with ``allow_pickle=False``)."""
+    arrays: dict[str, np.ndarray] = {}
+    layout = _flatten(obj, "", arrays)
+    if any(a.dtype == object for a in arrays.values()):
+        raise TypeError("save_arrays stores numeric arrays only")
+    buf = io.BytesIO()
+    np.savez_compressed(buf, __layout__=np.array(json.dumps(layout)), **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_arrays(path: str | os.PathLike) -> Any:
+    """Read what :func:`save_arrays` wrote (never runs code: no pickles are allowed)."""
+    with np.load(path, allow_pickle=False) as z:
+        return _unflatten(json.loads(str(z["__layout__"])), z)

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import json
 import math
-import pickle
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -59,9 +58,10 @@ from tqdm import tqdm
 
 from anticipatory.control.options import Option
 from anticipatory.experiments.common import (
-    atomic_write_bytes,
     atomic_write_json,
     experiment_parser,
+    load_arrays,
+    save_arrays,
     save_results,
     single_threaded,
     use_agg,
@@ -547,7 +547,7 @@ def _unit_path(runs: Path, seed: int) -> Path:
 
 
 def _figure_path(runs: Path, seed: int) -> Path:
-    return runs / f"seed_{seed:03d}_figure.pkl"
+    return runs / f"seed_{seed:03d}_figure.npz"
 
 
 def _load_unit(runs: Path, seed: int, config: dict, figure: bool) -> tuple[dict, dict | None] | None:
@@ -562,9 +562,8 @@ def _load_unit(runs: Path, seed: int, config: dict, figure: bool) -> tuple[dict,
     fig_data = None
     if figure:
         try:
-            with open(_figure_path(runs, seed), "rb") as f:
-                fig_data = pickle.load(f)
-        except (OSError, pickle.UnpicklingError, EOFError):
+            fig_data = load_arrays(_figure_path(runs, seed))  # no pickles: a folder never runs code
+        except (OSError, ValueError, KeyError, EOFError):
             return None  # the figure seed is re-run for its figure data
     return unit["result"], fig_data
 
@@ -574,8 +573,7 @@ def _run_unit(runs: Path, config: dict, job: tuple) -> tuple[dict, dict]:
     out, fig_data = _run_seed(*job)
     seed, figure = job[0], job[10]
     if figure:
-        buf = pickle.dumps(fig_data)
-        atomic_write_bytes(_figure_path(runs, seed), buf)
+        save_arrays(_figure_path(runs, seed), fig_data)
     atomic_write_json(_unit_path(runs, seed), {"config": config, "result": out})
     return out, fig_data
 
