@@ -12,6 +12,7 @@ theme:
 exclude_docs: |
   results/ik_humanoid_chunks/
   results/pouring_active_3d_sessions/
+  results/pouring_active_1d_sessions/
   results/*.md
   results/*.txt
   hooks.py
