@@ -14,29 +14,15 @@ import numpy as np
 from scipy import stats
 
 from anticipatory.experiments.pushing.evaluation import paired_success_test
+from anticipatory.experiments.stats import holm, rank_biserial
 
-__all__ = ["ALPHA", "holm", "wilcoxon_greater", "paired_over_seeds", "paired_over_starts", "finish_claims",
+__all__ = ["ALPHA", "wilcoxon_greater", "paired_over_seeds", "paired_over_starts", "finish_claims",
            "claims_markdown", "paired_success_test"]
 
 #: Family-wise level of every claims table.
 ALPHA = 0.05
 
 
-def holm(p: Sequence[float]) -> np.ndarray:
-    """Holm's step-down adjusted p-values of ``p (m,)``, in the input order (each ≤ 1).
-
-    The i-th smallest p is multiplied by ``m − i`` (i from 0) and the running maximum is taken, so an
-    adjusted p is below α exactly when Holm's procedure rejects that hypothesis at level α.
-    """
-    p = np.asarray(p, dtype=np.float64).reshape(-1)
-    if np.any(~np.isfinite(p)) or np.any((p < 0) | (p > 1)):
-        raise ValueError(f"p must be probabilities in [0, 1], got {p}")
-    adj = np.empty_like(p)
-    running = 0.0
-    for i, j in enumerate(np.argsort(p, kind="mergesort")):
-        running = max(running, min(1.0, (p.size - i) * p[j]))
-        adj[j] = running
-    return adj
 
 
 def wilcoxon_greater(d: Sequence[float]) -> dict:
@@ -64,13 +50,6 @@ def wilcoxon_greater(d: Sequence[float]) -> dict:
     return {**out, "T_plus": float(r.statistic), "p": float(r.pvalue)}
 
 
-def _rank_biserial(d: np.ndarray) -> float:
-    """Matched-pairs rank-biserial correlation (T₊ − T₋)/(T₊ + T₋) of the nonzero ``d``; 0 if none."""
-    nz = d[d != 0]
-    if nz.size == 0:
-        return 0.0
-    r = stats.rankdata(np.abs(nz))
-    return float((r[nz > 0].sum() - r[nz < 0].sum()) / r.sum())
 
 
 def _bootstrap_mean_ci(d: np.ndarray, n_boot: int = 10000, seed: int = 0) -> list[float]:
@@ -93,7 +72,7 @@ def paired_over_seeds(a: Sequence[float], b: Sequence[float], description: str) 
     return {"claim": description, "test": "exact one-sided Wilcoxon signed-rank over seeds", **w,
             "a_mean": float(a.mean()), "a_std": float(a.std()), "b_mean": float(b.mean()), "b_std": float(b.std()),
             "mean_diff": float(d.mean()), "median_diff": float(np.median(d)), "ci95_mean_diff": _bootstrap_mean_ci(d),
-            "rank_biserial": _rank_biserial(d), "n_greater": int((d > 0).sum()), "n_less": int((d < 0).sum())}
+            "rank_biserial": rank_biserial(d), "n_greater": int((d > 0).sum()), "n_less": int((d < 0).sum())}
 
 
 def paired_over_starts(a: Sequence[bool], bs: Sequence[Sequence[bool]], description: str) -> dict:

@@ -33,7 +33,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["signed_rank_ranks", "wilcoxon_less", "holm", "rank_biserial", "bootstrap_median_ci", "paired",
+from anticipatory.experiments.stats import holm, rank_biserial
+
+__all__ = ["signed_rank_ranks", "wilcoxon_less", "bootstrap_median_ci", "paired",
            "study_comparisons", "claim_rows", "cost_plateau", "stopping_calibration", "stopping_rows", "render",
            "report_text", "main", "ALPHA"]
 
@@ -87,29 +89,8 @@ def wilcoxon_less(d: np.ndarray) -> tuple[float, float]:
     return t_obs / 2.0, min(p, 1.0)
 
 
-def holm(p: list[float] | np.ndarray) -> np.ndarray:
-    """Holm's step-down adjusted p-values of ``p (m,)`` (family-wise error control), same order."""
-    p = np.asarray(p, dtype=np.float64).reshape(-1)
-    m = p.size
-    order = np.argsort(p, kind="mergesort")
-    adj = np.empty(m)
-    running = 0.0
-    for i, j in enumerate(order):
-        running = max(running, min(1.0, (m - i) * p[j]))
-        adj[j] = running
-    return adj
 
 
-def rank_biserial(d: np.ndarray) -> float:
-    """Matched-pairs rank-biserial correlation ``(T+ − T−)/(T+ + T−)`` of ``d (n,)`` (zeros dropped);
-    −1 when every nonzero difference is negative, 0 when none is nonzero."""
-    d = np.asarray(d, dtype=np.float64).reshape(-1)
-    d = d[d != 0]
-    if d.size == 0:
-        return 0.0
-    r = signed_rank_ranks(d)
-    tp, tm = r[d > 0].sum(), r[d < 0].sum()
-    return float((tp - tm) / (tp + tm))
 
 
 def bootstrap_median_ci(d: np.ndarray, n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
